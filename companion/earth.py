@@ -1,0 +1,158 @@
+"""WGS-84 earth model: constants, radii of curvature, normal gravity, earth and transport rates,
+and conversions geodetic <-> ECEF <-> local NED about a reference point.
+
+Latitude ``lat`` and longitude ``lon`` are in rad; heights ``h`` are ellipsoidal (WGS-84), in m.
+References: NIMA TR8350.2 (WGS-84, 3rd ed.) ch. 3-4; Groves 2nd ed. sec. 2.3-2.4
+(eqs. 2.105-2.106 radii, 2.112-2.113 geodetic/ECEF, 2.134 Somigliana, 2.139-2.140 gravity
+with height, 5.44 transport rate).
+
+Scalar functions take floats (or arrays broadcasting elementwise); the conversions take a
+single point (3,) or a stack (n, 3).
+"""
+
+import math
+
+import numpy as np
+
+A = 6378137.0  # semi-major axis, m
+F_FLATTENING = 1.0 / 298.257223563
+E2 = F_FLATTENING * (2.0 - F_FLATTENING)  # first eccentricity squared
+B = A * (1.0 - F_FLATTENING)  # semi-minor axis, m
+OMEGA_IE = 7.292115e-5  # earth rotation rate, rad/s
+GM = 3.986004418e14  # earth gravitational constant, m^3/s^2
+G_EQUATOR = 9.7803253359  # normal gravity on the ellipsoid at the equator, m/s^2
+G_POLE = 9.8321849378  # normal gravity on the ellipsoid at the poles, m/s^2
+_K_SOMIGLIANA = B * G_POLE / (A * G_EQUATOR) - 1.0
+_M = OMEGA_IE**2 * A**2 * B / GM
+
+
+def radii(lat):
+    """Meridian R_N and prime-vertical R_E radii of curvature (m) at geodetic latitude lat (rad)."""
+    s2 = np.sin(lat) ** 2
+    d = 1.0 - E2 * s2
+    return A * (1.0 - E2) / d**1.5, A / np.sqrt(d)
+
+
+def radii_lat_derivatives(lat):
+    """Derivatives dR_N/dlat and dR_E/dlat (m/rad) of :func:`radii`."""
+    s, c = np.sin(lat), np.cos(lat)
+    d = 1.0 - E2 * s * s
+    return 3.0 * A * (1.0 - E2) * E2 * s * c / d**2.5, A * E2 * s * c / d**1.5
+
+
+def gravity_n(lat, h):
+    """Normal gravity (gravitation + centrifugal) resolved in NED, m/s^2, shape (3,).
+
+    Somigliana on the ellipsoid with the WGS-84 second-order height correction for the down
+    component and the first-order north component of the normal-gravity vector above the
+    ellipsoid (Groves eqs. 2.134, 2.139, 2.140). Valid to a few km of height.
+    """
+    s = math.sin(lat)
+    s2 = s * s
+    g0 = G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / math.sqrt(1.0 - E2 * s2)
+    g_d = g0 * (1.0 - 2.0 / A * (1.0 + F_FLATTENING + _M - 2.0 * F_FLATTENING * s2) * h
+                + 3.0 / A**2 * h * h)
+    g_north = -8.08e-9 * h * math.sin(2.0 * lat)
+    return np.array([g_north, 0.0, g_d])
+
+
+def gravity_n_derivatives(lat, h):
+    """Partial derivatives of :func:`gravity_n`: (d g_n / d lat (m/s^2/rad), d g_n / d h (1/s^2)),
+    each shape (3,). Used by the error model's gravity-gradient terms."""
+    s, c = math.sin(lat), math.cos(lat)
+    s2 = s * s
+    root = math.sqrt(1.0 - E2 * s2)
+    g0 = G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
+    dg0 = G_EQUATOR * s * c * (2.0 * _K_SOMIGLIANA / root + (1.0 + _K_SOMIGLIANA * s2) * E2 / root**3)
+    height = 1.0 - 2.0 / A * (1.0 + F_FLATTENING + _M - 2.0 * F_FLATTENING * s2) * h + 3.0 / A**2 * h * h
+    dheight_dlat = 2.0 / A * 4.0 * F_FLATTENING * s * c * h
+    dheight_dh = -2.0 / A * (1.0 + F_FLATTENING + _M - 2.0 * F_FLATTENING * s2) + 6.0 / A**2 * h
+    d_lat = np.array([-8.08e-9 * h * 2.0 * math.cos(2.0 * lat), 0.0, dg0 * height + g0 * dheight_dlat])
+    d_h = np.array([-8.08e-9 * math.sin(2.0 * lat), 0.0, g0 * dheight_dh])
+    return d_lat, d_h
+
+
+def omega_ie_n(lat):
+    """Earth rotation rate resolved in NED at latitude lat, rad/s, shape (3,)."""
+    return np.array([OMEGA_IE * math.cos(lat), 0.0, -OMEGA_IE * math.sin(lat)])
+
+
+def omega_en_n(lat, h, v_eb_n):
+    """Transport rate (rotation of NED w.r.t. ECEF) resolved in NED, rad/s, shape (3,) (Groves eq. 5.44).
+
+    v_eb_n: (3,) m/s.
+    """
+    R_N, R_E = radii(lat)
+    return np.array([v_eb_n[1] / (R_E + h), -v_eb_n[0] / (R_N + h),
+                     -v_eb_n[1] * math.tan(lat) / (R_E + h)])
+
+
+def C_en(lat, lon):
+    """DCM taking NED-resolved vectors to ECEF at (lat, lon) rad: ``v_e = C_en @ v_n``. (3, 3) or (n, 3, 3)."""
+    sl, cl = np.sin(lat), np.cos(lat)
+    so, co = np.sin(lon), np.cos(lon)
+    z = np.zeros_like(sl)
+    return np.stack([np.stack([-sl * co, -so, -cl * co], -1),
+                     np.stack([-sl * so, co, -cl * so], -1),
+                     np.stack([cl, z, -sl], -1)], -2)
+
+
+def ecef_from_lla(lla):
+    """ECEF position (m) from (lat rad, lon rad, ellipsoidal h m). (3,) or (n, 3) -> same shape."""
+    lla = np.asarray(lla, dtype=float)
+    lat, lon, h = lla[..., 0], lla[..., 1], lla[..., 2]
+    _, R_E = radii(lat)
+    return np.stack([(R_E + h) * np.cos(lat) * np.cos(lon),
+                     (R_E + h) * np.cos(lat) * np.sin(lon),
+                     ((1.0 - E2) * R_E + h) * np.sin(lat)], -1)
+
+
+def lla_from_ecef(r_eb_e):
+    """(lat rad, lon rad, ellipsoidal h m) from ECEF position (m). (3,) or (n, 3) -> same shape.
+
+    Bowring's closed-form start followed by two Newton-style refinements: sub-micrometre
+    for heights from -10 km to 100 km (round trip is tested).
+    """
+    r = np.asarray(r_eb_e, dtype=float)
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    lon = np.arctan2(y, x)
+    p = np.hypot(x, y)
+    ep2 = E2 / (1.0 - E2)
+    beta = np.arctan2(z * A, p * B)
+    lat = np.arctan2(z + ep2 * B * np.sin(beta) ** 3, p - E2 * A * np.cos(beta) ** 3)
+    for _ in range(2):
+        _, R_E = radii(lat)
+        h = p * np.cos(lat) + z * np.sin(lat) - A * A / R_E
+        lat = np.arctan2(z, p * (1.0 - E2 * R_E / (R_E + h)))
+    _, R_E = radii(lat)
+    h = p * np.cos(lat) + z * np.sin(lat) - A * A / R_E
+    return np.stack([lat, lon, h], -1)
+
+
+def ned_from_lla(lla, lla_ref):
+    """Local NED position (m) of lla about the reference point lla_ref (the touchdown point).
+
+    lla: (3,) or (n, 3) rad, rad, ellipsoidal m; lla_ref: (3,). Returns the same shape as lla.
+    The NED axes are those of the reference point (a tangent plane, not curvilinear).
+    """
+    lla_ref = np.asarray(lla_ref, dtype=float)
+    d_e = ecef_from_lla(lla) - ecef_from_lla(lla_ref)
+    return d_e @ C_en(lla_ref[0], lla_ref[1])
+
+
+def lla_from_ned(r_n, lla_ref):
+    """Inverse of :func:`ned_from_lla`: geodetic point (rad, rad, ellipsoidal m) from NED metres
+    about lla_ref. r_n: (3,) or (n, 3); lla_ref: (3,)."""
+    lla_ref = np.asarray(lla_ref, dtype=float)
+    r_e = ecef_from_lla(lla_ref) + np.asarray(r_n, dtype=float) @ C_en(lla_ref[0], lla_ref[1]).T
+    return lla_from_ecef(r_e)
+
+
+def curvilinear_ned_difference(lla, lla_ref):
+    """First-order NED displacement (m) from lla_ref to lla along the curvilinear axes at lla_ref:
+    ``[(R_N+h) dlat, (R_E+h) cos(lat) dlon, -dh]``. Both (3,). Used for small error vectors
+    (SINS minus fix), where it equals :func:`ned_from_lla` to second order in the error."""
+    lat, _, h = lla_ref
+    R_N, R_E = radii(lat)
+    dlon = (lla[1] - lla_ref[1] + math.pi) % (2.0 * math.pi) - math.pi
+    return np.array([(R_N + h) * (lla[0] - lat), (R_E + h) * math.cos(lat) * dlon, -(lla[2] - h)])

@@ -1,0 +1,130 @@
+"""Rotation helpers: skew matrices, DCMs, scalar-first quaternions, rotation vectors, ZYX Euler.
+
+Conventions are those of the package docstring: ``C_ab @ v_b = v_a``, ``q_ab`` scalar first,
+Euler angles ZYX with ``C_nb = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
+References: Groves 2nd ed. sec. 2.2 (eqs. 2.15-2.43), Sola, "Quaternion kinematics for the
+error-state Kalman filter" (2017), sec. 2-4.
+
+Every function takes a single rotation ((3,), (4,) or (3, 3)) unless it says it takes a stack.
+"""
+
+import numpy as np
+
+
+def skew(v):
+    """Cross-product matrix: ``skew(a) @ b == np.cross(a, b)``. v: (3,) -> (3, 3)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def C_from_q(q):
+    """DCM from a unit quaternion. q: (4,) scalar first -> (3, 3)."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+
+
+def q_from_C(C):
+    """Unit quaternion (scalar first, w >= 0) from a DCM (Shepperd's method). C: (3, 3) -> (4,)."""
+    tr = C[0, 0] + C[1, 1] + C[2, 2]
+    candidates = (tr, C[0, 0], C[1, 1], C[2, 2])
+    i = int(np.argmax(candidates))
+    if i == 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = [0.25 * s, (C[2, 1] - C[1, 2]) / s, (C[0, 2] - C[2, 0]) / s, (C[1, 0] - C[0, 1]) / s]
+    elif i == 1:
+        s = 2.0 * np.sqrt(1.0 + C[0, 0] - C[1, 1] - C[2, 2])
+        q = [(C[2, 1] - C[1, 2]) / s, 0.25 * s, (C[0, 1] + C[1, 0]) / s, (C[0, 2] + C[2, 0]) / s]
+    elif i == 2:
+        s = 2.0 * np.sqrt(1.0 - C[0, 0] + C[1, 1] - C[2, 2])
+        q = [(C[0, 2] - C[2, 0]) / s, (C[0, 1] + C[1, 0]) / s, 0.25 * s, (C[1, 2] + C[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 - C[0, 0] - C[1, 1] + C[2, 2])
+        q = [(C[1, 0] - C[0, 1]) / s, (C[0, 2] + C[2, 0]) / s, (C[1, 2] + C[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    return q if q[0] >= 0.0 else -q
+
+
+def q_multiply(p, q):
+    """Hamilton product ``p * q`` (so that ``C_from_q(p*q) = C_from_q(p) @ C_from_q(q)``). (4,), (4,) -> (4,)."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return np.array(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ]
+    )
+
+
+def q_from_rotvec(phi):
+    """Quaternion of the rotation vector phi (axis * angle, rad). (3,) -> (4,)."""
+    angle = float(np.sqrt(phi @ phi))
+    half = 0.5 * angle
+    # sin(x)/x by its series where the division would lose digits (error < 1e-17 below 1e-4).
+    k = 0.5 - angle * angle / 48.0 if angle < 1e-4 else np.sin(half) / angle
+    return np.array([np.cos(half), k * phi[0], k * phi[1], k * phi[2]])
+
+
+def C_from_rotvec(phi):
+    """DCM of the rotation vector phi (rad). (3,) -> (3, 3)."""
+    return C_from_q(q_from_rotvec(phi))
+
+
+def rotvec_from_C(C):
+    """Rotation vector (rad, angle in [0, pi]) of a DCM: the inverse of :func:`C_from_rotvec`. (3, 3) -> (3,)."""
+    q = q_from_C(C)
+    s = float(np.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2))
+    angle = 2.0 * np.arctan2(s, q[0])
+    k = 2.0 + (2.0 / 3.0) * s * s if s < 1e-6 else angle / s
+    return k * q[1:]
+
+
+def C_nb_from_euler(roll, pitch, yaw):
+    """DCM body -> NED from ZYX Euler angles (rad): ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``. Scalars -> (3, 3)."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.array(
+        [
+            [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+            [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+            [-sp, sr * cp, cr * cp],
+        ]
+    )
+
+
+def euler_from_C_nb(C_nb):
+    """ZYX Euler angles (roll, pitch, yaw) in rad from C_nb; yaw in [-pi, pi).
+
+    C_nb: (3, 3) or a stack (n, 3, 3) -> (3,) or (n, 3).
+    """
+    C = np.asarray(C_nb)
+    roll = np.arctan2(C[..., 2, 1], C[..., 2, 2])
+    pitch = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
+    yaw = wrap_pi(np.arctan2(C[..., 1, 0], C[..., 0, 0]))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def wrap_pi(angle):
+    """Wrap angles (rad, scalar or array) into [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def theta_n_from_rpy_jacobian(pitch, yaw):
+    """Jacobian J with ``delta_theta_n = J @ [d_roll, d_pitch, d_yaw]``.
+
+    A small change of the ZYX Euler angles changes C_nb to ``(I + skew(delta_theta_n)) C_nb``;
+    the columns are the roll, pitch and yaw axes resolved in n (Groves eq. 2.58, written in n).
+    The roll axis is body x, so J does not depend on roll. Maps a roll/pitch/yaw covariance to
+    the rotation-vector residual: ``R_theta = J R_rpy J^T``. Scalars (rad) -> (3, 3).
+    """
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.array([[cp * cy, -sy, 0.0], [cp * sy, cy, 0.0], [-sp, 0.0, 1.0]])

@@ -1,0 +1,449 @@
+"""Strapdown mechanisation in the local-level NED frame, one IMU sample at a time.
+
+State: geodetic position (lat, lon rad; ellipsoidal h m), velocity v_eb_n (m/s), attitude
+q_nb (unit quaternion, scalar first). The step from t_{k-1} to t_k (Groves 2nd ed. sec. 5.5,
+Savage, *Strapdown Analytics* ch. 7):
+
+1. body rotation vector phi and specific-force velocity increment dv_b over the interval,
+   both in the body frame at t_{k-1}, with coning and sculling terms;
+2. attitude ``q_nb(k) = q(-omega_in_n T) * q_nb(k-1) * q(phi)`` (exact rotation-vector update);
+3. velocity ``v(k) = v(k-1) + C_nb(k-1) dv_b - T/2 omega_in_n x (C_nb dv_b)
+   + (g_n - (2 omega_ie_n + omega_en_n) x v_mid) T`` with v_mid predicted at mid-interval;
+4. position by the trapezoidal rule on the curvilinear equations (Groves eq. 5.56).
+
+Inputs are either sampled rates (sample k is the instantaneous omega_ib_b, f_ib_b at t_k;
+the step uses samples k-1 and k, taking both as linear in time over the interval:
+``phi = (w0+w1)T/2 + T^2/12 w0 x w1`` and the exact integral of the linear model for the
+sculling term) or increments (dtheta, dv over (t_{k-1}, t_k]; two-sample coning
+``phi = dtheta + dtheta_prev x dtheta / 12`` and sculling
+``dv + dtheta x dv / 2 + (dtheta_prev x dv + dv_prev x dtheta) / 12``, Savage eqs. 7.1.1-7.2).
+The third-order term ``dtheta x (dtheta x dv) / 6`` is left out, as in the usual two-sample
+algorithms; at 200 Hz and 1 rad/s it is below 2e-8 m/s per step.
+
+Vertical channel (:class:`VerticalMode`): ``free`` integrates it (unstable with time constant
+sqrt(R/2g), about 570 s); ``hold`` keeps h and v_d at their values; ``aided`` closes a
+critically damped second-order loop on an external ellipsoidal height (a barometer referred
+to the WGS-84 ellipsoid), with time constant ``aiding_time_constant``.
+
+:class:`Strapdown` is the per-sample path, written in scalar float code (per-operation numpy
+costs about 1 us a call); :func:`nav_step_reference` with :func:`coning_sculling` and
+:func:`increments_from_rates` is the plain vectorised reference it is tested against.
+"""
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+
+from companion import earth, frames
+from companion.reasons import Reason
+
+
+class VerticalMode(enum.StrEnum):
+    FREE = "free"
+    HOLD = "hold"
+    AIDED = "aided"
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ImuLimits:
+    """Sample validation limits.
+
+    gyro_range, accel_range: per-axis full scale (rad/s, m/s^2); a sample beyond is refused.
+    max_gap: longest interval (s) that is integrated; a longer one is refused and the
+    mechanisation restarts its interval at the refused sample's time, without integrating the gap.
+    """
+
+    gyro_range: float = math.radians(2000.0)
+    accel_range: float = 16.0 * 9.80665
+    max_gap: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class NavState:
+    """Navigation solution at time t (s).
+
+    lat, lon: rad; h: ellipsoidal height, m; v_eb_n: (3,) m/s NED; q_nb: (4,) scalar first.
+    """
+
+    t: float
+    lat: float
+    lon: float
+    h: float
+    v_eb_n: np.ndarray
+    q_nb: np.ndarray
+
+    @property
+    def C_nb(self):
+        return frames.C_from_q(self.q_nb)
+
+    @property
+    def rpy(self):
+        """(roll, pitch, yaw) rad, ZYX, yaw in [-pi, pi). Shape (3,)."""
+        return frames.euler_from_C_nb(self.C_nb)
+
+
+class Strapdown:
+    """The NED mechanisation with its state, stepped in place by one IMU sample per call.
+
+    Parameters
+    ----------
+    nav : NavState
+        Initial solution, valid at ``nav.t``.
+    increments : bool
+        True for increment sensors (:meth:`push_increments`), False for rates (:meth:`push_rates`).
+    vertical : VerticalMode
+    limits : ImuLimits
+    coning_sculling : bool
+        Apply the coning and sculling terms to increments (switch off only to measure them).
+    aiding_time_constant : float
+        Time constant (s) of the ``aided`` vertical loop.
+
+    The gyro and accelerometer bias estimates ``gyro_bias_b`` and ``accel_bias_b`` (rad/s, m/s^2,
+    body axes) are subtracted from every later sample; the filter sets them through
+    :meth:`correct_inplace`. ``counts`` maps each :class:`Reason` to how many samples got it.
+    """
+
+    def __init__(self, nav, *, increments=False, vertical=VerticalMode.FREE, limits=ImuLimits(),
+                 coning_sculling=True, aiding_time_constant=5.0):
+        self.increments = increments
+        self.vertical = VerticalMode(vertical)
+        self.limits = limits
+        self.coning_sculling = coning_sculling
+        if aiding_time_constant <= 0.0:
+            raise ValueError(f"aiding_time_constant must be > 0 s, got {aiding_time_constant}")
+        self._k1 = 2.0 / aiding_time_constant
+        self._k2 = 1.0 / aiding_time_constant**2
+        self.h_aid = None
+        self.t = float(nav.t)
+        self.lat, self.lon, self.h = float(nav.lat), float(nav.lon), float(nav.h)
+        self.vn, self.ve, self.vd = (float(v) for v in nav.v_eb_n)
+        q = np.asarray(nav.q_nb, dtype=float)
+        self.q0, self.q1, self.q2, self.q3 = (float(c) for c in q / np.linalg.norm(q))
+        self.gyro_bias_b = (0.0, 0.0, 0.0)
+        self.accel_bias_b = (0.0, 0.0, 0.0)
+        # previous sample: rates (omega, f) or increments (dtheta, dv); None before the first
+        self._prev = None
+        self.counts = {reason: 0 for reason in Reason}
+        # sums over the covariance interval: T, C_nb dv_b (3), C_nb T (9); see take_interval_means
+        self._acc = [0.0] * 13
+
+    # -- public API ---------------------------------------------------------------------------
+
+    def state(self):
+        """The current :class:`NavState` (a copy)."""
+        return NavState(self.t, self.lat, self.lon, self.h, np.array([self.vn, self.ve, self.vd]),
+                        np.array([self.q0, self.q1, self.q2, self.q3]))
+
+    def push_rates(self, t, gx, gy, gz, ax, ay, az):
+        """Integrate to time t (s) with instantaneous omega_ib_b (rad/s) and f_ib_b (m/s^2), in place.
+
+        The first sample at the initial time only seeds the interval; a first sample later than
+        the initial time is integrated holding it constant back to the initial time.
+        Returns the sample's :class:`Reason` (``accepted`` when integrated or seeded).
+        """
+        reason = self._check(t, gx, gy, gz, ax, ay, az, 1.0)
+        if reason is not Reason.ACCEPTED:
+            return self._refuse(reason, t, (gx, gy, gz, ax, ay, az))
+        prev = self._prev
+        self._prev = (gx, gy, gz, ax, ay, az)
+        T = t - self.t
+        if prev is None:
+            if T == 0.0:
+                self.counts[Reason.ACCEPTED] += 1
+                return Reason.ACCEPTED
+            prev = self._prev
+        bgx, bgy, bgz = self.gyro_bias_b
+        bax, bay, baz = self.accel_bias_b
+        # rates over the interval, bias-compensated, as increments of the linear model
+        w0x, w0y, w0z = (prev[0] - bgx) * T, (prev[1] - bgy) * T, (prev[2] - bgz) * T
+        w1x, w1y, w1z = (gx - bgx) * T, (gy - bgy) * T, (gz - bgz) * T
+        u0x, u0y, u0z = (prev[3] - bax) * T, (prev[4] - bay) * T, (prev[5] - baz) * T
+        u1x, u1y, u1z = (ax - bax) * T, (ay - bay) * T, (az - baz) * T
+        phx = 0.5 * (w0x + w1x) + (w0y * w1z - w0z * w1y) / 12.0
+        phy = 0.5 * (w0y + w1y) + (w0z * w1x - w0x * w1z) / 12.0
+        phz = 0.5 * (w0z + w1z) + (w0x * w1y - w0y * w1x) / 12.0
+        dwx, dwy, dwz = w1x - w0x, w1y - w0y, w1z - w0z
+        dux, duy, duz = u1x - u0x, u1y - u0y, u1z - u0z
+        # integral of alpha(tau) x f(tau): w0 x u0 / 2 + w0 x du / 3 + dw x u0 / 6 + dw x du / 8
+        sx = (w0y * (0.5 * u0z + duz / 3.0) - w0z * (0.5 * u0y + duy / 3.0)
+              + dwy * (u0z / 6.0 + duz / 8.0) - dwz * (u0y / 6.0 + duy / 8.0))
+        sy = (w0z * (0.5 * u0x + dux / 3.0) - w0x * (0.5 * u0z + duz / 3.0)
+              + dwz * (u0x / 6.0 + dux / 8.0) - dwx * (u0z / 6.0 + duz / 8.0))
+        sz = (w0x * (0.5 * u0y + duy / 3.0) - w0y * (0.5 * u0x + dux / 3.0)
+              + dwx * (u0y / 6.0 + duy / 8.0) - dwy * (u0x / 6.0 + dux / 8.0))
+        self._integrate(t, T, phx, phy, phz,
+                        0.5 * (u0x + u1x) + sx, 0.5 * (u0y + u1y) + sy, 0.5 * (u0z + u1z) + sz)
+        return Reason.ACCEPTED
+
+    def push_increments(self, t, dthx, dthy, dthz, dvx, dvy, dvz):
+        """Integrate to time t (s) with dtheta (rad) and dv (m/s) accumulated over (t_prev, t], in place.
+
+        The first increment covers the initial time to t. Returns the sample's :class:`Reason`.
+        """
+        T = t - self.t
+        reason = self._check(t, dthx, dthy, dthz, dvx, dvy, dvz, T)
+        if reason is not Reason.ACCEPTED:
+            return self._refuse(reason, t, None)
+        bgx, bgy, bgz = self.gyro_bias_b
+        bax, bay, baz = self.accel_bias_b
+        x, y, z = dthx - bgx * T, dthy - bgy * T, dthz - bgz * T
+        u, v, w = dvx - bax * T, dvy - bay * T, dvz - baz * T
+        prev = self._prev
+        self._prev = (x, y, z, u, v, w)
+        if not self.coning_sculling:
+            self._integrate(t, T, x, y, z, u, v, w)
+            return Reason.ACCEPTED
+        # rotation term dtheta x dv / 2 ...
+        sx, sy, sz = 0.5 * (y * w - z * v), 0.5 * (z * u - x * w), 0.5 * (x * v - y * u)
+        if prev is None:
+            self._integrate(t, T, x, y, z, u + sx, v + sy, w + sz)
+            return Reason.ACCEPTED
+        px, py, pz, pu, pv, pw = prev
+        # ... two-sample coning dtheta_prev x dtheta / 12 and sculling
+        # (dtheta_prev x dv + dv_prev x dtheta) / 12
+        phx = x + (py * z - pz * y) / 12.0
+        phy = y + (pz * x - px * z) / 12.0
+        phz = z + (px * y - py * x) / 12.0
+        sx += (py * w - pz * v + pv * z - pw * y) / 12.0
+        sy += (pz * u - px * w + pw * x - pu * z) / 12.0
+        sz += (px * v - py * u + pu * y - pv * x) / 12.0
+        self._integrate(t, T, phx, phy, phz, u + sx, v + sy, w + sz)
+        return Reason.ACCEPTED
+
+
+    def correct_inplace(self, dr_n, dv_n, psi_n, dgyro_bias_b, daccel_bias_b):
+        """Feed estimated errors back into the solution, in place (the filter's closed loop).
+
+        The errors are SINS minus truth: dr_n (3,) m, NED position error; dv_n (3,) m/s; psi_n (3,)
+        rad, attitude error with ``C_nb_sins = exp(skew(psi_n)) C_nb_true``; and the bias
+        residuals (3,) rad/s and m/s^2 (true minus estimated), which are added to the estimates.
+        """
+        R_N, R_E = earth.radii(self.lat)
+        self.lat -= dr_n[0] / (R_N + self.h)
+        self.lon -= dr_n[1] / ((R_E + self.h) * math.cos(self.lat))
+        self.h += dr_n[2]
+        self.vn, self.ve, self.vd = self.vn - dv_n[0], self.ve - dv_n[1], self.vd - dv_n[2]
+        q = frames.q_multiply(frames.q_from_rotvec(-np.asarray(psi_n, dtype=float)),
+                              np.array([self.q0, self.q1, self.q2, self.q3]))
+        self.q0, self.q1, self.q2, self.q3 = (float(c) for c in q / np.linalg.norm(q))
+        self.gyro_bias_b = tuple(float(b + d) for b, d in zip(self.gyro_bias_b, dgyro_bias_b))
+        self.accel_bias_b = tuple(float(b + d) for b, d in zip(self.accel_bias_b, daccel_bias_b))
+
+    def take_interval_means(self):
+        """Interval since the last call: (T s, mean f_ib_n (3,) m/s^2, mean C_nb (3, 3)); resets the sums.
+
+        The filter builds one error-model F from these for the whole covariance interval.
+        Returns (0.0, None, None) when nothing was integrated.
+        """
+        acc = self._acc
+        T = acc[0]
+        self._acc = [0.0] * 13
+        if T == 0.0:
+            return 0.0, None, None
+        return T, np.array(acc[1:4]) / T, np.array(acc[4:13]).reshape(3, 3) / T
+
+    # -- the per-sample path ----------------------------------------------------------------
+
+    def _check(self, t, a, b, c, d, e, f, span):
+        """Validate a sample; span is 1 for rates and the interval for increments."""
+        if (t + a + b + c + d + e + f) * 0.0 != 0.0:
+            # NaN or inf somewhere (a sum of finite values overflows only far beyond any range)
+            return Reason.NON_FINITE
+        if t <= self.t:
+            return Reason.TIME_NOT_INCREASING
+        g_max = self.limits.gyro_range * span
+        f_max = self.limits.accel_range * span
+        if (abs(a) > g_max or abs(b) > g_max or abs(c) > g_max
+                or abs(d) > f_max or abs(e) > f_max or abs(f) > f_max):
+            return Reason.OUT_OF_RANGE
+        if t - self.t > self.limits.max_gap:
+            return Reason.IMU_GAP
+        return Reason.ACCEPTED
+
+    def _refuse(self, reason, t, sample):
+        """Count a refused sample; after a gap, restart the interval at the refused sample."""
+        self.counts[reason] += 1
+        if reason is Reason.IMU_GAP:
+            self.t = t
+            self._prev = sample
+        return reason
+
+    def _integrate(self, t, T, phx, phy, phz, dvx, dvy, dvz):
+        """One step over T with rotation vector phi (rad) and velocity increment dv (m/s) in b(k-1)."""
+        lat, h = self.lat, self.h
+        vn, ve, vd = self.vn, self.ve, self.vd
+        q0, q1, q2, q3 = self.q0, self.q1, self.q2, self.q3
+        sl, cl = math.sin(lat), math.cos(lat)
+        s2 = sl * sl
+        d = 1.0 - _E2 * s2
+        root = math.sqrt(d)
+        R_E = _A / root
+        R_N = R_E * (1.0 - _E2) / d
+        inv_n, inv_e = 1.0 / (R_N + h), 1.0 / (R_E + h)
+        tl = sl / cl
+        # omega_in_n = omega_ie_n + omega_en_n (Groves eqs. 2.123, 5.44)
+        win_n = _OMEGA * cl + ve * inv_e
+        win_e = -vn * inv_n
+        win_d = -_OMEGA * sl - ve * tl * inv_e
+        # C_nb at t_{k-1}
+        c00 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
+        c11 = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
+        c22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+        c01, c10 = 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q2 + q0 * q3)
+        c02, c20 = 2.0 * (q1 * q3 + q0 * q2), 2.0 * (q1 * q3 - q0 * q2)
+        c12, c21 = 2.0 * (q2 * q3 - q0 * q1), 2.0 * (q2 * q3 + q0 * q1)
+        fn = c00 * dvx + c01 * dvy + c02 * dvz
+        fe = c10 * dvx + c11 * dvy + c12 * dvz
+        fd = c20 * dvx + c21 * dvy + c22 * dvz
+        hT = 0.5 * T
+        # the n frame turns by omega_in_n T over the interval
+        dvn = fn - hT * (win_e * fd - win_d * fe)
+        dve = fe - hT * (win_d * fn - win_n * fd)
+        dvd = fd - hT * (win_n * fe - win_e * fn)
+        # normal gravity (same formula as earth.gravity_n, inlined)
+        g0 = _G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
+        g_d = g0 * (1.0 - _TWO_OVER_A * (_ONE_F_M - _TWO_F * s2) * h + _THREE_OVER_A2 * h * h)
+        g_n = -8.08e-9 * h * 2.0 * sl * cl
+        # Coriolis and transport: (2 omega_ie + omega_en) x v at the predicted mid-interval velocity
+        cn = 2.0 * _OMEGA * cl + ve * inv_e
+        ce = win_e
+        cd = -2.0 * _OMEGA * sl - ve * tl * inv_e
+        mn = vn + 0.5 * (dvn + g_n * T)
+        me = ve + 0.5 * dve
+        md = vd + 0.5 * (dvd + g_d * T)
+        vn1 = vn + dvn + (g_n - (ce * md - cd * me)) * T
+        ve1 = ve + dve - (cd * mn - cn * md) * T
+        vd1 = vd + dvd + (g_d - (cn * me - ce * mn)) * T
+        # attitude: q_nb <- q(-omega_in_n T) * q_nb * q(phi)
+        a2 = phx * phx + phy * phy + phz * phz
+        if a2 < 1e-12:
+            # series of cos(a/2) and sin(a/2)/a: truncation error below 1e-26
+            r0, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
+        else:
+            a = math.sqrt(a2)
+            r0, k = math.cos(0.5 * a), math.sin(0.5 * a) / a
+        r1, r2, r3 = k * phx, k * phy, k * phz
+        p0 = q0 * r0 - q1 * r1 - q2 * r2 - q3 * r3
+        p1 = q0 * r1 + q1 * r0 + q2 * r3 - q3 * r2
+        p2 = q0 * r2 - q1 * r3 + q2 * r0 + q3 * r1
+        p3 = q0 * r3 + q1 * r2 - q2 * r1 + q3 * r0
+        # |omega_in T| < 1e-5 rad: second-order quaternion, error below 1e-20
+        n1, n2, n3 = -hT * win_n, -hT * win_e, -hT * win_d
+        n0 = 1.0 - 0.5 * (n1 * n1 + n2 * n2 + n3 * n3)
+        q0 = n0 * p0 - n1 * p1 - n2 * p2 - n3 * p3
+        q1 = n0 * p1 + n1 * p0 + n2 * p3 - n3 * p2
+        q2 = n0 * p2 - n1 * p3 + n2 * p0 + n3 * p1
+        q3 = n0 * p3 + n1 * p2 - n2 * p1 + n3 * p0
+        s = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        # vertical channel
+        mode = self.vertical
+        if mode is VerticalMode.HOLD:
+            vd1, h1 = vd, h
+        else:
+            h1 = h - hT * (vd + vd1)
+            if mode is VerticalMode.AIDED and self.h_aid is not None:
+                err = h1 - self.h_aid
+                h1 -= self._k1 * err * T
+                vd1 += self._k2 * err * T
+        # position, trapezoidal (Groves eq. 5.56)
+        lat1 = lat + hT * (vn * inv_n + vn1 / (R_N + h1))
+        sl1 = math.sin(lat1)
+        cl1 = math.cos(lat1)
+        R_E1 = _A / math.sqrt(1.0 - _E2 * sl1 * sl1)
+        self.lon += hT * (ve * inv_e / cl + ve1 / ((R_E1 + h1) * cl1))
+        self.lat, self.h = lat1, h1
+        self.vn, self.ve, self.vd = vn1, ve1, vd1
+        self.q0, self.q1, self.q2, self.q3 = q0 * s, q1 * s, q2 * s, q3 * s
+        self.t = t
+        self.counts[Reason.ACCEPTED] += 1
+        acc = self._acc
+        acc[0] += T
+        acc[1] += fn
+        acc[2] += fe
+        acc[3] += fd
+        acc[4] += c00 * T
+        acc[5] += c01 * T
+        acc[6] += c02 * T
+        acc[7] += c10 * T
+        acc[8] += c11 * T
+        acc[9] += c12 * T
+        acc[10] += c20 * T
+        acc[11] += c21 * T
+        acc[12] += c22 * T
+
+
+_A, _E2, _OMEGA = earth.A, earth.E2, earth.OMEGA_IE
+_G_EQUATOR, _K_SOMIGLIANA = earth.G_EQUATOR, earth._K_SOMIGLIANA
+_TWO_OVER_A, _THREE_OVER_A2 = 2.0 / earth.A, 3.0 / earth.A**2
+_ONE_F_M, _TWO_F = 1.0 + earth.F_FLATTENING + earth._M, 2.0 * earth.F_FLATTENING
+
+
+# -- the vectorised reference -----------------------------------------------------------------
+
+def coning_sculling(dtheta, dv):
+    """Two-sample coning and sculling over a stack of increments (the reference for increments).
+
+    dtheta: (n, 3) rad, dv: (n, 3) m/s, row k over (t_{k-1}, t_k]; row 0 has no predecessor.
+    Returns (phi, dv_b): (n, 3) rotation vectors and (n, 3) velocity increments in b(k-1).
+    """
+    dtheta = np.asarray(dtheta, dtype=float)
+    dv = np.asarray(dv, dtype=float)
+    dtheta_prev = np.vstack([np.zeros(3), dtheta[:-1]])
+    dv_prev = np.vstack([np.zeros(3), dv[:-1]])
+    phi = dtheta + np.cross(dtheta_prev, dtheta) / 12.0
+    dv_b = (dv + 0.5 * np.cross(dtheta, dv)
+            + (np.cross(dtheta_prev, dv) + np.cross(dv_prev, dtheta)) / 12.0)
+    return phi, dv_b
+
+
+def increments_from_rates(omega0, omega1, f0, f1, T):
+    """Rotation vector and velocity increment in b(k-1) for rates linear over the interval T (s).
+
+    omega0, omega1: (3,) rad/s at t_{k-1}, t_k; f0, f1: (3,) m/s^2. Returns (phi (3,), dv_b (3,)).
+    """
+    w0, dw = omega0 * T, (omega1 - omega0) * T
+    u0, du = f0 * T, (f1 - f0) * T
+    phi = w0 + 0.5 * dw + np.cross(w0, w0 + dw) / 12.0
+    # integral over the interval of alpha(tau) x f(tau), alpha = w0 tau/T + dw (tau/T)^2 / 2
+    scull = (np.cross(w0, u0) / 2.0 + np.cross(w0, du) / 3.0 + np.cross(dw, u0) / 6.0
+             + np.cross(dw, du) / 8.0)
+    return phi, u0 + 0.5 * du + scull
+
+
+def nav_step_reference(nav, phi, dv_b, t, *, vertical=VerticalMode.FREE, h_aid=None,
+                       aiding_time_constant=5.0):
+    """One mechanisation step from ``nav`` (NavState at t_{k-1}) to t, written with numpy.
+
+    phi: (3,) rad and dv_b: (3,) m/s, in b(k-1) (from :func:`coning_sculling` or
+    :func:`increments_from_rates`). Returns the NavState at t. Same algorithm as
+    :meth:`Strapdown._integrate`, for parity tests.
+    """
+    T = t - nav.t
+    v0 = nav.v_eb_n
+    omega_ie = earth.omega_ie_n(nav.lat)
+    omega_en = earth.omega_en_n(nav.lat, nav.h, v0)
+    omega_in = omega_ie + omega_en
+    dv_n = nav.C_nb @ dv_b
+    dv_n = dv_n - 0.5 * T * np.cross(omega_in, dv_n)
+    g = earth.gravity_n(nav.lat, nav.h)
+    v_mid = v0 + 0.5 * (dv_n + g * T)
+    v1 = v0 + dv_n + (g - np.cross(2.0 * omega_ie + omega_en, v_mid)) * T
+    q = frames.q_multiply(frames.q_from_rotvec(-omega_in * T),
+                          frames.q_multiply(nav.q_nb, frames.q_from_rotvec(phi)))
+    q = q / np.linalg.norm(q)
+    if vertical is VerticalMode.HOLD:
+        v1[2], h1 = v0[2], nav.h
+    else:
+        h1 = nav.h - 0.5 * T * (v0[2] + v1[2])
+        if vertical is VerticalMode.AIDED and h_aid is not None:
+            err = h1 - h_aid
+            h1 -= 2.0 / aiding_time_constant * err * T
+            v1[2] += err * T / aiding_time_constant**2
+    R_N0, R_E0 = earth.radii(nav.lat)
+    lat1 = nav.lat + 0.5 * T * (v0[0] / (R_N0 + nav.h) + v1[0] / (R_N0 + h1))
+    _, R_E1 = earth.radii(lat1)
+    lon1 = nav.lon + 0.5 * T * (v0[1] / ((R_E0 + nav.h) * np.cos(nav.lat))
+                                + v1[1] / ((R_E1 + h1) * np.cos(lat1)))
+    return NavState(t, lat1, lon1, h1, v1, q)
