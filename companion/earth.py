@@ -41,31 +41,30 @@ def radii_lat_derivatives(lat):
 
 
 def gravity_n(lat, h):
-    """Normal gravity (gravitation + centrifugal) resolved in NED, m/s^2, shape (3,).
+    """Normal gravity (gravitation + centrifugal) resolved in NED, m/s^2: (3,), or (n, 3) for arrays.
 
     Somigliana on the ellipsoid with the WGS-84 second-order height correction for the down
     component and the first-order north component of the normal-gravity vector above the
     ellipsoid (Groves eqs. 2.134, 2.139, 2.140). Valid to a few km of height.
     """
-    s = math.sin(lat)
-    s2 = s * s
-    g0 = G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / math.sqrt(1.0 - E2 * s2)
+    s2 = np.sin(lat) ** 2
+    g0 = G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / np.sqrt(1.0 - E2 * s2)
     g_d = g0 * (1.0 - 2.0 / A * (1.0 + F_FLATTENING + _M - 2.0 * F_FLATTENING * s2) * h
                 + 3.0 / A**2 * h * h)
-    g_north = -8.08e-9 * h * math.sin(2.0 * lat)
-    return np.array([g_north, 0.0, g_d])
+    g_north = -8.08e-9 * h * np.sin(2.0 * lat)
+    return np.stack(np.broadcast_arrays(g_north, 0.0, g_d), -1)
 
 
 def gravity_n_derivatives(lat, h):
-    """Partial derivatives of :func:`gravity_n`: (d g_n / d lat (m/s^2/rad), d g_n / d h (1/s^2)),
-    each shape (3,). Used by the error model's gravity-gradient terms."""
+    """Partial derivatives of :func:`gravity_n` at a point: (d g_n / d lat (m/s^2/rad),
+    d g_n / d h (1/s^2)), each (3,). Used by the error model's gravity-gradient terms."""
     s, c = math.sin(lat), math.cos(lat)
     s2 = s * s
     root = math.sqrt(1.0 - E2 * s2)
     g0 = G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
     dg0 = G_EQUATOR * s * c * (2.0 * _K_SOMIGLIANA / root + (1.0 + _K_SOMIGLIANA * s2) * E2 / root**3)
     height = 1.0 - 2.0 / A * (1.0 + F_FLATTENING + _M - 2.0 * F_FLATTENING * s2) * h + 3.0 / A**2 * h * h
-    dheight_dlat = 2.0 / A * 4.0 * F_FLATTENING * s * c * h
+    dheight_dlat = 8.0 / A * F_FLATTENING * s * c * h
     dheight_dh = -2.0 / A * (1.0 + F_FLATTENING + _M - 2.0 * F_FLATTENING * s2) + 6.0 / A**2 * h
     d_lat = np.array([-8.08e-9 * h * 2.0 * math.cos(2.0 * lat), 0.0, dg0 * height + g0 * dheight_dlat])
     d_h = np.array([-8.08e-9 * math.sin(2.0 * lat), 0.0, g0 * dheight_dh])
@@ -73,18 +72,19 @@ def gravity_n_derivatives(lat, h):
 
 
 def omega_ie_n(lat):
-    """Earth rotation rate resolved in NED at latitude lat, rad/s, shape (3,)."""
-    return np.array([OMEGA_IE * math.cos(lat), 0.0, -OMEGA_IE * math.sin(lat)])
+    """Earth rotation rate resolved in NED at latitude lat, rad/s: (3,), or (n, 3) for arrays."""
+    return np.stack(np.broadcast_arrays(OMEGA_IE * np.cos(lat), 0.0, -OMEGA_IE * np.sin(lat)), -1)
 
 
 def omega_en_n(lat, h, v_eb_n):
-    """Transport rate (rotation of NED w.r.t. ECEF) resolved in NED, rad/s, shape (3,) (Groves eq. 5.44).
+    """Transport rate (rotation of NED w.r.t. ECEF) resolved in NED, rad/s (Groves eq. 5.44).
 
-    v_eb_n: (3,) m/s.
+    lat rad, h m, v_eb_n m/s: a point with (3,) velocity, or arrays with (n, 3) -> (n, 3).
     """
     R_N, R_E = radii(lat)
-    return np.array([v_eb_n[1] / (R_E + h), -v_eb_n[0] / (R_N + h),
-                     -v_eb_n[1] * math.tan(lat) / (R_E + h)])
+    v = np.asarray(v_eb_n)
+    return np.stack([v[..., 1] / (R_E + h), -v[..., 0] / (R_N + h),
+                     -v[..., 1] * np.tan(lat) / (R_E + h)], -1)
 
 
 def C_en(lat, lon):

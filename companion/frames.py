@@ -87,17 +87,17 @@ def rotvec_from_C(C):
 
 
 def C_nb_from_euler(roll, pitch, yaw):
-    """DCM body -> NED from ZYX Euler angles (rad): ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``. Scalars -> (3, 3)."""
+    """DCM body -> NED from ZYX Euler angles (rad): ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
+
+    Scalars -> (3, 3); arrays of shape (n,) -> (n, 3, 3).
+    """
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.array(
-        [
-            [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+    rows = [[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
             [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-            [-sp, sr * cp, cr * cp],
-        ]
-    )
+            [-sp, sr * cp, cr * cp]]
+    return np.stack([np.stack(r, -1) for r in rows], -2)
 
 
 def euler_from_C_nb(C_nb):

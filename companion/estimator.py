@@ -1,0 +1,170 @@
+"""The closed-loop SINS + PS estimator: the synchronous core the daemon and the tools feed.
+
+``on_imu`` pushes one IMU sample through the mechanisation and, every ``covariance_interval``
+seconds of integrated time, propagates the error covariance with one F built from the
+interval's mean specific force and attitude (Van Loan over the interval). ``on_pose_fix``
+brings P to the current time, forms the SINS - PS residual, gates it by its NIS, applies a
+Joseph update, feeds the estimated errors back into the SINS (position, velocity, attitude,
+and the bias estimates that compensate later samples) and resets the error state to zero.
+
+A fix is applied at the current IMU time: it must be stamped within ``max_fix_age`` of it
+(the service adds a delayed-fusion horizon for camera latency in front of this).
+After an IMU gap the covariance is grown over the gap, since the motion there is unknown.
+"""
+
+import dataclasses
+import logging
+import math
+
+import numpy as np
+
+from companion import earth, eskf, vision
+from companion.reasons import Reason
+from companion.strapdown import ImuLimits, Strapdown, VerticalMode
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FilterConfig:
+    """Filter parameters.
+
+    imu_noise: the filter's IMU model. pos_sd (m, per NED axis), vel_sd (m/s), level_sd and
+    heading_sd (rad): initial one-sigma errors. covariance_interval (s): how often P is
+    propagated. fix_form: measurement rows. gate_probability: chi-square probability of the
+    NIS gate. max_fix_age (s): how far a fix's time may be from the IMU time.
+    """
+
+    imu_noise: eskf.ImuNoise
+    pos_sd: float = 10.0
+    vel_sd: float = 1.0
+    level_sd: float = math.radians(1.0)
+    heading_sd: float = math.radians(5.0)
+    covariance_interval: float = 0.1
+    fix_form: vision.FixForm = vision.FixForm.XYZ_ATT
+    gate_probability: float = 0.999
+    max_fix_age: float = 0.05
+
+    def __post_init__(self):
+        for name in ("pos_sd", "vel_sd", "level_sd", "heading_sd", "covariance_interval"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"FilterConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ValueError(f"FilterConfig.gate_probability must be in (0, 1), got {self.gate_probability}")
+        if not self.max_fix_age >= 0.0:
+            raise ValueError(f"FilterConfig.max_fix_age must be >= 0 s, got {self.max_fix_age}")
+
+    def P0(self):
+        """Initial error covariance (15, 15)."""
+        sd = np.concatenate([np.full(3, self.pos_sd), np.full(3, self.vel_sd),
+                             [self.level_sd, self.level_sd, self.heading_sd],
+                             np.full(3, self.imu_noise.gyro_bias_sd),
+                             np.full(3, self.imu_noise.accel_bias_sd)])
+        return np.diag(sd**2)
+
+
+class Estimator:
+    """SINS plus error-state Kalman filter, fed one record at a time; state changes in place.
+
+    Parameters: nav (initial NavState), config (FilterConfig), and the Strapdown options
+    increments, vertical, limits. Attributes: ``sins`` (the Strapdown), ``P`` (15, 15),
+    ``fix_counts`` (Reason -> count), ``fault`` (a numerical fault reset P and has not yet
+    been followed by a healthy update) and ``fault_resets``.
+    """
+
+    def __init__(self, nav, config, *, increments=False, vertical=VerticalMode.FREE,
+                 limits=ImuLimits()):
+        self.config = config
+        self.sins = Strapdown(nav, increments=increments, vertical=vertical, limits=limits)
+        self.P = config.P0()
+        self.fix_counts = {reason: 0 for reason in Reason}
+        self.fault = False
+        self.fault_resets = 0
+        self._push = self.sins.push_increments if increments else self.sins.push_rates
+        self._t_cov = self.sins.t
+        self._interval = config.covariance_interval
+        self._Qc = config.imu_noise.Qc()
+        self._last_means = None
+        self._H = vision.H_matrix(config.fix_form)
+        self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
+
+    def nav(self):
+        """The current NavState."""
+        return self.sins.state()
+
+    def on_imu(self, t, a, b, c, d, e, f):
+        """One IMU sample (rates or increments, as configured). Returns its Reason."""
+        reason = self._push(t, a, b, c, d, e, f)
+        if reason is Reason.ACCEPTED:
+            if self.sins.t - self._t_cov >= self._interval:
+                self._propagate()
+        elif reason is Reason.IMU_GAP:
+            self._propagate_over_gap()
+        return reason
+
+    def on_pose_fix(self, fix):
+        """Offer a PoseFix. Returns a CorrectionResult; only an accepted fix changes the state."""
+        if not fix.is_finite():
+            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.NON_FINITE))
+        if abs(fix.t - self.sins.t) > self.config.max_fix_age:
+            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
+        self._propagate()
+        nav = self.sins.state()
+        form = self.config.fix_form
+        z = vision.residual(nav, fix, form)
+        R = vision.R_matrix(fix, form, nav.rpy)
+        dx, P, result = eskf.correct(self.P, z, self._H, R, self._gate, fix.t)
+        if result.accepted:
+            if not (np.isfinite(P).all() and (np.diag(P) > 0.0).all()):
+                self._numerical_fault(fix.t)
+                result = eskf.CorrectionResult(fix.t, False, result.nis, result.dof,
+                                               Reason.NUMERICAL_FAULT)
+            else:
+                self.P = P
+                self.fault = False
+                self.sins.correct_inplace(dx[eskf.POS], dx[eskf.VEL], dx[eskf.ATT],
+                                          dx[eskf.GYRO_BIAS], dx[eskf.ACCEL_BIAS])
+        elif result.reason is Reason.NUMERICAL_FAULT:
+            self._numerical_fault(fix.t)
+        return self._count(result)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _count(self, result):
+        self.fix_counts[result.reason] += 1
+        return result
+
+    def _numerical_fault(self, t):
+        if not self.fault:
+            log.warning("numerical fault in the filter at t=%.3f s: covariance reset to its initial value", t)
+        self.fault = True
+        self.fault_resets += 1
+        self.P = self.config.P0()
+
+    def _propagate(self):
+        T, f_ib_n, C_nb = self.sins.take_interval_means()
+        self._t_cov = self.sins.t
+        if T > 0.0:
+            self._last_means = (f_ib_n, C_nb)
+            self._propagate_over(T, f_ib_n, C_nb)
+
+    def _propagate_over_gap(self):
+        # the pending interval ends at the last integrated sample; the gap runs from there to now
+        T, f_ib_n, C_nb = self.sins.take_interval_means()
+        t_last = self._t_cov + T
+        if T > 0.0:
+            self._last_means = (f_ib_n, C_nb)
+            self._propagate_over(T, f_ib_n, C_nb)
+        s = self.sins
+        f_ib_n, C_nb = self._last_means or (-earth.gravity_n(s.lat, s.h), s.state().C_nb)
+        self._propagate_over(s.t - t_last, f_ib_n, C_nb)
+        self._t_cov = s.t
+
+    def _propagate_over(self, T, f_ib_n, C_nb):
+        s = self.sins
+        noise = self.config.imu_noise
+        F = eskf.F_matrix(s.lat, s.h, (s.vn, s.ve, s.vd), f_ib_n, C_nb,
+                          noise.gyro_bias_tau, noise.accel_bias_tau)
+        G = eskf.noise_G(C_nb)
+        Phi, Qd = eskf.van_loan(F, G @ self._Qc @ G.T, T)
+        self.P = eskf.propagate(self.P, Phi, Qd)
