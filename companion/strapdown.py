@@ -57,7 +57,7 @@ class ImuLimits:
 
     gyro_range: float = math.radians(2000.0)
     accel_range: float = 16.0 * 9.80665
-    max_gap: float = 0.1
+    max_gap: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -143,7 +143,7 @@ class Strapdown:
         the initial time is integrated holding it constant back to the initial time.
         Returns the sample's :class:`Reason` (``accepted`` when integrated or seeded).
         """
-        reason = self._check(t, gx, gy, gz, ax, ay, az, 1.0)
+        reason = self._check(t, gx, gy, gz, ax, ay, az, 1.0, self._prev is None)
         if reason is not Reason.ACCEPTED:
             return self._refuse(reason, t, (gx, gy, gz, ax, ay, az))
         prev = self._prev
@@ -183,7 +183,7 @@ class Strapdown:
         The first increment covers the initial time to t. Returns the sample's :class:`Reason`.
         """
         T = t - self.t
-        reason = self._check(t, dthx, dthy, dthz, dvx, dvy, dvz, T)
+        reason = self._check(t, dthx, dthy, dthz, dvx, dvy, dvz, T, False)
         if reason is not Reason.ACCEPTED:
             return self._refuse(reason, t, None)
         bgx, bgy, bgz = self.gyro_bias_b
@@ -246,12 +246,13 @@ class Strapdown:
 
     # -- the per-sample path ----------------------------------------------------------------
 
-    def _check(self, t, a, b, c, d, e, f, span):
-        """Validate a sample; span is 1 for rates and the interval for increments."""
+    def _check(self, t, a, b, c, d, e, f, span, seeding):
+        """Validate a sample; span is 1 for rates and the interval for increments; a seeding
+        (first rate) sample may sit at the initial time."""
         if (t + a + b + c + d + e + f) * 0.0 != 0.0:
             # NaN or inf somewhere (a sum of finite values overflows only far beyond any range)
             return Reason.NON_FINITE
-        if t <= self.t:
+        if t < self.t or (t == self.t and not seeding):
             return Reason.TIME_NOT_INCREASING
         g_max = self.limits.gyro_range * span
         f_max = self.limits.accel_range * span
@@ -272,6 +273,11 @@ class Strapdown:
 
     def _integrate(self, t, T, phx, phy, phz, dvx, dvy, dvz):
         """One step over T with rotation vector phi (rad) and velocity increment dv (m/s) in b(k-1)."""
+        # body rotation within the interval, third order: phi x (phi x dv) / 6 (Groves eq. 5.72)
+        cx, cy, cz = phy * dvz - phz * dvy, phz * dvx - phx * dvz, phx * dvy - phy * dvx
+        dvx += (phy * cz - phz * cy) / 6.0
+        dvy += (phz * cx - phx * cz) / 6.0
+        dvz += (phx * cy - phy * cx) / 6.0
         lat, h = self.lat, self.h
         vn, ve, vd = self.vn, self.ve, self.vd
         q0, q1, q2, q3 = self.q0, self.q1, self.q2, self.q3
@@ -425,7 +431,7 @@ def nav_step_reference(nav, phi, dv_b, t, *, vertical=VerticalMode.FREE, h_aid=N
     omega_ie = earth.omega_ie_n(nav.lat)
     omega_en = earth.omega_en_n(nav.lat, nav.h, v0)
     omega_in = omega_ie + omega_en
-    dv_n = nav.C_nb @ dv_b
+    dv_n = nav.C_nb @ (dv_b + np.cross(phi, np.cross(phi, dv_b)) / 6.0)
     dv_n = dv_n - 0.5 * T * np.cross(omega_in, dv_n)
     g = earth.gravity_n(nav.lat, nav.h)
     v_mid = v0 + 0.5 * (dv_n + g * T)
