@@ -26,14 +26,14 @@ metres)::
     d(dv)/dt  = -[f_n x] psi + C_nb daccel + [v x] d(2 omega_ie + omega_en) - [(2 omega_ie + omega_en) x] dv + dg
     d(psi)/dt = -[omega_in x] psi - d(omega_in) + C_nb dgyro
 
-Discretisation is Van Loan's (exact for a constant F over the interval; Van Loan 1978).
+Discretisation is Van Loan's (exact for a constant F over the interval; Van Loan 1978), summed
+as series (:func:`van_loan`).
 """
 
 import dataclasses
 import math
 
 import numpy as np
-import scipy.linalg
 
 from companion import earth, frames
 from companion.reasons import Reason
@@ -44,7 +44,6 @@ ATT = slice(6, 9)
 GYRO_BIAS = slice(9, 12)
 ACCEL_BIAS = slice(12, 15)
 N_STATES = 15
-N_NOISES = 12  # gyro white, accel white, gyro bias driving, accel bias driving
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -64,15 +63,19 @@ class ImuNoise:
     gyro_bias_tau: float | None = None
     accel_bias_tau: float | None = None
 
-    def Qc(self):
-        """Continuous white-noise PSD matrix (12, 12) for the inputs of :func:`noise_G`."""
-        q = np.zeros(N_NOISES)
-        q[0:3] = self.gyro_noise_psd**2
-        q[3:6] = self.accel_noise_psd**2
+    def Q(self):
+        """Continuous process-noise PSD on the error state, (15, 15) diagonal.
+
+        The sensor noises are the same on every axis, so their projection through C_nb,
+        ``C_nb (q I) C_nb^T = q I``, does not depend on the attitude: Q is constant.
+        """
+        q = np.zeros(N_STATES)
+        q[ATT] = self.gyro_noise_psd**2
+        q[VEL] = self.accel_noise_psd**2
         if self.gyro_bias_tau is not None:
-            q[6:9] = 2.0 * self.gyro_bias_sd**2 / self.gyro_bias_tau
+            q[GYRO_BIAS] = 2.0 * self.gyro_bias_sd**2 / self.gyro_bias_tau
         if self.accel_bias_tau is not None:
-            q[9:12] = 2.0 * self.accel_bias_sd**2 / self.accel_bias_tau
+            q[ACCEL_BIAS] = 2.0 * self.accel_bias_sd**2 / self.accel_bias_tau
         return np.diag(q)
 
 
@@ -96,47 +99,56 @@ def F_matrix(lat, h, v_eb_n, f_ib_n, C_nb, gyro_bias_tau=None, accel_bias_tau=No
 
     lat rad, h m (ellipsoidal), v_eb_n (3,) m/s, f_ib_n (3,) m/s^2 specific force in n,
     C_nb (3, 3); optional Gauss-Markov time constants (s) of the bias states.
+    Written element by element in floats: it is built at every covariance step.
     """
-    vn, ve, vd = v_eb_n
+    vn, ve, vd = (float(c) for c in v_eb_n)
+    fn, fe, fd = (float(c) for c in f_ib_n)
     R_N, R_E = earth.radii(lat)
     dR_N, dR_E = earth.radii_lat_derivatives(lat)
     rn, re = R_N + h, R_E + h
-    sl, cl, tl = math.sin(lat), math.cos(lat), math.tan(lat)
-    omega_ie = earth.omega_ie_n(lat)
-    omega_en = earth.omega_en_n(lat, h, v_eb_n)
+    sl, cl = math.sin(lat), math.cos(lat)
+    tl = sl / cl
+    W = earth.OMEGA_IE
+    # frame rates: omega_ie_n, omega_en_n (Groves eqs. 2.123, 5.44)
+    ie_n, ie_d = W * cl, -W * sl
+    en_n, en_e, en_d = ve / re, -vn / rn, -ve * tl / re
+    # d(omega_ie)/dlat and d(omega_en)/d(lat, h), chained to dr: dlat = dr_N / rn, dh = -dr_D
+    die_n, die_d = -W * sl, -W * cl
+    den_lat = (-ve * dR_E / re**2, vn * dR_N / rn**2, -ve / (cl * cl * re) + ve * tl * dR_E / re**2)
+    in_dN = ((die_n + den_lat[0]) / rn, den_lat[1] / rn, (die_d + den_lat[2]) / rn)
+    in_dD = (ve / re**2, -vn / rn**2, -ve * tl / re**2)  # -d(omega_en)/dh
+    cor_dN = (in_dN[0] + die_n / rn, in_dN[1], in_dN[2] + die_d / rn)
+    dg_dlat, dg_dh = earth.gravity_n_derivatives(lat, h)
+    v = (vn, ve, vd)
 
     F = np.zeros((N_STATES, N_STATES))
-    # position: exact first-order rates of the curvilinear errors expressed in metres
+    # position rows: exact first-order rates of the curvilinear errors expressed in metres
     F[0, 0] = -vd / rn
     F[0, 2] = vn / rn
     F[1, 0] = ve * (tl - dR_E / re) / rn
     F[1, 1] = vn * dR_E / (rn * re) - vd / re - vn * tl / rn
     F[1, 2] = ve / re
-    F[POS, VEL] = np.eye(3)
-
-    # partial derivatives of the frame rates and gravity w.r.t. dlat, dh and dv
-    d_omega_ie_dlat = earth.OMEGA_IE * np.array([-sl, 0.0, -cl])
-    d_omega_en_dlat = np.array([-ve * dR_E / re**2, vn * dR_N / rn**2,
-                                -ve / (cl * cl * re) + ve * tl * dR_E / re**2])
-    d_omega_en_dh = np.array([-ve / re**2, vn / rn**2, ve * tl / re**2])
-    d_omega_en_dv = np.array([[0.0, 1.0 / re, 0.0], [-1.0 / rn, 0.0, 0.0], [0.0, -tl / re, 0.0]])
-    dg_dlat, dg_dh = earth.gravity_n_derivatives(lat, h)
-    # dlat = dr_N / rn, dh = -dr_D
-    dlat_dr = np.array([1.0 / rn, 0.0, 0.0])
-    dh_dr = np.array([0.0, 0.0, -1.0])
-    d_omega_in_dr = np.outer(d_omega_ie_dlat + d_omega_en_dlat, dlat_dr) + np.outer(d_omega_en_dh, dh_dr)
-    d_coriolis_dr = d_omega_in_dr + np.outer(d_omega_ie_dlat, dlat_dr)
-    d_g_dr = np.outer(dg_dlat, dlat_dr) + np.outer(dg_dh, dh_dr)
-
-    v_skew = frames.skew(v_eb_n)
-    F[VEL, POS] = v_skew @ d_coriolis_dr + d_g_dr
-    F[VEL, VEL] = -frames.skew(2.0 * omega_ie + omega_en) + v_skew @ d_omega_en_dv
-    F[VEL, ATT] = -frames.skew(f_ib_n)
-    F[VEL, ACCEL_BIAS] = C_nb
-    F[ATT, POS] = -d_omega_in_dr
-    F[ATT, VEL] = -d_omega_en_dv
-    F[ATT, ATT] = -frames.skew(omega_ie + omega_en)
-    F[ATT, GYRO_BIAS] = C_nb
+    F[0, 3] = F[1, 4] = F[2, 5] = 1.0
+    # velocity rows: v x d(2 omega_ie + omega_en) + dg, Coriolis, specific force, accel bias
+    F[3:6, 0] = _cross(v, cor_dN) + dg_dlat / rn
+    F[3:6, 2] = _cross(v, in_dD) - dg_dh
+    cn, ce, cd = 2.0 * ie_n + en_n, en_e, 2.0 * ie_d + en_d
+    # -skew(2 omega_ie + omega_en) + v x d(omega_en)/dv, with
+    # d(omega_en)/dvN = (0, -1/rn, 0) and d(omega_en)/dvE = (1/re, 0, -tl/re)
+    F[3:6, 3:6] = ((0.0, cd, -ce), (-cd, 0.0, cn), (ce, -cn, 0.0))
+    F[3:6, 3] += _cross(v, (0.0, -1.0 / rn, 0.0))
+    F[3:6, 4] += _cross(v, (1.0 / re, 0.0, -tl / re))
+    F[3:6, 6:9] = ((0.0, fd, -fe), (-fd, 0.0, fn), (fe, -fn, 0.0))
+    F[3:6, 12:15] = C_nb
+    # attitude rows: -d(omega_in), -omega_in x psi, gyro bias
+    F[6:9, 0] = (-in_dN[0], -in_dN[1], -in_dN[2])
+    F[6:9, 2] = (-in_dD[0], -in_dD[1], -in_dD[2])
+    F[6, 4] = -1.0 / re
+    F[7, 3] = 1.0 / rn
+    F[8, 4] = tl / re
+    wn, we, wd = ie_n + en_n, en_e, ie_d + en_d
+    F[6:9, 6:9] = ((0.0, wd, -we), (-wd, 0.0, wn), (we, -wn, 0.0))
+    F[6:9, 9:12] = C_nb
     if gyro_bias_tau is not None:
         F[GYRO_BIAS, GYRO_BIAS] = -np.eye(3) / gyro_bias_tau
     if accel_bias_tau is not None:
@@ -144,29 +156,45 @@ def F_matrix(lat, h, v_eb_n, f_ib_n, C_nb, gyro_bias_tau=None, accel_bias_tau=No
     return F
 
 
-def noise_G(C_nb):
-    """Noise input matrix G (15, 12) for [gyro white, accel white, gyro bias, accel bias drive]."""
-    G = np.zeros((N_STATES, N_NOISES))
-    G[ATT, 0:3] = C_nb
-    G[VEL, 3:6] = C_nb
-    G[GYRO_BIAS, 6:9] = np.eye(3)
-    G[ACCEL_BIAS, 9:12] = np.eye(3)
-    return G
+def _cross(a, b):
+    """a x b for 3-tuples of floats, as a (3,) array."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def van_loan(F, GQGt, T):
-    """Discretise dx/dt = F x + w, E[w w^T] = GQGt delta(t), over T seconds.
+def van_loan(F, Q, T):
+    """Discretise dx/dt = F x + w, E[w w^T] = Q delta(t), over T seconds: Van Loan's integrals
+    ``Phi = exp(F T)`` and ``Qd = int_0^T exp(F s) Q exp(F s)^T ds``.
 
-    F, GQGt: (n, n). Returns (Phi, Qd), both (n, n), with Qd symmetrised (Van Loan 1978).
+    Both are summed as their Taylor series, ``Phi = sum (F h)^k / k!`` and
+    ``Qd = sum h^(k+1) / (k+1)! L^k(Q)`` with ``L(X) = F X + X F^T``, over h = T / 2^s chosen so
+    that ``|F h|_1 <= 2``, until the terms fall below 1e-17 of the sums; then doubled s times
+    with ``Qd(2h) = Phi(h) Qd(h) Phi(h)^T + Qd(h)``, ``Phi(2h) = Phi(h)^2``. The error-model F is
+    nearly nilpotent (bias -> attitude -> velocity -> position): at T = 0.1 s the terms fall by
+    ~1e-5 per order after the third and the sum ends at the sixth, a dozen 15 x 15 products,
+    where scipy.linalg.expm on the 30 x 30 block matrix costs 0.3-0.5 ms (measured here).
+    F, Q: (n, n). Returns (Phi, Qd), both (n, n), Qd symmetric.
     """
-    n = F.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n] = -F * T
-    M[:n, n:] = GQGt * T
-    M[n:, n:] = F.T * T
-    E = scipy.linalg.expm(M)
-    Phi = E[n:, n:].T
-    Qd = Phi @ E[:n, n:]
+    norm = float(np.abs(F).sum(axis=0).max()) * T
+    squarings = math.ceil(math.log2(norm / 2.0)) if norm > 2.0 else 0
+    h = T / 2.0**squarings
+    A = F * h
+    term_phi = A
+    Phi = np.eye(F.shape[0]) + A
+    term_q = Q * h
+    Qd = term_q
+    q_scale = float(np.abs(term_q).max())
+    for k in range(2, 40):
+        term_phi = (A @ term_phi) / k
+        Y = A @ term_q
+        term_q = (Y + Y.T) / k
+        Phi = Phi + term_phi
+        Qd = Qd + term_q
+        # |Phi| >= 1 and |Qd| >= |Q h|: terms below these scales add nothing
+        if np.abs(term_phi).max() <= 1e-17 and np.abs(term_q).max() <= 1e-17 * q_scale:
+            break
+    for _ in range(squarings):
+        Qd = Phi @ Qd @ Phi.T + Qd
+        Phi = Phi @ Phi
     return Phi, 0.5 * (Qd + Qd.T)
 
 

@@ -83,7 +83,7 @@ class Estimator:
         self._push = self.sins.push_increments if increments else self.sins.push_rates
         self._t_cov = self.sins.t
         self._interval = config.covariance_interval
-        self._Qc = config.imu_noise.Qc()
+        self._Q = config.imu_noise.Q()
         self._last_means = None
         self._H = vision.H_matrix(config.fix_form)
         self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
@@ -165,6 +165,5 @@ class Estimator:
         noise = self.config.imu_noise
         F = eskf.F_matrix(s.lat, s.h, (s.vn, s.ve, s.vd), f_ib_n, C_nb,
                           noise.gyro_bias_tau, noise.accel_bias_tau)
-        G = eskf.noise_G(C_nb)
-        Phi, Qd = eskf.van_loan(F, G @ self._Qc @ G.T, T)
+        Phi, Qd = eskf.van_loan(F, self._Q, T)
         self.P = eskf.propagate(self.P, Phi, Qd)

@@ -249,8 +249,9 @@ class Strapdown:
     def _check(self, t, a, b, c, d, e, f, span, seeding):
         """Validate a sample; span is 1 for rates and the interval for increments; a seeding
         (first rate) sample may sit at the initial time."""
-        if (t + a + b + c + d + e + f) * 0.0 != 0.0:
-            # NaN or inf somewhere (a sum of finite values overflows only far beyond any range)
+        if (t + a + b + c + d + e + f) * 0.0 != 0.0 and not all(
+                map(math.isfinite, (t, a, b, c, d, e, f))):
+            # NaN or inf somewhere (the sum is the fast test; a finite sum never fails it)
             return Reason.NON_FINITE
         if t < self.t or (t == self.t and not seeding):
             return Reason.TIME_NOT_INCREASING

@@ -23,14 +23,15 @@ def run(motion, t, *, increments, vertical=VerticalMode.FREE, coning_sculling=Tr
     """Mechanise the ideal IMU of motion over times t; returns the final Strapdown."""
     sd = Strapdown(nav_at(motion, t[0]), increments=increments, vertical=vertical,
                    coning_sculling=coning_sculling)
+    times = t.tolist()  # Python floats: numpy scalars would take the slow arithmetic path
     if increments:
-        dtheta, dv = motion.imu_increments(t)
-        for k in range(dtheta.shape[0]):
-            assert sd.push_increments(t[k + 1], *dtheta[k], *dv[k]) is Reason.ACCEPTED
+        dtheta, dv = (a.tolist() for a in motion.imu_increments(t))
+        for k in range(len(dtheta)):
+            assert sd.push_increments(times[k + 1], *dtheta[k], *dv[k]) is Reason.ACCEPTED
     else:
-        omega, f = motion.imu_rates(t)
-        for k in range(t.size):
-            assert sd.push_rates(t[k], *omega[k], *f[k]) is Reason.ACCEPTED
+        omega, f = (a.tolist() for a in motion.imu_rates(t))
+        for k in range(len(times)):
+            assert sd.push_rates(times[k], *omega[k], *f[k]) is Reason.ACCEPTED
     return sd
 
 

@@ -1,0 +1,80 @@
+"""Command line of the simulator: ``companion-sitl <command> ...`` (also ``python -m sitl``).
+
+Commands
+--------
+ideal-imu
+    Write an ideal IMU file and its INIT.yaml for a known-answer case
+    (:func:`sitl.ideal_imu.write_case`).
+
+Exit status: 0 success, 2 usage error. The only sitl module that prints or calls sys.exit.
+"""
+
+import argparse
+import math
+import sys
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+
+def _positive(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def build_parser():
+    """The argparse parser of ``companion-sitl`` with its subcommands."""
+    from sitl import ideal_imu
+
+    parser = argparse.ArgumentParser(prog="companion-sitl",
+                                     description="Simulator for the companion navigation core.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    p = commands.add_parser(
+        "ideal-imu", help="write imu.csv and init.yaml for a known-answer case",
+        description="Ideal IMU of a body at rest on the rotating Earth (lat 55 deg, lon 37 deg): "
+                    "stationary (h 150 m, rpy (-5, 10, 110) deg, exact INIT.yaml) or schuler "
+                    "(h 0, level, heading 0, INIT.yaml with a +0.1 m/s north-velocity error).")
+    p.add_argument("--case", required=True, choices=tuple(ideal_imu.CASES))
+    p.add_argument("--out-dir", required=True, metavar="DIR",
+                   help="folder for imu.csv and init.yaml (created if missing)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+                   help="length, s (default: stationary 3600, schuler 10800)")
+    p.add_argument("--rate-hz", type=_positive, default=ideal_imu.DEFAULT_RATE_HZ, metavar="R",
+                   help="sample rate, Hz (default: %(default)s)")
+    p.add_argument("--increments", action="store_true",
+                   help="write increments (dtheta rad, dv m/s) instead of rates")
+    p.set_defaults(handler=_cmd_ideal_imu)
+    return parser
+
+
+def _cmd_ideal_imu(args):
+    from sitl import ideal_imu
+
+    try:
+        imu_path, init_path = ideal_imu.write_case(
+            args.out_dir, args.case, duration_s=args.duration, rate_hz=args.rate_hz,
+            increments=args.increments)
+    except ValueError as exc:
+        print(f"companion-sitl ideal-imu: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        print(f"companion-sitl ideal-imu: error: {args.out_dir}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return EXIT_USAGE
+    print(f"companion-sitl ideal-imu: wrote {imu_path} and {init_path}", file=sys.stderr)
+    return EXIT_OK
+
+
+def main(argv=None):
+    """Entry point of the ``companion-sitl`` console script. Returns the exit status."""
+    args = build_parser().parse_args(argv)
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
