@@ -78,14 +78,3 @@ def R_matrix(fix, form, rpy):
     J = frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2])
     R[len(rows):, len(rows):] = J @ fix.rpy_cov @ J.T
     return R
-
-
-def paper_ps_sd(range_m):
-    """The paper's Table 1 PS error model: one-sigma errors at range D (m).
-
-    ``sd(D) = sd_min + k D / 10 m``, measured for 0..1000 m; beyond, the line is extrapolated
-    (growing, never optimistic). Returns (horizontal m, height m, roll, pitch, yaw rad).
-    """
-    steps = np.maximum(range_m, 0.0) / 10.0
-    return (2.0 + 0.58 * steps, 1.5 + 0.435 * steps, np.radians(0.5 + 0.025 * steps),
-            np.radians(0.1 + 0.014 * steps), np.radians(0.25 + 0.0175 * steps))

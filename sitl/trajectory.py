@@ -112,3 +112,33 @@ class Motion:
         w = (half[:, None] * weights[None, :])[..., None]
         n = t.size - 1
         return (omega.reshape(n, 8, 3) * w).sum(1), (f.reshape(n, 8, 3) * w).sum(1)
+
+
+def glide_approach(touchdown_lla, *, range_m=1000.0, glide_deg=5.0, speed=10.0, heading_deg=0.0,
+                   turbulence=True):
+    """A straight glide-slope approach ending over the touchdown point at t = range_m / speed.
+
+    touchdown_lla: (3,) lat, lon rad and ellipsoidal h m; range_m: horizontal distance at t = 0;
+    glide_deg: glide angle; speed: ground speed m/s; heading_deg: runway heading. With
+    turbulence, small attitude oscillations (roll 2 deg at 0.2 Hz, pitch 1 deg at 0.15 Hz,
+    yaw 1 deg at 0.1 Hz) excite the attitude states as on a real aircraft. (The flare and the
+    wind come with the simulator's full trajectory model.)
+    """
+    lat0, lon0, h0 = (float(c) for c in touchdown_lla)
+    R_N, R_E = earth.radii(lat0)
+    psi = np.radians(heading_deg)
+    gamma = np.radians(glide_deg)
+    duration = range_m / speed
+    # along-track position s(t) = speed (t - duration), so s = 0 at touchdown
+    north_rate, east_rate = speed * np.cos(psi), speed * np.sin(psi)
+    lat = Term(lat0 - north_rate * duration / (R_N + h0), north_rate / (R_N + h0))
+    lon = Term(lon0 - east_rate * duration / ((R_E + h0) * np.cos(lat0)),
+               east_rate / ((R_E + h0) * np.cos(lat0)))
+    h = Term(h0 + range_m * np.tan(gamma), -speed * np.tan(gamma))
+    if turbulence:
+        roll = Term(0.0, 0.0, ((np.radians(2.0), 0.2, 0.0),))
+        pitch = Term(-gamma + np.radians(2.0), 0.0, ((np.radians(1.0), 0.15, 0.7),))
+        yaw = Term(psi, 0.0, ((np.radians(1.0), 0.1, 1.3),))
+    else:
+        roll, pitch, yaw = Term(), Term(-gamma + np.radians(2.0)), Term(psi)
+    return Motion(lat, lon, h, roll, pitch, yaw)

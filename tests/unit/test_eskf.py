@@ -9,6 +9,7 @@ import scipy.linalg
 from companion import earth, eskf, frames, vision
 from companion.reasons import Reason
 from companion.strapdown import NavState, Strapdown
+from sitl.ps_model import table1_sd
 from sitl.trajectory import Motion, Term
 
 LAT, LON, H = math.radians(55.0), math.radians(37.0), 500.0
@@ -185,7 +186,7 @@ def test_R_maps_euler_covariance_to_the_rotation_vector():
 
 
 def test_paper_table_1():
-    sd = vision.paper_ps_sd(np.array([0.0, 100.0, 1000.0]))
+    sd = np.array([table1_sd(d) for d in (0.0, 100.0, 1000.0)]).T
     np.testing.assert_allclose(sd[0], [2.0, 7.8, 60.0])
     np.testing.assert_allclose(sd[1], [1.5, 5.85, 45.0])
     np.testing.assert_allclose(np.degrees(sd[2]), [0.5, 0.75, 3.0])
