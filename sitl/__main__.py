@@ -2,6 +2,9 @@
 
 Commands
 --------
+demo
+    Fly the paper's approach through the estimator and print errors against sigma
+    (:func:`sitl.demo.run_demo`).
 ideal-imu
     Write an ideal IMU file and its INIT.yaml for a known-answer case
     (:func:`sitl.ideal_imu.write_case`).
@@ -34,6 +37,18 @@ def build_parser():
     parser = argparse.ArgumentParser(prog="companion-sitl",
                                      description="Simulator for the companion navigation core.")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    d = commands.add_parser(
+        "demo", help="fly the paper's landing approach through the estimator",
+        description="A 5 deg glide from 1000 m at 10 m/s with the paper's IMU scenario and "
+                    "Table 1 photogrammetric fixes at 10 Hz, flown through the closed-loop "
+                    "filter; prints the true error against the filter's sigma along the approach.")
+    d.add_argument("--scenario", choices=("mems", "fog"), default="mems",
+                   help="the paper's scenario 1 (MEMS gyros) or 2 (fibre-optic gyros)")
+    d.add_argument("--runs", type=int, default=10, help="Monte Carlo runs (default: %(default)s)")
+    d.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
+    d.add_argument("--fix", choices=("xyz_att", "xy_att"), default="xyz_att",
+                   help="6-row fix with height, or the paper's 5 rows (default: %(default)s)")
+    d.set_defaults(handler=_cmd_demo)
     p = commands.add_parser(
         "ideal-imu", help="write imu.csv and init.yaml for a known-answer case",
         description="Ideal IMU of a body at rest on the rotating Earth (lat 55 deg, lon 37 deg): "
@@ -50,6 +65,18 @@ def build_parser():
                    help="write increments (dtheta rad, dv m/s) instead of rates")
     p.set_defaults(handler=_cmd_ideal_imu)
     return parser
+
+
+def _cmd_demo(args):
+    from companion.vision import FixForm
+    from sitl import demo
+
+    if args.runs < 1:
+        print("companion-sitl demo: error: --runs must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    for line in demo.run_demo(args.scenario, args.runs, args.seed, FixForm(args.fix)):
+        print(line)
+    return EXIT_OK
 
 
 def _cmd_ideal_imu(args):
