@@ -88,7 +88,10 @@ def omega_en_n(lat, h, v_eb_n):
 
 
 def C_en(lat, lon):
-    """DCM taking NED-resolved vectors to ECEF at (lat, lon) rad: ``v_e = C_en @ v_n``. (3, 3) or (n, 3, 3)."""
+    """DCM taking NED-resolved vectors to ECEF at (lat, lon) rad: ``v_e = C_en @ v_n``.
+
+    Scalars -> (3, 3); arrays (n,) -> (n, 3, 3).
+    """
     sl, cl = np.sin(lat), np.cos(lat)
     so, co = np.sin(lon), np.cos(lon)
     z = np.zeros_like(sl)

@@ -23,7 +23,8 @@ the linearised dynamics are (derived in docs/design.md; Groves eqs. 14.48-14.69 
 metres)::
 
     d(dr)/dt  = dv + F_rr dr
-    d(dv)/dt  = -[f_n x] psi + C_nb daccel + [v x] d(2 omega_ie + omega_en) - [(2 omega_ie + omega_en) x] dv + dg
+    d(dv)/dt  = -[f_n x] psi + C_nb daccel + [v x] d(2 omega_ie + omega_en)
+                - [(2 omega_ie + omega_en) x] dv + dg
     d(psi)/dt = -[omega_in x] psi - d(omega_in) + C_nb dgyro
 
 Discretisation is Van Loan's (exact for a constant F over the interval; Van Loan 1978), summed

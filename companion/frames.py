@@ -8,6 +8,8 @@ error-state Kalman filter" (2017), sec. 2-4.
 Every function takes a single rotation ((3,), (4,) or (3, 3)) unless it says it takes a stack.
 """
 
+import math
+
 import numpy as np
 
 
@@ -50,7 +52,7 @@ def q_from_C(C):
 
 
 def q_multiply(p, q):
-    """Hamilton product ``p * q`` (so that ``C_from_q(p*q) = C_from_q(p) @ C_from_q(q)``). (4,), (4,) -> (4,)."""
+    """Hamilton product ``p * q``: ``C_from_q(p*q) = C_from_q(p) @ C_from_q(q)``. (4,), (4,) -> (4,)."""
     pw, px, py, pz = p
     qw, qx, qy, qz = q
     return np.array(
@@ -78,7 +80,7 @@ def C_from_rotvec(phi):
 
 
 def rotvec_from_C(C):
-    """Rotation vector (rad, angle in [0, pi]) of a DCM: the inverse of :func:`C_from_rotvec`. (3, 3) -> (3,)."""
+    """Rotation vector (rad, angle in [0, pi]) of a DCM; inverse of :func:`C_from_rotvec`. (3, 3) -> (3,)."""
     q = q_from_C(C)
     s = float(np.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2))
     angle = 2.0 * np.arctan2(s, q[0])
@@ -100,16 +102,18 @@ def C_nb_from_euler(roll, pitch, yaw):
     return np.stack([np.stack(r, -1) for r in rows], -2)
 
 
-def euler_from_C_nb(C_nb):
-    """ZYX Euler angles (roll, pitch, yaw) in rad from C_nb; yaw in [-pi, pi).
-
-    C_nb: (3, 3) or a stack (n, 3, 3) -> (3,) or (n, 3).
-    """
-    C = np.asarray(C_nb)
-    roll = np.arctan2(C[..., 2, 1], C[..., 2, 2])
-    pitch = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
-    yaw = wrap_pi(np.arctan2(C[..., 1, 0], C[..., 0, 0]))
-    return np.stack([roll, pitch, yaw], axis=-1)
+def rpy_from_q(q):
+    """ZYX Euler angles (roll, pitch, yaw) in rad of a unit quaternion q_nb (4,), scalar first;
+    yaw in [-pi, pi). Scalar code (it runs once per output row); returns a tuple of floats."""
+    q0, q1, q2, q3 = (float(c) for c in q)
+    c20 = 2.0 * (q1 * q3 - q0 * q2)
+    c21 = 2.0 * (q2 * q3 + q0 * q1)
+    c22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+    c10 = 2.0 * (q1 * q2 + q0 * q3)
+    c00 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
+    yaw = math.atan2(c10, c00)
+    return (math.atan2(c21, c22), -math.asin(min(1.0, max(-1.0, c20))),
+            yaw if yaw < math.pi else -math.pi)
 
 
 def wrap_pi(angle):

@@ -283,27 +283,10 @@ def iter_imu_rows(lines, path):
 
 # -- NAV.csv --------------------------------------------------------------------------------------
 
-def rpy_from_q(q0, q1, q2, q3):
-    """ZYX (roll, pitch, yaw) in rad of a unit quaternion q_nb (scalar first); yaw in [-pi, pi).
-
-    Scalar code for the per-row path; the same formulas as
-    ``frames.euler_from_C_nb(frames.C_from_q(q))``.
-    """
-    c20 = 2.0 * (q1 * q3 - q0 * q2)
-    c21 = 2.0 * (q2 * q3 + q0 * q1)
-    c22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
-    c10 = 2.0 * (q1 * q2 + q0 * q3)
-    c00 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
-    roll = math.atan2(c21, c22)
-    pitch = -math.asin(min(1.0, max(-1.0, c20)))
-    yaw = (math.atan2(c10, c00) + math.pi) % (2.0 * math.pi) - math.pi
-    return roll, pitch, yaw
-
-
 def nav_row(sd):
     """The NAV.csv values (t_s, lat_deg, lon_deg, h_m, vn, ve, vd, roll_deg, pitch_deg, yaw_deg)
     of a :class:`~companion.strapdown.Strapdown`'s current solution, as a 10-tuple of floats."""
-    roll, pitch, yaw = rpy_from_q(sd.q0, sd.q1, sd.q2, sd.q3)
+    roll, pitch, yaw = frames.rpy_from_q((sd.q0, sd.q1, sd.q2, sd.q3))
     deg = math.degrees
     return (sd.t, deg(sd.lat), deg(sd.lon), sd.h, sd.vn, sd.ve, sd.vd,
             deg(roll), deg(pitch), deg(yaw))

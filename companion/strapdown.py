@@ -81,7 +81,7 @@ class NavState:
     @property
     def rpy(self):
         """(roll, pitch, yaw) rad, ZYX, yaw in [-pi, pi). Shape (3,)."""
-        return frames.euler_from_C_nb(self.C_nb)
+        return np.array(frames.rpy_from_q(self.q_nb))
 
 
 class Strapdown:
@@ -228,8 +228,8 @@ class Strapdown:
         q = frames.q_multiply(frames.q_from_rotvec(-np.asarray(psi_n, dtype=float)),
                               np.array([self.q0, self.q1, self.q2, self.q3]))
         self.q0, self.q1, self.q2, self.q3 = (float(c) for c in q / np.linalg.norm(q))
-        self.gyro_bias_b = tuple(float(b + d) for b, d in zip(self.gyro_bias_b, dgyro_bias_b))
-        self.accel_bias_b = tuple(float(b + d) for b, d in zip(self.accel_bias_b, daccel_bias_b))
+        self.gyro_bias_b = tuple(float(b + d) for b, d in zip(self.gyro_bias_b, dgyro_bias_b, strict=True))
+        self.accel_bias_b = tuple(float(b + d) for b, d in zip(self.accel_bias_b, daccel_bias_b, strict=True))
 
     def take_interval_means(self):
         """Interval since the last call: (T s, mean f_ib_n (3,) m/s^2, mean C_nb (3, 3)); resets the sums.

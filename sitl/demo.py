@@ -57,13 +57,9 @@ def run_demo(scenario="mems", runs=10, seed=1, fix_form=FixForm.XYZ_ATT):
         err = np.array([r.error[k] for r in records])
         sd = np.sqrt(np.mean([np.diag(r.P[k]) for r in records], axis=0))
         rms = np.sqrt(np.mean(err**2, axis=0))
-
-        def pair(i, j):
-            return math.hypot(rms[i], rms[j]), math.hypot(sd[i], sd[j])
-
-        h_err, h_sd = pair(0, 1)
-        v_err, v_sd = pair(3, 4)
-        l_err, l_sd = pair(6, 7)
+        h_err, h_sd = math.hypot(rms[0], rms[1]), math.hypot(sd[0], sd[1])
+        v_err, v_sd = math.hypot(rms[3], rms[4]), math.hypot(sd[3], sd[4])
+        l_err, l_sd = math.hypot(rms[6], rms[7]), math.hypot(sd[6], sd[7])
         fix_sd = math.sqrt(2.0) * table1_sd(records[0].range_m[k])[0]
         lines.append(f"{records[0].range_m[k]:7.0f} | {h_err:6.2f} {h_sd:6.2f} {fix_sd:7.2f} | "
                      f"{rms[2]:7.2f} {sd[2]:7.2f} | {v_err:6.3f} {v_sd:6.3f} | "

@@ -46,7 +46,7 @@ def statistical_fix(t, lla, C_nb, range_m, rng):
     dr_n = rng.normal(0.0, pos_sd)
     lat, lon, h = lla
     R_N, R_E = earth.radii(lat)
-    rpy = frames.euler_from_C_nb(C_nb) + rng.normal(0.0, rpy_sd)
+    rpy = np.array(frames.rpy_from_q(frames.q_from_C(C_nb))) + rng.normal(0.0, rpy_sd)
     return PoseFix(t, lat + dr_n[0] / (R_N + h), lon + dr_n[1] / ((R_E + h) * math.cos(lat)),
                    h - dr_n[2], frames.q_from_C(frames.C_nb_from_euler(*rpy)),
                    np.diag(pos_sd**2), np.diag(rpy_sd**2))

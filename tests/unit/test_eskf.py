@@ -119,7 +119,8 @@ def test_F_against_finite_differences_of_the_navigation_equations():
     for j in range(15):
         d = np.zeros(15)
         d[j] = eps[j]
-        F_num[:, j] = (error_rate(d, x, omega, f, tau[j]) - error_rate(-d, x, omega, f, tau[j])) / (2 * eps[j])
+        rate_plus = error_rate(d, x, omega, f, tau[j])
+        F_num[:, j] = (rate_plus - error_rate(-d, x, omega, f, tau[j])) / (2 * eps[j])
     # Central differences in the perturbation cancel the quadratic terms; what is left is the
     # cubic remainder (~1e-6 relative) and rounding: lat/lon to 1e-16 rad (~6e-10 m) over 2 s
     # and 200 m gives 2e-12 per metre; rotation vectors to 1e-16 rad over 2 ms and 2e-3 rad
@@ -245,3 +246,20 @@ def test_linear_model_tracks_the_nonlinear_mechanisation_over_300_s():
     assert np.all(worst <= 0.05 * np.maximum(rms, floor / 0.05)), (worst, rms)
     # the errors grew well beyond their start: the test is not trivially linear
     assert rms[0] > 30.0 and np.abs(nonlinear[-1, 2]) > 10.0
+
+
+def test_process_noise_is_G_Qc_Gt_for_any_attitude(rng):
+    # G maps [gyro white, accel white, gyro-bias drive, accel-bias drive] into the error state:
+    # psi gets C_nb w_g, dv gets C_nb w_a; with the same noise on every axis C q I C^T = q I,
+    # which is why ImuNoise.Q() needs no attitude.
+    noise = eskf.ImuNoise(2e-5, 3e-3, 1e-5, 1e-2, gyro_bias_tau=300.0, accel_bias_tau=100.0)
+    qc = np.diag([noise.gyro_noise_psd**2] * 3 + [noise.accel_noise_psd**2] * 3
+                 + [2 * noise.gyro_bias_sd**2 / 300.0] * 3 + [2 * noise.accel_bias_sd**2 / 100.0] * 3)
+    for _ in range(5):
+        C = frames.C_from_rotvec(rng.normal(size=3))
+        G = np.zeros((15, 12))
+        G[eskf.ATT, 0:3] = C
+        G[eskf.VEL, 3:6] = C
+        G[eskf.GYRO_BIAS, 6:9] = np.eye(3)
+        G[eskf.ACCEL_BIAS, 9:12] = np.eye(3)
+        np.testing.assert_allclose(G @ qc @ G.T, noise.Q(), rtol=1e-12, atol=1e-30)

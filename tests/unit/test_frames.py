@@ -42,10 +42,11 @@ def test_rotvec_of_a_known_rotation():
 def test_euler_round_trip_and_yaw_range(rng):
     for _ in range(100):
         rpy = rng.uniform([-np.pi, -1.5, -np.pi], [np.pi, 1.5, np.pi])
-        back = frames.euler_from_C_nb(frames.C_nb_from_euler(*rpy))
+        back = np.array(frames.rpy_from_q(frames.q_from_C(frames.C_nb_from_euler(*rpy))))
         np.testing.assert_allclose(frames.wrap_pi(back - rpy), 0.0, atol=1e-12)
-    yaw = frames.euler_from_C_nb(frames.C_nb_from_euler(0.0, 0.0, np.pi))[2]
+    yaw = frames.rpy_from_q(frames.q_from_C(frames.C_nb_from_euler(0.0, 0.0, np.pi)))[2]
     assert -np.pi <= yaw < np.pi
+    assert frames.rpy_from_q((0.0, 0.0, 0.0, 1.0))[2] == -np.pi
 
 
 def test_euler_is_zyx_with_frd_body():

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from companion import frames, ins
+from companion import ins
 from companion.errors import ConfigError, InputFileError, OutputFileError
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, VerticalMode
@@ -147,17 +147,6 @@ def test_read_init_of_a_missing_file(tmp_path):
 
 
 # -- NAV rows ------------------------------------------------------------------------------------
-
-def test_rpy_from_q_matches_frames(rng):
-    for _ in range(200):
-        axis = rng.normal(size=3)
-        q = frames.q_from_rotvec(axis / np.linalg.norm(axis) * rng.uniform(0.0, np.pi))
-        expected = frames.euler_from_C_nb(frames.C_from_q(q))
-        # same formulas in scalar and numpy code: equal to a few ulps of pi
-        np.testing.assert_allclose(ins.rpy_from_q(*q), expected, rtol=0, atol=1e-15)
-    # yaw is reported in [-pi, pi): a heading of exactly 180 deg comes out as -180 deg
-    assert ins.rpy_from_q(0.0, 0.0, 0.0, 1.0)[2] == -math.pi
-
 
 def test_nav_row_format_round_trips():
     values = (0.1, 55.123456789012345, -37.000000000001, 150.25, 1e-17, -0.0, 3.0,
