@@ -96,7 +96,8 @@ class Estimator:
         """One IMU sample (rates or increments, as configured). Returns its Reason."""
         reason = self._push(t, a, b, c, d, e, f)
         if reason is Reason.ACCEPTED:
-            if self.sins.t - self._t_cov >= self._interval:
+            # the 1e-9 s slack: t = k / 200 sums to 0.1 s only to rounding
+            if self.sins.t - self._t_cov >= self._interval - 1e-9:
                 self._propagate()
         elif reason is Reason.IMU_GAP:
             self._propagate_over_gap()

@@ -220,9 +220,11 @@ class Strapdown:
         rad, attitude error with ``C_nb_sins = exp(skew(psi_n)) C_nb_true``; and the bias
         residuals (3,) rad/s and m/s^2 (true minus estimated), which are added to the estimates.
         """
+        # the state stays in Python floats: numpy scalars would slow every later step ~2x
+        dr_n, dv_n = [float(c) for c in dr_n], [float(c) for c in dv_n]
         R_N, R_E = earth.radii(self.lat)
-        self.lat -= dr_n[0] / (R_N + self.h)
-        self.lon -= dr_n[1] / ((R_E + self.h) * math.cos(self.lat))
+        self.lat -= dr_n[0] / float(R_N + self.h)
+        self.lon -= dr_n[1] / float((R_E + self.h) * math.cos(self.lat))
         self.h += dr_n[2]
         self.vn, self.ve, self.vd = self.vn - dv_n[0], self.ve - dv_n[1], self.vd - dv_n[2]
         q = frames.q_multiply(frames.q_from_rotvec(-np.asarray(psi_n, dtype=float)),

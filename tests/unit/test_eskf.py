@@ -262,4 +262,5 @@ def test_process_noise_is_G_Qc_Gt_for_any_attitude(rng):
         G[eskf.VEL, 3:6] = C
         G[eskf.GYRO_BIAS, 6:9] = np.eye(3)
         G[eskf.ACCEL_BIAS, 9:12] = np.eye(3)
-        np.testing.assert_allclose(G @ qc @ G.T, noise.Q(), rtol=1e-12, atol=1e-30)
+        # rounding of C q I C^T: ~1e-16 of the largest variance (9e-6)
+        np.testing.assert_allclose(G @ qc @ G.T, noise.Q(), rtol=1e-12, atol=1e-20)

@@ -226,3 +226,12 @@ def test_correction_is_the_inverse_of_the_error_definition(rng):
     # first-order inversion: second-order residue |dr|^2 / R ~ 1e-5 m
     np.testing.assert_allclose(eskf.nav_error(sd.state(), truth), 0.0, atol=1e-5)
     assert sd.gyro_bias_b == (1e-5, 0.0, 0.0) and sd.accel_bias_b == (0.0, 0.0, 0.01)
+
+
+def test_state_stays_in_python_floats_after_a_correction():
+    # numpy scalars in the state would double the cost of every later step
+    sd = Strapdown(nav_at(Motion.stationary(LAT, LON, H, np.zeros(3)), 0.0))
+    sd.correct_inplace(np.array([1.0, 2.0, 3.0]), np.ones(3), np.full(3, 1e-3), np.ones(3), np.ones(3))
+    values = (sd.lat, sd.lon, sd.h, sd.vn, sd.ve, sd.vd, sd.q0, sd.q1, sd.q2, sd.q3,
+              *sd.gyro_bias_b, *sd.accel_bias_b)
+    assert all(type(v) is float for v in values)
