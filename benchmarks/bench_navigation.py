@@ -144,7 +144,8 @@ def make_data():
                 v_eb_n=v_eb_n, rpy=rpy, C_nb=C_nb, dtheta_noisy=dtheta_noisy, dv_noisy=dv_noisy,
                 gyro_bias_b=gyro_bias_b, accel_bias_b=accel_bias_b, k_fix=k_fix, lla_fix=lla_fix,
                 rpy_fix=rpy_fix, pos_cov_n=np.diag([h_sd**2, h_sd**2, v_sd**2]),
-                rpy_cov=np.diag([roll_sd**2, pitch_sd**2, yaw_sd**2]))
+                rpy_cov=np.diag([roll_sd**2, pitch_sd**2, yaw_sd**2]),
+                cov=np.diag([h_sd, h_sd, v_sd, roll_sd, pitch_sd, yaw_sd]) ** 2)
 
 
 def initial_nav(d):
@@ -173,7 +174,7 @@ def pose_fixes(d):
     for j, k in enumerate(d["k_fix"]):
         C = frames.C_nb_from_euler(*d["rpy_fix"][j])
         fix_at[k - 1] = PoseFix(float(d["t"][k]), *(float(x) for x in d["lla_fix"][j]),
-                                frames.q_from_C(C), d["pos_cov_n"], d["rpy_cov"])
+                                frames.q_from_C(C), d["cov"])
     return fix_at
 
 

@@ -17,7 +17,15 @@ class Reason(enum.StrEnum):
     TIME_NOT_INCREASING = "time_not_increasing"
     IMU_GAP = "imu_gap"
     OUT_OF_RANGE = "out_of_range"
-    # fixes
+    # fixes offered to the filter
     GATED = "gated"
     STALE = "stale"
     NUMERICAL_FAULT = "numerical_fault"
+    # photogrammetry: a frame that gives no fix
+    LANDMARK_MISSING = "landmark_missing"
+    LANDMARK_AMBIGUOUS = "landmark_ambiguous"
+    OUT_OF_FRAME = "out_of_frame"
+    TOO_SMALL = "too_small"
+    BAD_IMAGE = "bad_image"
+    NO_CONSISTENT_SOLUTION = "no_consistent_solution"
+    AMBIGUOUS_SOLUTION = "ambiguous_solution"

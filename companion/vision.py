@@ -1,6 +1,6 @@
 """The photogrammetric (PS) fix as a filter measurement: residual, H, R.
 
-A fix gives the body (IMU point) position and attitude with their covariance. The measurement
+A fix gives the body (IMU point) position and attitude with their 6 x 6 covariance. The measurement
 is SINS minus PS, as in the paper:
 
 * position rows: ``dr_n = curvilinear NED difference (SINS - PS)`` at the fix point, metres;
@@ -31,10 +31,11 @@ _POS_ROWS = {FixForm.XY_ATT: (0, 1), FixForm.XYZ_ATT: (0, 1, 2)}
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class PoseFix:
-    """A photogrammetric fix of the body, valid at t (s, on the IMU clock).
+    """A photogrammetric fix of the body (IMU point), valid at t (s, on the IMU clock).
 
-    lat, lon rad; h m, ellipsoidal; q_nb (4,) scalar first; pos_cov_n (3, 3) m^2 in NED;
-    rpy_cov (3, 3) rad^2 of (roll, pitch, yaw).
+    lat, lon rad; h m, ellipsoidal; q_nb (4,) scalar first; cov (6, 6): the covariance of
+    (north m, east m, down m, roll rad, pitch rad, yaw rad), cross terms included (a P3P fix's
+    position and attitude errors are correlated through the geometry).
     """
 
     t: float
@@ -42,13 +43,11 @@ class PoseFix:
     lon: float
     h: float
     q_nb: np.ndarray
-    pos_cov_n: np.ndarray
-    rpy_cov: np.ndarray
+    cov: np.ndarray
 
     def is_finite(self):
         return bool(np.isfinite([self.t, self.lat, self.lon, self.h]).all()
-                    and np.isfinite(self.q_nb).all() and np.isfinite(self.pos_cov_n).all()
-                    and np.isfinite(self.rpy_cov).all())
+                    and np.isfinite(self.q_nb).all() and np.isfinite(self.cov).all())
 
 
 def residual(nav, fix, form):
@@ -69,12 +68,10 @@ def H_matrix(form):
 
 
 def R_matrix(fix, form, rpy):
-    """Measurement noise (m, m): the fix's position block and its roll/pitch/yaw covariance
-    mapped to the rotation vector at attitude rpy (3,) rad (the SINS's current attitude)."""
-    rows = list(_POS_ROWS[form])
-    m = len(rows) + 3
-    R = np.zeros((m, m))
-    R[:len(rows), :len(rows)] = fix.pos_cov_n[np.ix_(rows, rows)]
-    J = frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2])
-    R[len(rows):, len(rows):] = J @ fix.rpy_cov @ J.T
-    return R
+    """Measurement noise (m, m): the fix's covariance with its roll/pitch/yaw part mapped to the
+    rotation vector at attitude rpy (3,) rad (the SINS's current attitude): ``T cov T^T`` with
+    ``T = blockdiag(I, J)``, then the rows of the form."""
+    T = np.eye(6)
+    T[3:, 3:] = frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2])
+    rows = list(_POS_ROWS[form]) + [3, 4, 5]
+    return (T @ fix.cov @ T.T)[np.ix_(rows, rows)]

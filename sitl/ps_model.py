@@ -49,4 +49,4 @@ def statistical_fix(t, lla, C_nb, range_m, rng):
     rpy = np.array(frames.rpy_from_q(frames.q_from_C(C_nb))) + rng.normal(0.0, rpy_sd)
     return PoseFix(t, lat + dr_n[0] / (R_N + h), lon + dr_n[1] / ((R_E + h) * math.cos(lat)),
                    h - dr_n[2], frames.q_from_C(frames.C_nb_from_euler(*rpy)),
-                   np.diag(pos_sd**2), np.diag(rpy_sd**2))
+                   np.diag(np.concatenate([pos_sd, rpy_sd]) ** 2))

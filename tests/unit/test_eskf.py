@@ -148,7 +148,7 @@ def test_gauss_markov_bias_states():
 def test_H_against_finite_differences_of_the_measurement(form):
     C = frames.C_nb_from_euler(0.2, -0.1, 3.1)  # near +-180 deg yaw: no Euler wrap involved
     x = (LAT, LON, H, np.array([20.0, -10.0, 3.0]), C)
-    fix = vision.PoseFix(0.0, LAT, LON, H, frames.q_from_C(C), np.eye(3), np.eye(3))
+    fix = vision.PoseFix(0.0, LAT, LON, H, frames.q_from_C(C), np.eye(6))
     H_matrix = vision.H_matrix(form)
     # 1 m keeps lat/lon rounding (6e-10 m) at 3e-10 relative; the model is linear in position
     eps_all = [1.0] * 3 + [0.1] * 3 + [1e-4] * 3
@@ -167,21 +167,25 @@ def test_measurement_residual_has_no_wrap_at_180_degrees():
     C_sins = frames.C_nb_from_euler(0.0, 0.0, math.radians(179.9))
     C_fix = frames.C_nb_from_euler(0.0, 0.0, math.radians(-179.9))
     nav = NavState(0.0, LAT, LON, H, np.zeros(3), frames.q_from_C(C_sins))
-    fix = vision.PoseFix(0.0, LAT, LON, H, frames.q_from_C(C_fix), np.eye(3), np.eye(3))
+    fix = vision.PoseFix(0.0, LAT, LON, H, frames.q_from_C(C_fix), np.eye(6))
     z = vision.residual(nav, fix, vision.FixForm.XYZ_ATT)
     np.testing.assert_allclose(z[3:], [0.0, 0.0, math.radians(-0.2)], atol=1e-12)
 
 
-def test_R_maps_euler_covariance_to_the_rotation_vector():
+def test_R_maps_euler_covariance_to_the_rotation_vector(rng):
     rpy = np.array([0.3, 0.4, 1.0])
-    fix = vision.PoseFix(0.0, LAT, LON, H, np.array([1.0, 0, 0, 0]), np.diag([4.0, 9.0, 16.0]),
-                         np.diag([1e-4, 4e-4, 9e-4]))
-    R = vision.R_matrix(fix, vision.FixForm.XY_ATT, rpy)
-    np.testing.assert_allclose(R[:2, :2], np.diag([4.0, 9.0]))
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T  # full, with position-attitude cross terms
+    fix = vision.PoseFix(0.0, LAT, LON, H, np.array([1.0, 0, 0, 0]), cov)
     J = frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2])
-    np.testing.assert_allclose(R[2:, 2:], J @ np.diag([1e-4, 4e-4, 9e-4]) @ J.T)
+    R6 = vision.R_matrix(fix, vision.FixForm.XYZ_ATT, rpy)
+    np.testing.assert_allclose(R6[:3, :3], cov[:3, :3])
+    np.testing.assert_allclose(R6[3:, 3:], J @ cov[3:, 3:] @ J.T)
+    np.testing.assert_allclose(R6[:3, 3:], cov[:3, 3:] @ J.T)
+    R5 = vision.R_matrix(fix, vision.FixForm.XY_ATT, rpy)
+    np.testing.assert_allclose(R5, R6[np.ix_([0, 1, 3, 4, 5], [0, 1, 3, 4, 5])])
     # a pure yaw variance stays about the vertical
-    fix_yaw = vision.PoseFix(0.0, LAT, LON, H, np.array([1.0, 0, 0, 0]), np.eye(3), np.diag([0, 0, 1e-4]))
+    fix_yaw = vision.PoseFix(0.0, LAT, LON, H, np.array([1.0, 0, 0, 0]), np.diag([1, 1, 1, 0, 0, 1e-4]))
     R_yaw = vision.R_matrix(fix_yaw, vision.FixForm.XYZ_ATT, rpy)
     np.testing.assert_allclose(R_yaw[3:, 3:], np.diag([0, 0, 1e-4]), atol=1e-20)
 

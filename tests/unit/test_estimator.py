@@ -34,7 +34,7 @@ def offset_fix(t, C, north_m, range_m):
     sd_h, sd_v, sd_r, sd_p, sd_y = table1_sd(range_m)
     R_N, _ = earth.radii(LAT)
     return PoseFix(t, LAT + north_m / (R_N + H), LON, H, frames.q_from_C(C),
-                   np.diag([sd_h**2, sd_h**2, sd_v**2]), np.diag([sd_r**2, sd_p**2, sd_y**2]))
+                   np.diag([sd_h, sd_h, sd_v, sd_r, sd_p, sd_y]) ** 2)
 
 
 def test_a_50_m_outlier_at_100_m_range_is_gated_and_changes_nothing(rng):
