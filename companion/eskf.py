@@ -54,7 +54,9 @@ class ImuNoise:
     gyro_noise_psd: rad/s/sqrt(Hz) (angle random walk, rad/sqrt(s)); accel_noise_psd:
     m/s^2/sqrt(Hz) (velocity random walk). gyro_bias_sd, accel_bias_sd: one-sigma bias
     (rad/s, m/s^2), the initial uncertainty and, for Gauss-Markov biases, the steady state.
-    gyro_bias_tau, accel_bias_tau: Gauss-Markov time constants (s); None for random constants.
+    gyro_bias_tau, accel_bias_tau: Gauss-Markov time constants (s); None for random constants
+    (or random walks). gyro_bias_walk_psd (rad/s/sqrt(s)), accel_bias_walk_psd
+    (m/s^2/sqrt(s)): random-walk drive of biases without a time constant (0: constant).
     """
 
     gyro_noise_psd: float
@@ -63,6 +65,8 @@ class ImuNoise:
     accel_bias_sd: float
     gyro_bias_tau: float | None = None
     accel_bias_tau: float | None = None
+    gyro_bias_walk_psd: float = 0.0
+    accel_bias_walk_psd: float = 0.0
 
     def Q(self):
         """Continuous process-noise PSD on the error state, (15, 15) diagonal.
@@ -73,10 +77,10 @@ class ImuNoise:
         q = np.zeros(N_STATES)
         q[ATT] = self.gyro_noise_psd**2
         q[VEL] = self.accel_noise_psd**2
-        if self.gyro_bias_tau is not None:
-            q[GYRO_BIAS] = 2.0 * self.gyro_bias_sd**2 / self.gyro_bias_tau
-        if self.accel_bias_tau is not None:
-            q[ACCEL_BIAS] = 2.0 * self.accel_bias_sd**2 / self.accel_bias_tau
+        q[GYRO_BIAS] = (2.0 * self.gyro_bias_sd**2 / self.gyro_bias_tau
+                        if self.gyro_bias_tau is not None else self.gyro_bias_walk_psd**2)
+        q[ACCEL_BIAS] = (2.0 * self.accel_bias_sd**2 / self.accel_bias_tau
+                         if self.accel_bias_tau is not None else self.accel_bias_walk_psd**2)
         return np.diag(q)
 
 

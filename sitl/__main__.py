@@ -2,6 +2,9 @@
 
 Commands
 --------
+reproduce
+    The paper's two scenarios (and ours) as a seeded Monte Carlo with report.json, figures and
+    compare.md (:func:`sitl.reproduce.run`).
 demo
     Fly the paper's approach through the estimator and print errors against sigma
     (:func:`sitl.demo.run_demo`).
@@ -15,6 +18,8 @@ Exit status: 0 success, 2 usage error. The only sitl module that prints or calls
 import argparse
 import math
 import sys
+
+from companion.errors import CompanionError
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -37,14 +42,34 @@ def build_parser():
     parser = argparse.ArgumentParser(prog="companion-sitl",
                                      description="Simulator for the companion navigation core.")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    r = commands.add_parser(
+        "reproduce", help="reproduce the paper's scenarios: report.json, figures, compare.md",
+        description="Seeded Monte Carlo of the landing approach through the closed-loop filter; "
+                    "writes report.json, one PNG per state group and compare.md into --out.")
+    r.add_argument("--scenario", default="mems",
+                   help="mems, fog, consumer-mems or a scenario YAML file (default: %(default)s)")
+    r.add_argument("--runs", type=_count, default=50, help="Monte Carlo runs (default: %(default)s)")
+    r.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    r.add_argument("--profile", choices=("paper", "fixed-wing"), default="paper",
+                   help="approach: paper (10 m/s, ~100 s) or fixed-wing (22 m/s) (default: %(default)s)")
+    r.add_argument("--ps", choices=("table", "image"), default="table",
+                   help="photogrammetric fixes from the paper's Table 1, or rendered frames through "
+                        "the photogrammetry (not yet available) (default: %(default)s)")
+    r.add_argument("--measurements", type=int, choices=(5, 6), default=5,
+                   help="the paper's 5 (x, y, heading, pitch, roll) or 6 with height "
+                        "(default: %(default)s)")
+    r.add_argument("--workers", type=_count, default=2, help="processes (default: %(default)s)")
+    r.set_defaults(handler=_cmd_reproduce)
     d = commands.add_parser(
         "demo", help="fly the paper's landing approach through the estimator",
         description="A 5 deg glide from 1000 m at 10 m/s with the paper's IMU scenario and "
                     "Table 1 photogrammetric fixes at 10 Hz, flown through the closed-loop "
                     "filter; prints the true error against the filter's sigma along the approach.")
-    d.add_argument("--scenario", choices=("mems", "fog"), default="mems",
-                   help="the paper's scenario 1 (MEMS gyros) or 2 (fibre-optic gyros)")
-    d.add_argument("--runs", type=int, default=10, help="Monte Carlo runs (default: %(default)s)")
+    d.add_argument("--scenario", default="mems",
+                   help="a shipped scenario (mems, fog, consumer-mems) or a scenario YAML file "
+                        "(default: %(default)s, the paper's scenario 1)")
+    d.add_argument("--runs", type=_count, default=10, help="Monte Carlo runs (default: %(default)s)")
     d.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
     d.add_argument("--fix", choices=("xyz_att", "xy_att"), default="xyz_att",
                    help="6-row fix with height, or the paper's 5 rows (default: %(default)s)")
@@ -67,14 +92,47 @@ def build_parser():
     return parser
 
 
+def _count(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _cmd_reproduce(args):
+    from sitl import reproduce
+
+    try:
+        report = reproduce.run(args.scenario, args.runs, args.seed, args.out, profile=args.profile,
+                               ps_mode=args.ps, measurements=args.measurements, workers=args.workers)
+    except (CompanionError, ValueError) as exc:
+        print(f"companion-sitl reproduce: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        print(f"companion-sitl reproduce: error: {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    final = report["final"]
+    print(f"companion-sitl reproduce: {report['scenario']}, {report['runs']} runs in "
+          f"{report['wall_s']:.1f} s; at t = {report['t_s'][-1]:.1f} s position N/E RMS "
+          f"{final['pos_n_m']['rms']:.2f}/{final['pos_e_m']['rms']:.2f} m (sigma "
+          f"{final['pos_n_m']['sigma']:.2f}/{final['pos_e_m']['sigma']:.2f}); wrote {args.out}/"
+          "report.json, compare.md and figures", file=sys.stderr)
+    return EXIT_OK
+
+
 def _cmd_demo(args):
     from companion.vision import FixForm
     from sitl import demo
 
-    if args.runs < 1:
-        print("companion-sitl demo: error: --runs must be at least 1", file=sys.stderr)
+    try:
+        lines = demo.run_demo(args.scenario, args.runs, args.seed, FixForm(args.fix))
+    except CompanionError as exc:
+        print(f"companion-sitl demo: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    for line in demo.run_demo(args.scenario, args.runs, args.seed, FixForm(args.fix)):
+    for line in lines:
         print(line)
     return EXIT_OK
 

@@ -1,11 +1,14 @@
-"""Experiment harness: fly a simulated approach through companion's estimator, once or many times.
+"""Experiment harness: fly simulated approaches through companion's estimator, one or many.
 
 Truth from :mod:`sitl.trajectory`, IMU errors from :mod:`sitl.imu_model`, statistical PS fixes
-from :mod:`sitl.ps_model`; the estimator is companion's own. Everything random comes from the
-numpy Generator passed in, so a run is reproducible from its seed.
+from :mod:`sitl.ps_model`; the estimator is companion's own. Each run draws everything random
+from its own ``numpy.random.SeedSequence`` child, spawned from one seed in run-index order, and
+results are reduced in that order: a seed gives the same Monte Carlo on one worker or two.
 """
 
+import concurrent.futures
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -13,59 +16,121 @@ from companion import earth, eskf, frames
 from companion.estimator import Estimator
 from companion.strapdown import NavState
 from sitl import ps_model
+from sitl.trajectory import PROFILES, landing_approach
+
+NEES_BLOCKS = (eskf.POS, eskf.VEL, eskf.ATT)
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """What every run of a Monte Carlo shares.
+
+    imu: ImuErrorModel; config: the filter's FilterConfig; profile: a key of PROFILES;
+    touchdown_lla: (lat rad, lon rad, ellipsoidal h m), the landmark frame's origin;
+    imu_rate_hz, ps_rate_hz; range_m: horizontal range at the start; heading_deg: runway.
+    """
+
+    imu: object
+    config: object
+    profile: str = "paper"
+    touchdown_lla: tuple = (0.9599310885968813, 0.6457718232379019, 150.0)  # 55 N, 37 E
+    imu_rate_hz: float = 200.0
+    ps_rate_hz: float = 10.0
+    range_m: float = 1000.0
+    heading_deg: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
 class RunRecord:
     """One approach, sampled after every fix.
 
-    t (m,) s; range_m (m,); error (m, 15): the true error state in the filter's layout and
-    convention (navigation: estimate minus truth; biases: the residual biases of the
-    compensated sensors, true minus estimated);
-    P (m, 15, 15); results: the fixes' CorrectionResults (all, in order).
+    t (m,) s; range_m (m,) to the touchdown point; error (m, 15): the true error state in the
+    filter's layout and convention (navigation: estimate minus truth; biases: residual biases of
+    the compensated sensors, true minus estimated); sd (m, 15): the filter's sigmas;
+    nees (m, 3): NEES of the position, velocity and attitude blocks; nis (m,), accepted (m,),
+    reasons (m,): the fix outcomes.
     """
 
     t: np.ndarray
     range_m: np.ndarray
     error: np.ndarray
-    P: np.ndarray
-    results: tuple
+    sd: np.ndarray
+    nees: np.ndarray
+    nis: np.ndarray
+    accepted: np.ndarray
+    reasons: tuple
 
 
-def fly(motion, t, imu_model, config, rng, *, touchdown_lla, fix_every=20, init_errors=True):
-    """Fly one approach: returns a :class:`RunRecord`.
-
-    motion: sitl.trajectory.Motion; t (n,) IMU sample times, s; imu_model: ImuErrorModel;
-    config: companion FilterConfig; touchdown_lla (3,): the landmarks' point (range is measured
-    to it); fix_every: IMU samples between fixes; init_errors: start the estimator with errors
-    drawn from the filter's own P0 (so that NEES is meaningful from the first fix).
-    """
+@functools.lru_cache(maxsize=4)
+def _truth(profile, touchdown_lla, imu_rate_hz, range_m, heading_deg):
+    """Truth and ideal IMU of an approach, shared by all runs (computed once per process)."""
+    motion, t_td = landing_approach(np.array(touchdown_lla), PROFILES[profile], range_m=range_m,
+                                    heading_deg=heading_deg)
+    t = np.arange(int(round(t_td * imu_rate_hz)) + 1) / imu_rate_hz
     omega, f = motion.imu_rates(t)
     lla, v, _, C = motion.truth(t)
-    biases = imu_model.draw_biases(rng)
-    omega_m, f_m = imu_model.sample_rates(omega, f, float(t[1] - t[0]), biases, rng)
-    truth0 = NavState(t[0], *lla[0], v[0], frames.q_from_C(C[0]))
-    estimator = Estimator(truth0, config)
-    if init_errors:
-        dx0 = rng.multivariate_normal(np.zeros(9), config.P0()[:9, :9])
-        estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
-    r_td_e = earth.ecef_from_lla(touchdown_lla)
-    r_e = earth.ecef_from_lla(lla)
-    ranges = np.linalg.norm(r_e - r_td_e, axis=1)
-    times, omega_m, f_m = t.tolist(), omega_m.tolist(), f_m.tolist()
-    out_t, out_range, out_err, out_P, results = [], [], [], [], []
+    ranges = np.linalg.norm(earth.ecef_from_lla(lla) - earth.ecef_from_lla(np.array(touchdown_lla)), axis=1)
+    return t, omega, f, lla, v, C, ranges
+
+
+def fly(experiment, seed):
+    """Fly one approach with randomness from seed (a SeedSequence or an int): a RunRecord."""
+    rng = np.random.default_rng(seed)
+    e = experiment
+    t, omega, f, lla, v, C, ranges = _truth(e.profile, tuple(e.touchdown_lla), e.imu_rate_hz,
+                                            e.range_m, e.heading_deg)
+    biases = e.imu.draw_biases(rng)
+    omega_m, f_m = e.imu.sample_rates(omega, f, 1.0 / e.imu_rate_hz, biases, rng)
+    estimator = Estimator(NavState(t[0], *lla[0], v[0], frames.q_from_C(C[0])), e.config)
+    dx0 = rng.normal(0.0, np.sqrt(np.diag(e.config.P0())[:9]))
+    estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
+    fix_every = int(round(e.imu_rate_hz / e.ps_rate_hz))
     true_bias = np.concatenate(biases)
+    times, omega_m, f_m = t.tolist(), omega_m.tolist(), f_m.tolist()
+    rows, outcomes = [], []
     for k in range(len(times)):
         estimator.on_imu(times[k], *omega_m[k], *f_m[k])
-        if k > 0 and k % fix_every == 0:
-            fix = ps_model.statistical_fix(times[k], lla[k], C[k], ranges[k], rng)
-            results.append(estimator.on_pose_fix(fix))
-            truth = NavState(times[k], *lla[k], v[k], frames.q_from_C(C[k]))
-            s = estimator.sins
-            bias_err = true_bias - np.concatenate([s.gyro_bias_b, s.accel_bias_b])
-            out_t.append(times[k])
-            out_range.append(ranges[k])
-            out_err.append(np.concatenate([eskf.nav_error(estimator.nav(), truth), bias_err]))
-            out_P.append(estimator.P.copy())
-    return RunRecord(np.array(out_t), np.array(out_range), np.array(out_err), np.array(out_P),
-                     tuple(results))
+        if k == 0 or k % fix_every:
+            continue
+        result = estimator.on_pose_fix(ps_model.statistical_fix(times[k], lla[k], C[k], ranges[k], rng))
+        s = estimator.sins
+        truth = NavState(times[k], *lla[k], v[k], frames.q_from_C(C[k]))
+        err = np.concatenate([eskf.nav_error(estimator.nav(), truth),
+                              true_bias - np.concatenate([s.gyro_bias_b, s.accel_bias_b])])
+        P = estimator.P
+        nees = [float(err[b] @ np.linalg.solve(P[b, b], err[b])) for b in NEES_BLOCKS]
+        rows.append((times[k], ranges[k], err, np.sqrt(np.diag(P)), nees))
+        outcomes.append(result)
+    return RunRecord(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                     np.array([r[2] for r in rows]), np.array([r[3] for r in rows]),
+                     np.array([r[4] for r in rows]), np.array([o.nis for o in outcomes]),
+                     np.array([o.accepted for o in outcomes]),
+                     tuple(o.reason.value for o in outcomes))
+
+
+def run_monte_carlo(experiment, runs, seed, *, workers=2, progress=False):
+    """``runs`` approaches from one seed: a list of RunRecord in run-index order.
+
+    workers: processes (1 runs in this process); progress: a tqdm bar on stderr.
+    """
+    seeds = np.random.SeedSequence(seed).spawn(runs)
+    bar = None
+    if progress:
+        import tqdm
+
+        bar = tqdm.tqdm(total=runs, unit="run", desc="monte carlo", disable=None)  # off when not a tty
+    records = []
+    if workers <= 1:
+        for s in seeds:
+            records.append(fly(experiment, s))
+            if bar is not None:
+                bar.update()
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+            for record in pool.map(fly, [experiment] * runs, seeds):
+                records.append(record)
+                if bar is not None:
+                    bar.update()
+    if bar is not None:
+        bar.close()
+    return records

@@ -47,7 +47,12 @@ class Term:
 
 @dataclasses.dataclass(frozen=True)
 class Motion:
-    """Truth motion: lat, lon (rad), ellipsoidal h (m), roll, pitch, yaw (rad) as :class:`Term` s."""
+    """Truth motion: lat, lon (rad), ellipsoidal h (m), roll, pitch, yaw (rad).
+
+    Each is a profile with ``evaluate(t) -> (value, first derivative, second derivative, ...)``
+    (:class:`Term`, :class:`FlareHeight`, :class:`FlightPathPitch`); the attitude profiles need
+    only the value and the first derivative.
+    """
 
     lat: Term
     lon: Term
@@ -63,9 +68,9 @@ class Motion:
 
     def truth(self, t):
         """Truth at times t (n,) s: (lla (n, 3), v_eb_n (n, 3) m/s, rpy (n, 3) rad, C_nb (n, 3, 3))."""
-        lat, dlat, _ = self.lat.evaluate(t)
-        lon, dlon, _ = self.lon.evaluate(t)
-        h, dh, _ = self.h.evaluate(t)
+        lat, dlat = self.lat.evaluate(t)[:2]
+        lon, dlon = self.lon.evaluate(t)[:2]
+        h, dh = self.h.evaluate(t)[:2]
         R_N, R_E = earth.radii(lat)
         v = np.stack([(R_N + h) * dlat, (R_E + h) * np.cos(lat) * dlon, -dh], -1)
         rpy = np.stack([self.roll.evaluate(t)[0], self.pitch.evaluate(t)[0],
@@ -76,9 +81,9 @@ class Motion:
     def imu_rates(self, t):
         """Ideal instantaneous (omega_ib_b (n, 3) rad/s, f_ib_b (n, 3) m/s^2) at times t (n,) s."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        lat, dlat, ddlat = self.lat.evaluate(t)
-        _, dlon, ddlon = self.lon.evaluate(t)
-        h, dh, ddh = self.h.evaluate(t)
+        lat, dlat, ddlat = self.lat.evaluate(t)[:3]
+        _, dlon, ddlon = self.lon.evaluate(t)[:3]
+        h, dh, ddh = self.h.evaluate(t)[:3]
         R_N, R_E = earth.radii(lat)
         dR_N, dR_E = earth.radii_lat_derivatives(lat)
         cl, sl = np.cos(lat), np.sin(lat)
@@ -87,9 +92,9 @@ class Motion:
                           (dR_E * dlat + dh) * cl * dlon - (R_E + h) * sl * dlat * dlon
                           + (R_E + h) * cl * ddlon,
                           -ddh], -1)
-        roll, droll, _ = self.roll.evaluate(t)
-        pitch, dpitch, _ = self.pitch.evaluate(t)
-        yaw, dyaw, _ = self.yaw.evaluate(t)
+        roll, droll = self.roll.evaluate(t)[:2]
+        pitch, dpitch = self.pitch.evaluate(t)[:2]
+        yaw, dyaw = self.yaw.evaluate(t)[:2]
         omega_nb_b = np.stack([droll - dyaw * np.sin(pitch),
                                dpitch * np.cos(roll) + dyaw * np.sin(roll) * np.cos(pitch),
                                -dpitch * np.sin(roll) + dyaw * np.cos(roll) * np.cos(pitch)], -1)
@@ -114,31 +119,123 @@ class Motion:
         return (omega.reshape(n, 8, 3) * w).sum(1), (f.reshape(n, 8, 3) * w).sum(1)
 
 
-def glide_approach(touchdown_lla, *, range_m=1000.0, glide_deg=5.0, speed=10.0, heading_deg=0.0,
-                   turbulence=True):
-    """A straight glide-slope approach ending over the touchdown point at t = range_m / speed.
+@dataclasses.dataclass(frozen=True)
+class FlareHeight:
+    """Ellipsoidal height of a glide, then a flare, touching down at t_td.
 
-    touchdown_lla: (3,) lat, lon rad and ellipsoidal h m; range_m: horizontal distance at t = 0;
-    glide_deg: glide angle; speed: ground speed m/s; heading_deg: runway heading. With
-    turbulence, small attitude oscillations (roll 2 deg at 0.2 Hz, pitch 1 deg at 0.15 Hz,
-    yaw 1 deg at 0.1 Hz) excite the attitude states as on a real aircraft. (The flare and the
-    wind come with the simulator's full trajectory model.)
+    Glide: ``h = h_td + h_flare + sink_glide (t_flare - t)``. Flare: the quintic in
+    tau = t - t_flare that leaves the glide with the same height, sink rate and zero vertical
+    acceleration and touches down at h_td with sink rate sink_td and zero vertical acceleration,
+    over ``2 h_flare / (sink_glide + sink_td)`` seconds (the mean of the two sink rates). Height,
+    sink and vertical acceleration are continuous, so the specific force and the pitch rate are
+    too (a perfect IMU sees no step). h_td m; sink_glide, sink_td m/s (positive down);
+    h_flare m; t_td s.
+    """
+
+    h_td: float
+    sink_glide: float
+    h_flare: float
+    sink_td: float
+    t_td: float
+
+    def __post_init__(self):
+        if not 0.0 < self.sink_td < self.sink_glide:
+            raise ValueError(f"need 0 < sink_td ({self.sink_td}) < sink_glide ({self.sink_glide}) m/s")
+        if not self.h_flare > 0.0:
+            raise ValueError(f"h_flare must be > 0 m, got {self.h_flare}")
+
+    @property
+    def flare_duration(self):
+        return 2.0 * self.h_flare / (self.sink_glide + self.sink_td)
+
+    def _coefficients(self):
+        """a3, a4, a5 of h(tau) = h_td + h_flare - sink_glide tau + a3 tau^3 + a4 tau^4 + a5 tau^5."""
+        D = self.flare_duration
+        A = np.array([[D**3, D**4, D**5], [3 * D**2, 4 * D**3, 5 * D**4], [6 * D, 12 * D**2, 20 * D**3]])
+        rhs = np.array([-self.h_flare + self.sink_glide * D, -self.sink_td + self.sink_glide, 0.0])
+        return np.linalg.solve(A, rhs)
+
+    def evaluate(self, t):
+        """h and its first three time derivatives at times t (array): m, m/s, m/s^2, m/s^3."""
+        t = np.asarray(t, dtype=float)
+        a3, a4, a5 = self._coefficients()
+        tau = np.maximum(t - (self.t_td - self.flare_duration), 0.0)  # 0 on the glide
+        glide = self.h_td + self.h_flare - self.sink_glide * (t - (self.t_td - self.flare_duration))
+        h = glide + a3 * tau**3 + a4 * tau**4 + a5 * tau**5
+        dh = -self.sink_glide + 3 * a3 * tau**2 + 4 * a4 * tau**3 + 5 * a5 * tau**4
+        ddh = 6 * a3 * tau + 12 * a4 * tau**2 + 20 * a5 * tau**3
+        dddh = 6 * a3 + 24 * a4 * tau + 60 * a5 * tau**2
+        return h, dh, ddh, np.where(tau > 0.0, dddh, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightPathPitch:
+    """Pitch = flight-path angle of the height profile at ground speed + angle of attack + turbulence.
+
+    height: a :class:`FlareHeight`; speed m/s; aoa rad; turbulence: a :class:`Term` (rad).
+    """
+
+    height: FlareHeight
+    speed: float
+    aoa: float
+    turbulence: Term = Term()
+
+    def evaluate(self, t):
+        """(pitch rad, pitch rate rad/s) at times t."""
+        _, dh, ddh, _ = self.height.evaluate(t)
+        u = dh / self.speed
+        x, dx, _ = self.turbulence.evaluate(t)
+        return np.arctan(u) + self.aoa + x, (ddh / self.speed) / (1.0 + u * u) + dx
+
+
+@dataclasses.dataclass(frozen=True)
+class ApproachProfile:
+    """An approach: ground speed m/s, glide angle deg, flare height m, touchdown sink rate m/s,
+    angle of attack deg. The shipped ones are :data:`PROFILES`."""
+
+    speed: float
+    glide_deg: float = 5.0
+    flare_height_m: float = 5.0
+    sink_td_mps: float = 0.3
+    aoa_deg: float = 2.0
+
+
+PROFILES = {
+    # the paper: 1000 m in ~100 s
+    "paper": ApproachProfile(speed=10.0),
+    # a medium fixed-wing UAV, the paper's class: 22 m/s, flare from 8 m to 0.4 m/s at touchdown
+    "fixed-wing": ApproachProfile(speed=22.0, flare_height_m=8.0, sink_td_mps=0.4),
+}
+_TURBULENCE = {"roll": ((np.radians(2.0), 0.2, 0.0),), "pitch": ((np.radians(1.0), 0.15, 0.7),),
+               "yaw": ((np.radians(1.0), 0.1, 1.3),)}
+
+
+def landing_approach(touchdown_lla, profile, *, range_m=1000.0, heading_deg=0.0,
+                     wind_ned_mps=(0.0, 0.0), turbulence=True):
+    """Glide slope from range_m (horizontal, to the touchdown point), then flare and touchdown.
+
+    touchdown_lla: (3,) lat, lon rad, ellipsoidal h m: where the wheels touch, the landmark
+    frame's origin; profile: :class:`ApproachProfile`; heading_deg: runway (ground-track)
+    heading; wind_ned_mps: (north, east) wind, m/s, which crabs the aircraft (yaw = track +
+    crab) at constant ground speed (to 1e-4: lat and lon advance at constant rates). Turbulence
+    adds small attitude oscillations (roll 2 deg at 0.2 Hz, pitch 1 deg at 0.15 Hz, yaw 1 deg at
+    0.1 Hz) so that the attitude states are excited as on a real aircraft.
+    Returns (Motion, t_td), touchdown at t_td = range_m / speed.
     """
     lat0, lon0, h0 = (float(c) for c in touchdown_lla)
     R_N, R_E = earth.radii(lat0)
-    psi = np.radians(heading_deg)
-    gamma = np.radians(glide_deg)
-    duration = range_m / speed
-    # along-track position s(t) = speed (t - duration), so s = 0 at touchdown
-    north_rate, east_rate = speed * np.cos(psi), speed * np.sin(psi)
-    lat = Term(lat0 - north_rate * duration / (R_N + h0), north_rate / (R_N + h0))
-    lon = Term(lon0 - east_rate * duration / ((R_E + h0) * np.cos(lat0)),
-               east_rate / ((R_E + h0) * np.cos(lat0)))
-    h = Term(h0 + range_m * np.tan(gamma), -speed * np.tan(gamma))
-    if turbulence:
-        roll = Term(0.0, 0.0, ((np.radians(2.0), 0.2, 0.0),))
-        pitch = Term(-gamma + np.radians(2.0), 0.0, ((np.radians(1.0), 0.15, 0.7),))
-        yaw = Term(psi, 0.0, ((np.radians(1.0), 0.1, 1.3),))
-    else:
-        roll, pitch, yaw = Term(), Term(-gamma + np.radians(2.0)), Term(psi)
-    return Motion(lat, lon, h, roll, pitch, yaw)
+    V = profile.speed
+    track = np.radians(heading_deg)
+    t_td = range_m / V
+    north_rate, east_rate = V * np.cos(track), V * np.sin(track)
+    lat = Term(lat0 - north_rate * t_td / (R_N + h0), north_rate / (R_N + h0))
+    lon_rate = east_rate / ((R_E + h0) * np.cos(lat0))
+    lon = Term(lon0 - lon_rate * t_td, lon_rate)
+    height = FlareHeight(h0, V * np.tan(np.radians(profile.glide_deg)), profile.flare_height_m,
+                         profile.sink_td_mps, t_td)
+    crab = float(np.arctan2(east_rate - wind_ned_mps[1], north_rate - wind_ned_mps[0])) - track
+    sines = _TURBULENCE if turbulence else {"roll": (), "pitch": (), "yaw": ()}
+    motion = Motion(lat, lon, height, roll=Term(0.0, 0.0, sines["roll"]),
+                    pitch=FlightPathPitch(height, V, np.radians(profile.aoa_deg), Term(sines=sines["pitch"])),
+                    yaw=Term(track + crab, 0.0, sines["yaw"]))
+    return motion, t_td

@@ -1,4 +1,4 @@
-"""Seeded Monte Carlo of the closed-loop filter on a simulated glide approach: NEES and NIS."""
+"""Seeded Monte Carlo of the closed-loop filter on the simulated approach: NEES and NIS."""
 
 import math
 
@@ -8,12 +8,10 @@ from scipy import stats
 
 from companion import eskf
 from companion.estimator import FilterConfig
-from sitl.imu_model import ImuErrorModel
-from sitl.montecarlo import fly
-from sitl.trajectory import glide_approach
+from sitl.imu_model import ImuErrorModel, SensorErrors
+from sitl.montecarlo import Experiment, run_monte_carlo
 
 N_RUNS = 30
-TOUCHDOWN = np.array([math.radians(55.0), math.radians(37.0), 150.0])
 # MEMS-class IMU: 1 deg/h gyro bias with 0.15 deg/sqrt(h) ARW, 0.01 m/s^2 accel bias with
 # 0.03 m/s/sqrt(h) VRW; the filter is told exactly this (a consistency test, not a robustness one)
 GYRO_BIAS_SD = math.radians(1.0) / 3600.0
@@ -24,30 +22,17 @@ ACCEL_PSD = 0.03 / 60.0
 
 @pytest.fixture(scope="module")
 def runs():
-    rng = np.random.default_rng(1)
-    imu = ImuErrorModel(GYRO_BIAS_SD, GYRO_PSD, ACCEL_BIAS_SD, ACCEL_PSD)
+    imu = ImuErrorModel(SensorErrors(GYRO_BIAS_SD, GYRO_PSD), SensorErrors(ACCEL_BIAS_SD, ACCEL_PSD))
     config = FilterConfig(eskf.ImuNoise(GYRO_PSD, ACCEL_PSD, GYRO_BIAS_SD, ACCEL_BIAS_SD),
                           pos_sd=5.0, vel_sd=0.5, level_sd=math.radians(0.5),
                           heading_sd=math.radians(2.0))
-    motion = glide_approach(TOUCHDOWN, range_m=1000.0, speed=10.0)
-    t = np.arange(0, 20001) / 200.0  # 100 s at 200 Hz, fixes at 10 Hz
-    return [fly(motion, t, imu, config, rng, touchdown_lla=TOUCHDOWN) for _ in range(N_RUNS)]
+    # 100 s approach with flare at 200 Hz, 6-row fixes at 10 Hz
+    return run_monte_carlo(Experiment(imu, config), N_RUNS, seed=1, workers=2)
 
 
-def nees(runs, block):
-    """(runs, time) NEES of one 3-state block."""
-    out = []
-    for r in runs:
-        e = r.error[:, block]
-        P = r.P[:, block, block]
-        out.append(np.einsum("ki,kij,kj->k", e, np.linalg.inv(P), e))
-    return np.array(out)
-
-
-@pytest.mark.parametrize("name, block", [("position", eskf.POS), ("velocity", eskf.VEL),
-                                         ("attitude", eskf.ATT)])
-def test_nees_is_in_its_chi_square_band(runs, name, block):
-    anees = nees(runs, block).mean(axis=0)  # average over runs at each fix time
+@pytest.mark.parametrize("name, column", [("position", 0), ("velocity", 1), ("attitude", 2)])
+def test_nees_is_in_its_chi_square_band(runs, name, column):
+    anees = np.mean([r.nees[:, column] for r in runs], axis=0)  # over runs, at each fix time
     lo, hi = stats.chi2.ppf([0.025, 0.975], 3 * N_RUNS) / N_RUNS
     assert lo <= anees.mean() <= hi, (name, anees.mean(), lo, hi)
     inside = np.mean((anees >= lo) & (anees <= hi))
@@ -55,11 +40,11 @@ def test_nees_is_in_its_chi_square_band(runs, name, block):
 
 
 def test_nis_of_accepted_updates_follows_the_truncated_chi_square(runs):
-    results = [r for run in runs for r in run.results]
-    dof = results[0].dof
+    dof = 6
     gate = eskf.chi2_gate(0.999, dof)
-    nis = np.array([r.nis for r in results if r.accepted])
-    gated = sum(r.reason.value == "gated" for r in results)
+    nis = np.concatenate([r.nis[r.accepted] for r in runs])
+    gated = sum(reason == "gated" for r in runs for reason in r.reasons)
+    n = sum(r.accepted.size for r in runs)
     # chi2(6) truncated at the 0.999 gate: its mean and variance
     p = stats.chi2.cdf(gate, dof)
     mean = stats.chi2.expect(lambda x: x, args=(dof,), ub=gate, conditional=True)
@@ -68,8 +53,7 @@ def test_nis_of_accepted_updates_follows_the_truncated_chi_square(runs):
     # 3.3 sd is a 0.1 % two-sided test
     assert abs(nis.mean() - mean) < 3.3 * math.sqrt(var / nis.size), (nis.mean(), mean)
     assert stats.kstest(nis, lambda x: np.minimum(stats.chi2.cdf(x, dof) / p, 1.0)).pvalue > 0.001
-    # about 0.1 % gated: a binomial count of 1000 * 30 fixes
-    n = len(results)
+    # about 0.1 % gated: a binomial count of 1000 * 30 fixes, 4 sd above its mean at most
     assert gated <= (1 - p) * n + 4.0 * math.sqrt((1 - p) * n)
 
 

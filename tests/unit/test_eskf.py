@@ -142,6 +142,8 @@ def test_gauss_markov_bias_states():
     assert Q[9, 9] * 100.0 / 2 == pytest.approx(1e-10) and Q[12, 12] * 50.0 / 2 == pytest.approx(1e-4)
     np.testing.assert_allclose(np.diag(Q)[3:9], [1e-6] * 3 + [1e-8] * 3)
     assert not eskf.ImuNoise(1e-4, 1e-3, 1e-5, 1e-2).Q()[9:].any()
+    walk = eskf.ImuNoise(1e-4, 1e-3, 1e-5, 1e-2, gyro_bias_walk_psd=1e-7, accel_bias_walk_psd=1e-4).Q()
+    np.testing.assert_allclose(np.diag(walk)[9:], [1e-14] * 3 + [1e-8] * 3)
 
 
 @pytest.mark.parametrize("form", list(vision.FixForm))
