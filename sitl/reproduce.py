@@ -201,7 +201,10 @@ def compare_markdown(report, records):
              f"PS mode {report['ps_mode']}, fixes at {report['ps_rate_hz']:g} Hz, IMU at "
              f"{report['imu_rate_hz']:g} Hz. Steady state: the last report time before touchdown, "
              f"t = {t[-1]:.1f} s. Settling: when sigma has made 90 % of its fall from its prior "
-             "to its final value.",
+             "to its final value. Our prior is the autopilot's GNSS-aided hand-over (5 m, 0.2 m/s), "
+             "better than one fix at long range (60 m at 1 km), so our sigma falls with the range "
+             "along the whole approach: the settling time says when the fixes overtake the prior, "
+             "not an initial transient as in the paper.",
              "",
              "| quantity | paper error / sigma | ours RMS / sigma | our sigma settles | reading |",
              "|---|---|---|---|---|"]
