@@ -17,6 +17,7 @@ class Reason(enum.StrEnum):
     TIME_NOT_INCREASING = "time_not_increasing"
     IMU_GAP = "imu_gap"
     OUT_OF_RANGE = "out_of_range"
+    INCOMPLETE_SAMPLE = "incomplete_sample"
     # fixes offered to the filter
     GATED = "gated"
     STALE = "stale"
