@@ -31,7 +31,7 @@ Shapes
     Single vectors are ``(3,)``, stacks ``(n, 3)`` and ``(n, 3, 3)``; every function
     says which it takes.
 
-The core (frames, earth, strapdown, eskf, vision, estimator) is pure and
+The core (frames, earth, strapdown, eskf, vision, estimator, timesync, phases) is pure and
 synchronous: no clocks, sockets, asyncio or logging configuration.
 """
 
