@@ -7,11 +7,18 @@ brings P to the current time, forms the SINS - PS residual, gates it by its NIS,
 Joseph update, feeds the estimated errors back into the SINS (position, velocity, attitude,
 and the bias estimates that compensate later samples) and resets the error state to zero.
 
-A fix is applied at the current IMU time: it must be stamped within ``max_fix_age`` of it
-(the service adds a delayed-fusion horizon for camera latency in front of this).
-After an IMU gap the covariance is grown over the gap, since the motion there is unknown.
+Camera latency: a fix stamped at its capture time, older than the current IMU time by more than
+``max_fix_age`` but within ``fusion_horizon``, is fused where it belongs. The estimator keeps a
+checkpoint of the whole filter at every covariance step and the raw IMU samples since the oldest
+one; it goes back to the last checkpoint before the fix, replays the samples up to the fix,
+applies it and replays the rest, so a late fix gives the same state, to the bit, as the same fix
+on time. Fixes must arrive in capture order: one older than the last fused fix is ``stale``, as
+is one older than the horizon. After an IMU gap the covariance is grown over the gap, since the
+motion there is unknown.
 """
 
+import bisect
+import collections
 import dataclasses
 import logging
 import math
@@ -32,7 +39,8 @@ class FilterConfig:
     imu_noise: the filter's IMU model. pos_sd (m, per NED axis), vel_sd (m/s), level_sd and
     heading_sd (rad): initial one-sigma errors. covariance_interval (s): how often P is
     propagated. fix_form: measurement rows. gate_probability: chi-square probability of the
-    NIS gate. max_fix_age (s): how far a fix's time may be from the IMU time.
+    NIS gate. max_fix_age (s): how far a fix's time may be from the IMU time to be applied there.
+    fusion_horizon (s): how late a fix may arrive and still be fused at its own time (0: never).
     """
 
     imu_noise: eskf.ImuNoise
@@ -43,7 +51,8 @@ class FilterConfig:
     covariance_interval: float = 0.1
     fix_form: vision.FixForm = vision.FixForm.XYZ_ATT
     gate_probability: float = 0.999
-    max_fix_age: float = 0.05
+    max_fix_age: float = 0.01
+    fusion_horizon: float = 0.5
 
     def __post_init__(self):
         for name in ("pos_sd", "vel_sd", "level_sd", "heading_sd", "covariance_interval"):
@@ -53,6 +62,8 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.gate_probability must be in (0, 1), got {self.gate_probability}")
         if not self.max_fix_age >= 0.0:
             raise ValueError(f"FilterConfig.max_fix_age must be >= 0 s, got {self.max_fix_age}")
+        if not self.fusion_horizon >= 0.0:
+            raise ValueError(f"FilterConfig.fusion_horizon must be >= 0 s, got {self.fusion_horizon}")
 
     def P0(self):
         """Initial error covariance (15, 15)."""
@@ -87,6 +98,11 @@ class Estimator:
         self._last_means = None
         self._H = vision.H_matrix(config.fix_form)
         self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
+        # the delayed-fusion horizon: checkpoints (t, state) and the raw samples since the oldest
+        self._checkpoints = collections.deque()
+        self._history = collections.deque()
+        self._last_fix_t = -math.inf
+        self._checkpoint()
 
     def nav(self):
         """The current NavState."""
@@ -94,6 +110,11 @@ class Estimator:
 
     def on_imu(self, t, a, b, c, d, e, f):
         """One IMU sample (rates or increments, as configured). Returns its Reason."""
+        if self.config.fusion_horizon > 0.0:
+            self._history.append((t, a, b, c, d, e, f))
+        return self._step(t, a, b, c, d, e, f)
+
+    def _step(self, t, a, b, c, d, e, f):
         reason = self._push(t, a, b, c, d, e, f)
         if reason is Reason.ACCEPTED:
             # the 1e-9 s slack: t = k / 200 sums to 0.1 s only to rounding
@@ -107,8 +128,15 @@ class Estimator:
         """Offer a PoseFix. Returns a CorrectionResult; only an accepted fix changes the state."""
         if not fix.is_finite():
             return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.NON_FINITE))
-        if abs(fix.t - self.sins.t) > self.config.max_fix_age:
+        lateness = self.sins.t - fix.t
+        if fix.t <= self._last_fix_t or lateness > self.config.fusion_horizon or (
+                lateness < -self.config.max_fix_age):
             return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
+        if lateness > self.config.max_fix_age:
+            return self._fuse_late(fix)
+        return self._fuse_now(fix)
+
+    def _fuse_now(self, fix):
         self._propagate()
         nav = self.sins.state()
         form = self.config.fix_form
@@ -125,9 +153,46 @@ class Estimator:
                 self.fault = False
                 self.sins.correct_inplace(dx[eskf.POS], dx[eskf.VEL], dx[eskf.ATT],
                                           dx[eskf.GYRO_BIAS], dx[eskf.ACCEL_BIAS])
+                self._last_fix_t = fix.t
+                self._checkpoint()
         elif result.reason is Reason.NUMERICAL_FAULT:
             self._numerical_fault(fix.t)
         return self._count(result)
+
+    def _fuse_late(self, fix):
+        """Go back to the last checkpoint before the fix, replay to it, fuse, replay the rest."""
+        times = [c[0] for c in self._checkpoints]
+        i = bisect.bisect_right(times, fix.t) - 1
+        if i < 0:
+            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
+        self._restore(self._checkpoints[i])
+        while len(self._checkpoints) > i + 1:
+            self._checkpoints.pop()
+        samples = [s for s in self._history if s[0] > self.sins.t]
+        k = 0
+        while k < len(samples) and samples[k][0] <= fix.t + self.config.max_fix_age:
+            self._step(*samples[k])
+            k += 1
+        result = self._fuse_now(fix)
+        for sample in samples[k:]:
+            self._step(*sample)
+        return result
+
+    def _checkpoint(self):
+        s = self.sins
+        self._checkpoints.append((s.t, s.snapshot(), self.P.copy(), self._t_cov, self._last_means))
+        horizon = self.config.fusion_horizon
+        # keep one checkpoint at or before the horizon, and the samples after it
+        while len(self._checkpoints) > 1 and self._checkpoints[1][0] <= s.t - horizon:
+            self._checkpoints.popleft()
+        oldest = self._checkpoints[0][0]
+        while self._history and self._history[0][0] <= oldest:
+            self._history.popleft()
+
+    def _restore(self, checkpoint):
+        _, snapshot, P, self._t_cov, self._last_means = checkpoint
+        self.sins.restore_inplace(snapshot)
+        self.P = P.copy()
 
     # -- internals --------------------------------------------------------------------------
 
@@ -148,6 +213,7 @@ class Estimator:
         if T > 0.0:
             self._last_means = (f_ib_n, C_nb)
             self._propagate_over(T, f_ib_n, C_nb)
+            self._checkpoint()
 
     def _propagate_over_gap(self):
         # the pending interval ends at the last integrated sample; the gap runs from there to now

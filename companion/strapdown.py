@@ -233,6 +233,22 @@ class Strapdown:
         self.gyro_bias_b = tuple(float(b + d) for b, d in zip(self.gyro_bias_b, dgyro_bias_b, strict=True))
         self.accel_bias_b = tuple(float(b + d) for b, d in zip(self.accel_bias_b, daccel_bias_b, strict=True))
 
+    _SNAPSHOT_FIELDS = ("t", "lat", "lon", "h", "vn", "ve", "vd", "q0", "q1", "q2", "q3",
+                        "gyro_bias_b", "accel_bias_b", "h_aid", "_prev")
+
+    def snapshot(self):
+        """Everything the next steps depend on, for :meth:`restore_inplace` (a tuple)."""
+        return (tuple(getattr(self, name) for name in self._SNAPSHOT_FIELDS), dict(self.counts),
+                list(self._acc))
+
+    def restore_inplace(self, snapshot):
+        """Go back to a :meth:`snapshot`, in place."""
+        values, counts, acc = snapshot
+        for name, value in zip(self._SNAPSHOT_FIELDS, values, strict=True):
+            setattr(self, name, value)
+        self.counts = dict(counts)
+        self._acc = list(acc)
+
     def take_interval_means(self):
         """Interval since the last call: (T s, mean f_ib_n (3,) m/s^2, mean C_nb (3, 3)); resets the sums.
 

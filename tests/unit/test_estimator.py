@@ -44,6 +44,7 @@ def test_a_50_m_outlier_at_100_m_range_is_gated_and_changes_nothing(rng):
     for k in range(1, 101):  # 10 s of good fixes at 100 m range
         run_imu(est, omega, f, k * 0.1, t0=(k - 1) * 0.1 + 0.005)
         assert est.on_pose_fix(statistical_fix(est.sins.t, lla, C, 100.0, rng)).accepted
+    run_imu(est, omega, f, 10.1, t0=10.005)
     # sd(100 m) = 2 + 0.58 * 10 = 7.8 m; with P_pos below 1 m^2 a 50 m offset gives
     # NIS ~ 50^2 / 7.8^2 ~ 41 against the 0.999 gate of chi2(6), 22.5
     before_nav, before_P = est.nav(), est.P.copy()
@@ -76,14 +77,55 @@ def test_accepted_fixes_pull_the_state_and_shrink_P(rng):
 
 def test_fixes_that_cannot_be_used_are_refused():
     nav, omega, f, C = stationary()
-    est = Estimator(nav, FilterConfig(NOISE, max_fix_age=0.05))
+    est = Estimator(nav, FilterConfig(NOISE, max_fix_age=0.01, fusion_horizon=0.5))
     run_imu(est, omega, f, 1.0)
-    stale = offset_fix(0.5, C, 0.0, 100.0)
-    assert est.on_pose_fix(stale).reason is Reason.STALE
-    bad = offset_fix(1.0, C, math.nan, 100.0)
-    assert est.on_pose_fix(bad).reason is Reason.NON_FINITE
-    assert est.fix_counts[Reason.STALE] == 1 and est.fix_counts[Reason.NON_FINITE] == 1
+    assert est.on_pose_fix(offset_fix(0.4, C, 0.0, 100.0)).reason is Reason.STALE  # beyond the horizon
+    assert est.on_pose_fix(offset_fix(1.02, C, 0.0, 100.0)).reason is Reason.STALE  # from the future
+    assert est.on_pose_fix(offset_fix(1.0, C, math.nan, 100.0)).reason is Reason.NON_FINITE
     assert est.nav().lat == LAT
+    assert est.on_pose_fix(offset_fix(0.9, C, 0.0, 100.0)).accepted
+    # fixes must come in capture order
+    assert est.on_pose_fix(offset_fix(0.8, C, 0.0, 100.0)).reason is Reason.STALE
+    assert est.fix_counts[Reason.STALE] == 3 and est.fix_counts[Reason.NON_FINITE] == 1
+    without_horizon = Estimator(nav, FilterConfig(NOISE, fusion_horizon=0.0))
+    run_imu(without_horizon, omega, f, 1.0)
+    assert without_horizon.on_pose_fix(offset_fix(0.9, C, 0.0, 100.0)).reason is Reason.STALE
+
+
+def test_a_late_fix_gives_the_same_state_as_the_same_fix_on_time(rng):
+    # a moving, biased IMU so that the replay has real work to do
+    from sitl.trajectory import PROFILES, landing_approach
+
+    td = np.array([LAT, LON, H])
+    motion, _ = landing_approach(td, PROFILES["paper"])
+    t = np.arange(0, 701) / 200.0  # fixes up to 3 s, then time for the late ones to arrive
+    omega, f = motion.imu_rates(t)
+    omega, f = (omega + 1e-5).tolist(), (f + 0.01).tolist()
+    lla, v, _, C = motion.truth(t)
+    config = FilterConfig(NOISE, max_fix_age=0.001, fusion_horizon=0.5)
+    on_time = Estimator(NavState(0.0, *lla[0], v[0], frames.q_from_C(C[0])), config)
+    late = Estimator(NavState(0.0, *lla[0], v[0], frames.q_from_C(C[0])), config)
+    fixes = {k: statistical_fix(t[k], lla[k], C[k], 900.0, rng) for k in range(40, 601, 40)}
+    latency = 23  # samples: 115 ms
+    for k in range(t.size):
+        on_time.on_imu(float(t[k]), *omega[k], *f[k])
+        if k in fixes:
+            assert on_time.on_pose_fix(fixes[k]).accepted
+        late.on_imu(float(t[k]), *omega[k], *f[k])
+        if k - latency in fixes:
+            assert late.on_pose_fix(fixes[k - latency]).accepted
+    a, b = on_time.nav(), late.nav()
+    assert (a.t, a.lat, a.lon, a.h) == (b.t, b.lat, b.lon, b.h)  # bit-identical
+    assert np.array_equal(a.v_eb_n, b.v_eb_n) and np.array_equal(a.q_nb, b.q_nb)
+    assert np.array_equal(on_time.P, late.P)
+    assert on_time.sins.counts == late.sins.counts  # replays are not counted twice
+    # and the late one did go back: fusing the fix now instead would give another state
+    now = Estimator(NavState(0.0, *lla[0], v[0], frames.q_from_C(C[0])), FilterConfig(NOISE, max_fix_age=0.2))
+    for k in range(t.size):
+        now.on_imu(float(t[k]), *omega[k], *f[k])
+        if k - latency in fixes:
+            now.on_pose_fix(fixes[k - latency])
+    assert now.nav().lat != a.lat
 
 
 def test_an_imu_gap_grows_the_covariance_over_the_gap():
