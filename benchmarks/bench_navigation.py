@@ -70,7 +70,7 @@ from companion.estimator import Estimator, FilterConfig  # noqa: E402
 from companion.reasons import Reason  # noqa: E402
 from companion.strapdown import NavState, Strapdown  # noqa: E402
 from companion.vision import PoseFix  # noqa: E402
-from sitl.ps_model import table1_sd as ps_sd  # noqa: E402
+from companion.photogrammetry.pose import table1_sd as ps_sd  # noqa: E402
 from sitl.trajectory import Motion, Term  # noqa: E402
 
 RATE_HZ = 200

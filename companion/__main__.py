@@ -4,19 +4,25 @@ Commands
 --------
 ins
     Offline mechanisation of an IMU file (:func:`companion.ins.run_ins`).
+pose
+    One photogrammetric fix from one camera frame (:func:`companion.photogrammetry.pose.
+    process_frame`), printed as one JSON object on stdout.
 
 Exit status: 0 success; 2 usage, configuration, input- or output-file error (a one-line
-message on stderr, no traceback); 130 interrupted. This is the only module that prints for
-the user or calls sys.exit.
+message on stderr, no traceback); 130 interrupted. ``pose`` also exits 1 when the frame gives
+no fix (the JSON status is the reason) and prints its JSON object whatever the outcome.
+This is the only module that prints for the user or calls sys.exit.
 """
 
 import argparse
+import json
 import math
 import sys
 
 from companion.errors import CompanionError
 
 EXIT_OK = 0
+EXIT_REJECTED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
 
@@ -65,6 +71,31 @@ def build_parser():
                      help="longest interval integrated, s; after a longer one the solution "
                           "restarts there without integrating the gap (default: %(default)s)")
     ins.set_defaults(handler=_cmd_ins)
+
+    pose = commands.add_parser(
+        "pose", help="one photogrammetric fix from one camera frame (JSON on stdout)",
+        description="Find the landmarks R, G, B in a frame, solve the camera pose (P3P) and "
+                    "print the body pose in the touchdown NED frame with its covariance as one "
+                    "JSON object: status ('ok' or the rejection reason), detections (raw "
+                    "pixels), pose (x_m, y_m, z_m, roll_deg, pitch_deg, yaw_deg), covariance "
+                    "(6 x 6, x y z roll pitch yaw, m^2 and rad^2), range_m. Exit 0 for a fix, "
+                    "1 for a rejection, 2 for bad input (status 'error').")
+    pose.add_argument("--image", required=True, metavar="FRAME",
+                      help="the camera frame (any format OpenCV reads: PNG, JPEG, ...)")
+    pose.add_argument("--calib", required=True, metavar="CAMERA.yaml",
+                      help="OpenCV calibration file: camera_matrix, distortion_coefficients, "
+                           "image_width, image_height")
+    pose.add_argument("--landmarks", required=True, metavar="LANDMARKS.yaml",
+                      help="landmarks: {R|G|B: {position_m, diameter_m, color}}")
+    pose.add_argument("--mount", metavar="MOUNT.yaml",
+                      help="rpy_deg and r_cb_b_m of the camera on the body (default: zeros)")
+    pose.add_argument("--prior", metavar="PRIOR.yaml",
+                      help="x_m, y_m, z_m, roll_deg, pitch_deg, yaw_deg [, sigma_pos_m, "
+                           "sigma_att_deg]; without it the solution must be unique")
+    pose.add_argument("--covariance", choices=("pixel", "table1"), default="pixel",
+                      help="pixel-noise propagation through P3P, or the paper's Table 1 "
+                           "(default: %(default)s)")
+    pose.set_defaults(handler=_cmd_pose)
     return parser
 
 
@@ -76,6 +107,63 @@ def _cmd_ins(args):
     for line in ins.summary_lines(summary):
         print(f"companion ins: {line}", file=sys.stderr)
     return EXIT_OK
+
+
+def _pose_json(status, fix=None, error=None):
+    out = {"status": status, "detections": {}, "pose": None, "covariance": None,
+           "range_m": None}
+    if error is not None:
+        out["error"] = error
+    if fix is not None:
+        out["detections"] = {k: [float(v[0]), float(v[1])] for k, v in fix.uv_px.items()}
+        if fix.r_bw_w is not None:
+            roll, pitch, yaw = (math.degrees(a) for a in fix.rpy)
+            out["pose"] = {"x_m": float(fix.r_bw_w[0]), "y_m": float(fix.r_bw_w[1]),
+                           "z_m": float(fix.r_bw_w[2]), "roll_deg": roll, "pitch_deg": pitch,
+                           "yaw_deg": yaw}
+            out["covariance"] = [[float(x) for x in row] for row in fix.cov]
+            out["range_m"] = float(fix.range_m)
+    return out
+
+
+def _cmd_pose(args):
+    """Never raises: every outcome is one JSON object on stdout and an exit status."""
+    try:
+        import cv2
+        import numpy as np
+
+        from companion import config
+        from companion.errors import InputFileError
+        from companion.photogrammetry import pose
+        from companion.photogrammetry.camera import Mount
+        from companion.reasons import Reason
+
+        camera = config.load_calibration(args.calib)
+        landmark_map = config.load_landmarks(args.landmarks)
+        mount = config.load_mount(args.mount) if args.mount else Mount()
+        prior = config.load_prior(args.prior) if args.prior else None
+        try:
+            with open(args.image, "rb") as f:
+                raw = f.read()
+        except OSError as exc:
+            raise InputFileError(args.image, f"cannot read: {exc.strerror or exc}") from None
+        # imdecode, not imread: imread logs its own warning on stderr for a bad path
+        image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
+        if image is None:
+            raise InputFileError(args.image, "not an image in a format OpenCV decodes")
+        fix = pose.process_frame(0.0, image, camera, mount, landmark_map, prior,
+                                 covariance=pose.CovarianceMode(args.covariance))
+    except CompanionError as exc:
+        print(json.dumps(_pose_json("error", error=str(exc))))
+        print(f"companion pose: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:  # a bug of ours: still one JSON object and no traceback
+        print(json.dumps(_pose_json("error", error=f"internal error: {type(exc).__name__}: {exc}")))
+        print(f"companion pose: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    ok = fix.reason is Reason.ACCEPTED
+    print(json.dumps(_pose_json("ok" if ok else str(fix.reason), fix)))
+    return EXIT_OK if ok else EXIT_REJECTED
 
 
 def main(argv=None):

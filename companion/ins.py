@@ -36,6 +36,7 @@ import numpy as np
 import yaml
 
 from companion import frames
+from companion.config import number, type_name, vector
 from companion.errors import ConfigError, InputFileError, OutputFileError
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, NavState, Strapdown, VerticalMode
@@ -72,39 +73,6 @@ class InsInit:
         C_nb = frames.C_nb_from_euler(*self.rpy)
         return NavState(float(t), self.lat, self.lon, self.h,
                         np.array(self.v_eb_n, dtype=float), frames.q_from_C(C_nb))
-
-
-def _type_name(value):
-    return "null" if value is None else type(value).__name__
-
-
-def _number(value, path, key):
-    """A finite float from a YAML scalar, or ConfigError naming the key."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        hint = ""
-        if isinstance(value, str):
-            try:
-                float(value)
-            except ValueError:
-                pass
-            else:
-                # PyYAML implements YAML 1.1, where "1e3" (no decimal point) is text
-                hint = " (write exponents with a decimal point, e.g. 1.0e+3, or drop the quotes)"
-        raise ConfigError(path, key, f"expected a number, got {_type_name(value)} {value!r}{hint}")
-    try:
-        x = float(value)
-    except OverflowError:
-        x = math.inf
-    if not math.isfinite(x):
-        raise ConfigError(path, key, f"must be finite, got {value!r}")
-    return x
-
-
-def _vector3(value, path, key, names):
-    if not isinstance(value, list) or len(value) != 3:
-        raise ConfigError(path, key, f"expected a list of 3 numbers [{', '.join(names)}], "
-                                     f"got {_type_name(value)} {value!r}")
-    return tuple(_number(v, path, f"{key}[{i}]") for i, v in enumerate(value))
 
 
 def _check_duplicate_keys(text, path):
@@ -158,7 +126,7 @@ def parse_init(text, path, *, increments):
         raise ConfigError(path, None, f"empty; expected the keys {', '.join(INIT_KEYS)}")
     if not isinstance(data, dict):
         raise ConfigError(path, None, f"expected a mapping of keys {', '.join(INIT_KEYS)}, "
-                                      f"got {_type_name(data)}")
+                                      f"got {type_name(data)}")
     _check_duplicate_keys(text, path)
     unknown = [k for k in data if k not in INIT_KEYS]
     if unknown:
@@ -170,15 +138,15 @@ def parse_init(text, path, *, increments):
             why = " (with increment sensors the first increment starts at t_s)" \
                 if key == "t_s" else ""
             raise ConfigError(path, key, f"missing{why}")
-    lat_deg = _number(data["lat_deg"], path, "lat_deg")
+    lat_deg = number(data["lat_deg"], path, "lat_deg")
     if not -90.0 < lat_deg < 90.0:
         # the NED mechanisation is singular at the poles (tan(lat), 1/cos(lat))
         raise ConfigError(path, "lat_deg", f"must be strictly between -90 and 90, got {lat_deg!r}")
-    lon_deg = _number(data["lon_deg"], path, "lon_deg")
-    h = _number(data["h_m"], path, "h_m")
-    v_eb_n = _vector3(data["v_ned_mps"], path, "v_ned_mps", ("vn", "ve", "vd"))
-    rpy_deg = _vector3(data["rpy_deg"], path, "rpy_deg", ("roll", "pitch", "yaw"))
-    t = _number(data["t_s"], path, "t_s") if "t_s" in data else None
+    lon_deg = number(data["lon_deg"], path, "lon_deg")
+    h = number(data["h_m"], path, "h_m")
+    v_eb_n = vector(data["v_ned_mps"], path, "v_ned_mps", ("vn", "ve", "vd"))
+    rpy_deg = vector(data["rpy_deg"], path, "rpy_deg", ("roll", "pitch", "yaw"))
+    t = number(data["t_s"], path, "t_s") if "t_s" in data else None
     return InsInit(math.radians(lat_deg), math.radians(lon_deg), h, v_eb_n,
                    tuple(math.radians(a) for a in rpy_deg), t)
 

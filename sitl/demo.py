@@ -14,7 +14,7 @@ import numpy as np
 from companion.vision import FixForm
 from sitl import scenario as scenarios
 from sitl.montecarlo import Experiment, run_monte_carlo
-from sitl.ps_model import table1_sd
+from companion.photogrammetry.pose import table1_sd
 
 REPORT_RANGES_M = (1000.0, 800.0, 600.0, 400.0, 200.0, 100.0, 50.0, 10.0)
 

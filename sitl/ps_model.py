@@ -15,7 +15,9 @@ heading                0.0175 deg     0.25 deg    2 deg
 =====================  =============  ==========  ==========
 
 A simulated fix carries the same sd(D) as its covariance, so the filter is told the truth
-about its R. This module is part of the experiment harness: it makes companion's PoseFix.
+about its R. The line itself is the product's (``companion.photogrammetry.pose.table1_sd``, the
+photogrammetry's Table 1 covariance mode); this module is part of the experiment harness and
+makes companion's PoseFix.
 """
 
 import math
@@ -23,14 +25,8 @@ import math
 import numpy as np
 
 from companion import earth, frames
+from companion.photogrammetry.pose import table1_sd
 from companion.vision import PoseFix
-
-
-def table1_sd(range_m):
-    """One-sigma PS errors at range D (m): (horizontal m, height m, roll, pitch, yaw rad)."""
-    steps = max(float(range_m), 0.0) / 10.0
-    return (2.0 + 0.58 * steps, 1.5 + 0.435 * steps, math.radians(0.5 + 0.025 * steps),
-            math.radians(0.1 + 0.014 * steps), math.radians(0.25 + 0.0175 * steps))
 
 
 def statistical_fix(t, lla, C_nb, range_m, rng):

@@ -9,7 +9,7 @@ import scipy.linalg
 from companion import earth, eskf, frames, vision
 from companion.reasons import Reason
 from companion.strapdown import NavState, Strapdown
-from sitl.ps_model import table1_sd
+from companion.photogrammetry.pose import table1_sd
 from sitl.trajectory import Motion, Term
 
 LAT, LON, H = math.radians(55.0), math.radians(37.0), 500.0

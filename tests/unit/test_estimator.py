@@ -10,7 +10,8 @@ from companion.estimator import Estimator, FilterConfig
 from companion.reasons import Reason
 from companion.strapdown import NavState
 from companion.vision import PoseFix
-from sitl.ps_model import statistical_fix, table1_sd
+from companion.photogrammetry.pose import table1_sd
+from sitl.ps_model import statistical_fix
 from sitl.trajectory import Motion
 
 LAT, LON, H = math.radians(55.0), math.radians(37.0), 150.0

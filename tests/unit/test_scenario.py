@@ -7,7 +7,7 @@ import pytest
 
 from companion.errors import ConfigError
 from sitl import scenario
-from sitl.ps_model import table1_sd
+from companion.photogrammetry.pose import table1_sd
 
 
 def test_shipped_scenarios_and_the_papers_reading():

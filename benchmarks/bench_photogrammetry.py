@@ -1,0 +1,193 @@
+"""Photogrammetry benchmark and layout study: detection + pose per 1280 x 720 frame.
+
+Timing (default): frames rendered by ``sitl.camera_model`` along the default approach (default
+camera, mount and landmarks from ``companion/data``), then ``pose.process_frame`` timed with
+``time.perf_counter`` (GC off):
+
+* acquisition: no prior, full-frame search, pixel covariance;
+* tracking: prior 3 m / 0.3 deg off with sigma 5 m / 0.5 deg, windows only;
+* tracking with Table 1 covariance (no numeric Jacobian).
+
+Prints median and p99 ms per frame; asserts nothing.
+
+``--study`` instead flies the 5 deg glide from 1000 m (``sitl.trajectory.landing_approach``,
+the paper's profile with its flare and turbulence attitudes) and prints, per range bin: the
+apparent landmark size and spacing in pixels, the horizontal distance to P3P's danger
+cylinder, the fraction of frames rejected per
+reason, and the empirical sigma of position and attitude next to the pixel covariance's and
+Table 1's. Frames carry read noise (2 DN, seeded). Run from the repo root::
+
+    python benchmarks/bench_photogrammetry.py [--study] [--frames N]
+"""
+
+import argparse
+import collections
+import gc
+import math
+import time
+
+import numpy as np
+
+from companion import config, earth, frames
+from companion.photogrammetry import pose
+from companion.photogrammetry.camera import camera_pose_from_body
+from companion.photogrammetry.landmarks import disc_ellipse
+from sitl.camera_model import Effects, Renderer, landmark_patches
+from sitl import trajectory
+
+LLA0 = np.array([math.radians(55.0), math.radians(37.0), 150.0])
+
+
+def approach():
+    """The default approach (the paper's profile, turbulence on): (Motion, t_touchdown s)."""
+    if hasattr(trajectory, "landing_approach"):
+        return trajectory.landing_approach(LLA0, trajectory.PROFILES["paper"])
+    return trajectory.glide_approach(LLA0), 100.0
+
+
+def setup():
+    cam = config.load_calibration(isolated=False)
+    lm = config.load_landmarks()
+    mount = config.load_mount()
+    patches = landmark_patches(lm.positions_w, [x.diameter_m for x in lm.landmarks],
+                               ("red", "green", "blue"))
+    return cam, lm, mount, patches, Renderer.for_camera(cam)
+
+
+def truth_along(motion, t):
+    lla, _, _, C_nb = motion.truth(np.atleast_1d(t))
+    r = earth.ned_from_lla(lla, LLA0)
+    # the map frame is the touchdown NED: rotate the local-level attitude into it
+    out = []
+    for k in range(len(r)):
+        C_wn = earth.C_en(LLA0[0], LLA0[1]).T @ earth.C_en(lla[k, 0], lla[k, 1])
+        out.append((r[k], C_wn @ C_nb[k]))
+    return out
+
+
+def timing(n_frames):
+    cam, lm, mount, patches, ren = setup()
+    motion, t_td = approach()
+    ts = np.linspace(0.1, 0.9, 8) * t_td
+    imgs = []
+    for r_b, C_wb in truth_along(motion, ts):
+        r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+        imgs.append((ren.render(r_c, C_wc, patches), r_b, C_wb))
+    rows = []
+    for name, kw in (("acquisition (full frame, pixel cov)", dict(prior=False, cov="pixel")),
+                     ("tracking (windows, pixel cov)", dict(prior=True, cov="pixel")),
+                     ("tracking (windows, Table 1 cov)", dict(prior=True, cov="table1")),
+                     ("detection only, full frame", dict(prior=False, cov=None)),
+                     ("detection only, windows", dict(prior=True, cov=None))):
+        times = []
+        gc.disable()
+        for i in range(n_frames):
+            img, r_b, C_wb = imgs[i % len(imgs)]
+            prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
+                np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5)) if kw["prior"] else None
+            t0 = time.perf_counter()
+            if kw["cov"] is None:
+                from companion.photogrammetry.landmarks import detect
+                pred = pose.predict(prior, cam, mount, lm) if prior else None
+                detect(img, cam, lm, pred)
+            else:
+                pose.process_frame(0.0, img, cam, mount, lm, prior,
+                                         covariance=pose.CovarianceMode(kw["cov"]))
+            times.append(time.perf_counter() - t0)
+        gc.enable()
+        ms = np.array(times) * 1e3
+        rows.append((name, np.median(ms), np.percentile(ms, 99)))
+    print(f"photogrammetry per 1280x720 frame, {n_frames} frames each (ms)")
+    print(f"{'':40s} {'median':>8s} {'p99':>8s}")
+    for name, med, p99 in rows:
+        print(f"{name:40s} {med:8.2f} {p99:8.2f}")
+    print("targets: acquisition <= 15 ms, tracking <= 1 ms")
+
+
+def study(step_s):
+    cam, lm, mount, patches, ren = setup()
+    rng = np.random.default_rng(4)
+    motion, t_td = approach()
+    ts = np.arange(0.0, t_td, step_s)
+    centre, radius = lm.circumcircle
+    print(f"camera {cam.width_px}x{cam.height_px}, f {cam.f_px:.1f} px "
+          f"(HFOV {math.degrees(2 * math.atan(cam.width_px / 2 / cam.K[0, 0])):.1f} deg); "
+          f"mount rpy {mount.rpy_deg} deg; discs {lm.landmarks[0].diameter_m} m; "
+          f"circumcircle centre {np.round(centre, 1)} m radius {radius:.1f} m")
+    bins = collections.defaultdict(list)
+    reasons = collections.defaultdict(collections.Counter)
+    first = last = None
+    geo = []
+    for t, (r_b, C_wb) in zip(ts, truth_along(motion, ts), strict=True):
+        r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+        rng_m = pose.range_to_landmarks(r_c, lm)
+        key = int(rng_m // 100) * 100
+        sizes = []
+        for L in lm.landmarks:
+            e = disc_ellipse(r_c, C_wc, L)
+            if e is not None:
+                ax = 4.0 * np.sqrt(np.linalg.eigvalsh(e[1]))[::-1] * cam.f_px
+                sizes.append(ax)
+        uv = cam.project((lm.positions_w - r_c) @ C_wc)
+        geo.append((key, sizes, uv, float(np.linalg.norm(r_c[:2] - centre) - radius)))
+        img = ren.render(r_c, C_wc, patches, Effects(noise_sd=2.0), rng)
+        fix = pose.process_frame(float(t), img, cam, mount, lm)
+        reasons[key][str(fix.reason)] += 1
+        if fix.reason == "accepted":
+            rpy_true = frames.rpy_from_q(frames.q_from_C(C_wb))
+            err = np.concatenate([fix.r_bw_w - r_b, frames.wrap_pi(np.subtract(fix.rpy, rpy_true))])
+            bins[key].append((err, np.sqrt(np.diag(fix.cov))))
+            if first is None:
+                first = (t, rng_m, -r_b[0])
+            last = (t, rng_m, -r_b[0])
+    print("\ngeometry per range bin (range = camera to landmarks' centroid)")
+    print(f"{'range m':>8s} {'R major x minor px':>20s} {'B major x minor px':>20s} "
+          f"{'R-G du px':>10s} {'B-R dv px':>10s} {'to cylinder m':>14s}")
+    seen = set()
+    for key, sizes, uv, dcyl in geo:
+        if key in seen or len(sizes) < 3:
+            continue
+        seen.add(key)
+        print(f"{key:8d} {sizes[0][0]:10.1f} x {sizes[0][1]:5.2f}   {sizes[2][0]:10.1f} x "
+              f"{sizes[2][1]:5.2f}   {uv[1, 0] - uv[0, 0]:10.1f} {uv[0, 1] - uv[2, 1]:10.1f} "
+              f"{dcyl:14.1f}")
+    print("\nper range bin: frames, rejections, empirical sd (north east down m, roll pitch yaw "
+          "deg) / mean pixel-cov sd / Table 1 sd")
+    for key in sorted(reasons):
+        n = sum(reasons[key].values())
+        rej = {r: f"{c / n:.0%}" for r, c in reasons[key].items() if r != "accepted"}
+        line = f"{key:5d}-{key + 100:<5d} n={n:3d} rejected={rej or '-'}"
+        if len(bins[key]) >= 3:
+            e = np.array([b[0] for b in bins[key]])
+            s = np.array([b[1] for b in bins[key]])
+            emp = np.sqrt((e ** 2).mean(0))
+            emp[3:] = np.degrees(emp[3:])
+            prd = s.mean(0)
+            prd[3:] = np.degrees(prd[3:])
+            t1 = np.array(pose.table1_sd(key + 50))
+            t1 = np.array([t1[0], t1[0], t1[1], *np.degrees(t1[2:])])
+            f = " ".join(f"{x:.3g}" for x in emp)
+            g = " ".join(f"{x:.3g}" for x in prd)
+            h = " ".join(f"{x:.3g}" for x in t1)
+            line += f"\n            emp [{f}]\n            pix [{g}]\n            T1  [{h}]"
+        print(line)
+    if first:
+        print(f"\nfirst fix t={first[0]:.1f} s range {first[1]:.0f} m ({first[2]:.0f} m before "
+              f"touchdown); last fix t={last[0]:.1f} s range {last[1]:.0f} m "
+              f"({last[2]:.1f} m before touchdown)")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--study", action="store_true")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--step-s", type=float, default=0.5, help="study: seconds between frames")
+    args = ap.parse_args()
+    if args.study:
+        study(args.step_s)
+    else:
+        timing(args.frames)
+
+
+if __name__ == "__main__":
+    main()

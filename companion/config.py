@@ -1,0 +1,438 @@
+"""Settings files -> frozen values, validated; every problem is a ConfigError naming file and key.
+
+Sections (the service config of a later issue adds its own below, reusing the same helpers):
+
+* **landmark map** (``landmarks.yaml``)::
+
+      landmarks:
+        R: {position_m: [n, e, d], diameter_m: 15.0, color: red}
+        G: {position_m: [n, e, d], diameter_m: 15.0, color: green}
+        B: {position_m: [n, e, d], diameter_m: 15.0, color: {h: [100, 130], s: [90, 255], v: [40, 255]}}
+
+  positions in the touchdown frame (NED metres about the touchdown point); ``color`` is
+  ``red``/``green``/``blue`` or an HSV box in OpenCV units (H 0-179, S and V 0-255; h lo > hi
+  wraps through 0). Three distinct, non-collinear, non-overlapping discs of diameter > 0.
+* **camera mount** (``mount.yaml``, or the same keys inline in the service config):
+  ``rpy_deg: [r, p, y]`` (all zeros: optical axis along body x, image right along body y,
+  image down along body z; ``[0, -5, 0]`` is tilted 5 deg down) and ``r_cb_b_m: [x, y, z]``,
+  the camera relative to the IMU in body axes, m.
+* **camera calibration**: the file OpenCV's calibration tools write (``camera_matrix``,
+  ``distortion_coefficients``, ``image_width``, ``image_height``), read with
+  ``cv2.FileStorage`` - never PyYAML, which cannot read ``!!opencv-matrix``. FileStorage
+  raises ``SystemError`` or ``cv2.error`` on malformed text, keeps the first of two equal keys
+  silently, and its parser is C++ fed with user files, so the text is pre-checked (size,
+  encoding, format header, duplicate top-level keys) and parsed in a child process
+  (``isolated=True``, the default): a crash there is a ConfigError, not a dead service.
+* **pose prior** (``companion pose --prior``): ``x_m, y_m, z_m`` (touchdown NED),
+  ``roll_deg, pitch_deg, yaw_deg`` and optional ``sigma_pos_m`` (default 30), ``sigma_att_deg``
+  (default 5).
+
+Default files ship in ``companion/data/`` (:data:`DATA_DIR`).
+"""
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from companion import frames
+from companion.errors import ConfigError
+from companion.photogrammetry.camera import Camera, Mount
+from companion.photogrammetry.landmarks import NAMED_COLORS, ColorRange, Landmark, LandmarkMap
+from companion.photogrammetry.pose import Prior
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+DEFAULT_LANDMARKS = DATA_DIR / "landmarks.yaml"
+DEFAULT_MOUNT = DATA_DIR / "mount.yaml"
+DEFAULT_CALIBRATION = DATA_DIR / "camera.yaml"
+
+
+# -- shared helpers -------------------------------------------------------------------------------
+
+def type_name(value):
+    return "null" if value is None else type(value).__name__
+
+
+def number(value, path, key):
+    """A finite float from a YAML scalar, or ConfigError naming the key."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+            except ValueError:
+                pass
+            else:
+                # PyYAML implements YAML 1.1, where "1e3" (no decimal point) is text
+                hint = " (write exponents with a decimal point, e.g. 1.0e+3, or drop the quotes)"
+        raise ConfigError(path, key, f"expected a number, got {type_name(value)} {value!r}{hint}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise ConfigError(path, key, f"must be finite, got {value!r}")
+    return x
+
+
+def vector(value, path, key, names):
+    if not isinstance(value, list) or len(value) != len(names):
+        raise ConfigError(path, key, f"expected a list of {len(names)} numbers "
+                                     f"[{', '.join(names)}], got {type_name(value)} {value!r}")
+    return tuple(number(v, path, f"{key}[{i}]") for i, v in enumerate(value))
+
+
+def _mapping(value, path, key, allowed, required=()):
+    if not isinstance(value, dict):
+        raise ConfigError(path, key, f"expected a mapping with keys {', '.join(allowed)}, "
+                                     f"got {type_name(value)}")
+    for k in value:
+        if k not in allowed:
+            raise ConfigError(path, _join(key, k), f"unknown key; allowed: {', '.join(allowed)}")
+    for k in required:
+        if k not in value:
+            raise ConfigError(path, _join(key, k), "missing")
+    return value
+
+
+def _join(prefix, key):
+    return str(key) if not prefix else f"{prefix}.{key}"
+
+
+def _duplicates(node, path, prefix=""):
+    """Raise on a key given twice anywhere in a composed YAML node graph."""
+    if isinstance(node, yaml.MappingNode):
+        seen = {}
+        for k, v in node.value:
+            if isinstance(k, yaml.ScalarNode):
+                line = k.start_mark.line + 1
+                if k.value in seen:
+                    raise ConfigError(path, _join(prefix, k.value),
+                                      f"given twice (lines {seen[k.value]} and {line})")
+                seen[k.value] = line
+                _duplicates(v, path, _join(prefix, k.value))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _duplicates(v, path, f"{prefix}[{i}]")
+
+
+def read_yaml(path):
+    """Load a YAML settings file: a mapping, no duplicate keys; else ConfigError."""
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            text = f.read()
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ConfigError(path, None, f"cannot read: {why}") from None
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(path, None, f"not valid YAML{where}: "
+                                      f"{getattr(exc, 'problem', None) or exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(path, None, f"expected a mapping, got {type_name(data)}")
+    _duplicates(node, path)
+    return data
+
+
+# -- landmark map ---------------------------------------------------------------------------------
+
+LANDMARK_NAMES = ("R", "G", "B")
+_LANDMARK_KEYS = ("position_m", "diameter_m", "color")
+
+
+def _color(value, path, key):
+    if isinstance(value, str):
+        if value not in NAMED_COLORS:
+            raise ConfigError(path, key, f"unknown colour {value!r}; use one of "
+                                         f"{', '.join(NAMED_COLORS)} or {{h: [lo, hi], s: ..., v: ...}}")
+        return NAMED_COLORS[value]
+    _mapping(value, path, key, ("h", "s", "v"), ("h", "s", "v"))
+    out = {}
+    for ch, top in (("h", 179), ("s", 255), ("v", 255)):
+        pair = value[ch]
+        k = _join(key, ch)
+        if (not isinstance(pair, list) or len(pair) != 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in pair)):
+            raise ConfigError(path, k, f"expected [lo, hi] integers, got {pair!r}")
+        if not all(0 <= x <= top for x in pair):
+            raise ConfigError(path, k, f"values must be within 0..{top}, got {pair!r}")
+        if ch != "h" and pair[0] > pair[1]:
+            raise ConfigError(path, k, f"lo must not exceed hi (only hue wraps), got {pair!r}")
+        out[ch] = tuple(pair)
+    return ColorRange(out["h"], out["s"], out["v"])
+
+
+def parse_landmarks(data, path, prefix="landmarks"):
+    """LandmarkMap from the mapping under ``landmarks`` (data is that mapping's value)."""
+    _mapping(data, path, prefix, LANDMARK_NAMES, LANDMARK_NAMES)
+    lms = []
+    for name in LANDMARK_NAMES:
+        key = _join(prefix, name)
+        entry = _mapping(data[name], path, key, _LANDMARK_KEYS, _LANDMARK_KEYS)
+        pos = np.array(vector(entry["position_m"], path, _join(key, "position_m"), "ned"))
+        diam = number(entry["diameter_m"], path, _join(key, "diameter_m"))
+        if not diam > 0.0:
+            raise ConfigError(path, _join(key, "diameter_m"), f"must be > 0, got {diam!r}")
+        lms.append(Landmark(name, pos, diam, _color(entry["color"], path, _join(key, "color"))))
+    for a in range(3):
+        for b in range(a + 1, 3):
+            la, lb = lms[a], lms[b]
+            gap = float(np.linalg.norm(la.position_w - lb.position_w))
+            if gap <= 0.5 * (la.diameter_m + lb.diameter_m):
+                raise ConfigError(path, _join(prefix, lb.name),
+                                  f"overlaps {la.name}: centres {gap:.3g} m apart, discs "
+                                  f"{la.diameter_m:g} and {lb.diameter_m:g} m across")
+    p = np.array([lm.position_w for lm in lms])
+    cross = np.linalg.norm(np.cross(p[1] - p[0], p[2] - p[0]))
+    longest = max(np.linalg.norm(p[i] - p[j]) for i, j in ((0, 1), (1, 2), (0, 2)))
+    # sine of the smallest possible angle, roughly: below 0.05 (3 deg) P3P has no geometry
+    if cross / longest ** 2 < 0.05:
+        raise ConfigError(path, prefix, "the three landmarks are (nearly) collinear: "
+                                        "P3P needs a triangle")
+    return LandmarkMap(tuple(lms))
+
+
+def load_landmarks(path=DEFAULT_LANDMARKS):
+    """Read a landmarks.yaml (see the module docstring) into a LandmarkMap."""
+    data = read_yaml(path)
+    _mapping(data, path, "", ("landmarks",), ("landmarks",))
+    return parse_landmarks(data["landmarks"], path)
+
+
+# -- camera mount ---------------------------------------------------------------------------------
+
+MOUNT_KEYS = ("rpy_deg", "r_cb_b_m")
+
+
+def parse_mount(data, path, prefix=""):
+    """Mount from a mapping with ``rpy_deg`` and ``r_cb_b_m`` (both optional, default zeros)."""
+    _mapping(data, path, prefix or None, MOUNT_KEYS)
+    rpy = vector(data.get("rpy_deg", [0.0, 0.0, 0.0]), path, _join(prefix, "rpy_deg"),
+                  ("roll", "pitch", "yaw"))
+    r = vector(data.get("r_cb_b_m", [0.0, 0.0, 0.0]), path, _join(prefix, "r_cb_b_m"), "xyz")
+    for i, a in enumerate(rpy[:2]):
+        if abs(a) > 90.0:
+            raise ConfigError(path, _join(prefix, f"rpy_deg[{i}]"),
+                              f"must be within +-90 deg, got {a!r}")
+    return Mount(rpy, np.array(r))
+
+
+def load_mount(path=DEFAULT_MOUNT):
+    """Read a mount.yaml into a Mount."""
+    return parse_mount(read_yaml(path), path)
+
+
+# -- camera calibration (cv2.FileStorage) ---------------------------------------------------------
+
+CALIBRATION_KEYS = ("camera_matrix", "distortion_coefficients", "image_width", "image_height")
+_MAX_CALIBRATION_BYTES = 1 << 20
+
+
+def filestorage_keys(path, keys):
+    """What cv2.FileStorage finds under each key of a file: a dict key -> {"kind": "missing" |
+    "number" | "string" | "matrix" | "bad", ...}, or {"__error__": message}. Never raises.
+    Runs in the child process of :func:`load_calibration` (JSON-serialisable result)."""
+    import cv2
+
+    out = {}
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        if not fs.isOpened():
+            return {"__error__": "OpenCV cannot open it"}
+        for key in keys:
+            node = fs.getNode(key)
+            if node.empty() or node.isNone():
+                out[key] = {"kind": "missing"}
+            elif node.isInt() or node.isReal():
+                out[key] = {"kind": "number", "value": node.real(), "int": bool(node.isInt())}
+            elif node.isString():
+                out[key] = {"kind": "string", "value": node.string()[:80]}
+            elif node.isMap():
+                try:
+                    m = node.mat()
+                except Exception as exc:  # cv2.error, SystemError: OpenCV's own words
+                    out[key] = {"kind": "bad", "value": _last_line(exc)}
+                    continue
+                if m is None:
+                    out[key] = {"kind": "bad", "value": "not an opencv-matrix"}
+                else:
+                    out[key] = {"kind": "matrix", "shape": list(m.shape),
+                                "value": [float(x) for x in m.reshape(-1)]}
+            else:
+                out[key] = {"kind": "bad", "value": "a sequence, not an opencv-matrix or number"}
+        fs.release()
+    except Exception as exc:  # FileStorage raises SystemError on unparsable text
+        return {"__error__": _last_line(exc)}
+    return out
+
+
+def _last_line(exc):
+    cause = exc.__cause__ or exc
+    lines = str(cause).strip().splitlines() or [type(cause).__name__]
+    return lines[-1][:300]
+
+
+_CHILD = ("import json, sys\n"
+          "from companion.config import filestorage_keys\n"
+          "print(json.dumps(filestorage_keys(sys.argv[1], sys.argv[2:])))\n")
+
+
+def _precheck_calibration(path):
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            raw = f.read(_MAX_CALIBRATION_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(path, None, f"cannot read: {exc.strerror or exc}") from None
+    if size > _MAX_CALIBRATION_BYTES:
+        raise ConfigError(path, None, f"too large for a calibration file ({size} bytes)")
+    if b"\x00" in raw:
+        raise ConfigError(path, None, "binary data (NUL bytes); expected an OpenCV YAML, "
+                                      "XML or JSON calibration file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, None, f"not UTF-8 text: {exc}") from None
+    head = text.lstrip("\ufeff \t\r\n")
+    if not (head.startswith("%YAML") or head.startswith("<?xml") or head.startswith("{")):
+        raise ConfigError(path, None, "not an OpenCV FileStorage file: expected a '%YAML:1.0' "
+                                      "header (or XML / JSON), as cv2.FileStorage writes")
+    if head.startswith("%YAML"):
+        seen = {}
+        for i, line in enumerate(text.splitlines(), 1):
+            m = re.match(r"([A-Za-z_][\w-]*)\s*:", line)
+            if m:
+                if m.group(1) in seen:
+                    raise ConfigError(path, m.group(1),
+                                      f"given twice (lines {seen[m.group(1)]} and {i})")
+                seen[m.group(1)] = i
+
+
+def _read_filestorage(path, keys, isolated):
+    if not isolated:
+        return filestorage_keys(path, keys)
+    try:
+        # the child must import this very package, installed or not
+        root = str(Path(__file__).resolve().parent.parent)
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        res = subprocess.run([sys.executable, "-c", _CHILD, str(path), *keys],
+                             capture_output=True, text=True, timeout=30, env=env)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise ConfigError(path, None, f"cannot run the OpenCV reader: {exc}") from None
+    if res.returncode < 0:
+        raise ConfigError(path, None, f"OpenCV crashed reading the file (signal {-res.returncode})")
+    try:
+        return json.loads(res.stdout.strip().splitlines()[-1])
+    except (json.JSONDecodeError, IndexError):
+        tail = (res.stderr.strip().splitlines() or ["no output"])[-1]
+        raise ConfigError(path, None, f"OpenCV reader failed: {tail}") from None
+
+
+def load_calibration(path=DEFAULT_CALIBRATION, *, isolated=True):
+    """Read an OpenCV calibration file into a :class:`~companion.photogrammetry.camera.Camera`.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    isolated : bool
+        Parse in a child process (default), so that a crash of OpenCV's parser is a
+        ConfigError; False parses in this process (still pre-checked, ~100x faster).
+
+    Raises
+    ------
+    ConfigError
+        Unreadable, not a FileStorage file, a key missing, duplicated, mistyped, of the wrong
+        shape, non-finite or out of range (focal lengths > 0, principal point inside the
+        image, 4/5/8/12/14 distortion coefficients).
+    """
+    _precheck_calibration(path)
+    got = _read_filestorage(path, CALIBRATION_KEYS, isolated)
+    if "__error__" in got:
+        raise ConfigError(path, None, f"OpenCV cannot parse it: {got['__error__']}")
+
+    def need(key, kind):
+        entry = got.get(key, {"kind": "missing"})
+        if entry["kind"] == "missing":
+            raise ConfigError(path, key, "missing")
+        if entry["kind"] == "bad":
+            raise ConfigError(path, key, f"unreadable: {entry['value']}")
+        if entry["kind"] != kind:
+            what = "an opencv-matrix" if kind == "matrix" else "a number"
+            raise ConfigError(path, key, f"expected {what}, got a {entry['kind']}")
+        return entry
+
+    size = []
+    for key in ("image_width", "image_height"):
+        e = need(key, "number")
+        v = e["value"]
+        if not e["int"] or not 1 <= v <= 100_000:
+            raise ConfigError(path, key, f"expected a positive integer (pixels), got {v!r}")
+        size.append(int(v))
+    e = need("camera_matrix", "matrix")
+    if e["shape"] != [3, 3]:
+        raise ConfigError(path, "camera_matrix", f"expected 3 x 3, got {e['shape']}")
+    K = np.array(e["value"], dtype=float).reshape(3, 3)
+    if not np.isfinite(K).all():
+        raise ConfigError(path, "camera_matrix", "must be finite")
+    if not (K[0, 0] > 0.0 and K[1, 1] > 0.0):
+        raise ConfigError(path, "camera_matrix", f"focal lengths must be > 0, got "
+                                                 f"fx={K[0, 0]!r}, fy={K[1, 1]!r}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
+        raise ConfigError(path, "camera_matrix", "expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    if not (0.0 <= K[0, 2] <= size[0] and 0.0 <= K[1, 2] <= size[1]):
+        raise ConfigError(path, "camera_matrix", f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) "
+                                                 f"outside the {size[0]} x {size[1]} image")
+    e = need("distortion_coefficients", "matrix")
+    dist = np.array(e["value"], dtype=float)
+    if dist.size not in (4, 5, 8, 12, 14) or 1 not in e["shape"][:2]:
+        raise ConfigError(path, "distortion_coefficients",
+                          f"expected a vector of 4, 5, 8, 12 or 14 coefficients, got {e['shape']}")
+    if not np.isfinite(dist).all():
+        raise ConfigError(path, "distortion_coefficients", "must be finite")
+    return Camera(K, dist, size[0], size[1])
+
+
+def write_calibration(path, camera):
+    """Write a Camera as an OpenCV calibration file (cv2.FileStorage, YAML)."""
+    import cv2
+
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    try:
+        fs.write("image_width", int(camera.width_px))
+        fs.write("image_height", int(camera.height_px))
+        fs.write("camera_matrix", np.asarray(camera.K, dtype=float))
+        fs.write("distortion_coefficients", np.asarray(camera.dist, dtype=float).reshape(1, -1))
+    finally:
+        fs.release()
+
+
+# -- pose prior -----------------------------------------------------------------------------------
+
+PRIOR_KEYS = ("x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "sigma_pos_m",
+              "sigma_att_deg")
+
+
+def load_prior(path):
+    """Read a PRIOR.yaml (the body pose in the touchdown frame, with optional sigmas)."""
+    data = read_yaml(path)
+    _mapping(data, path, None, PRIOR_KEYS, PRIOR_KEYS[:6])
+    v = {k: number(data[k], path, k) for k in PRIOR_KEYS if k in data}
+    for k, default in (("sigma_pos_m", 30.0), ("sigma_att_deg", 5.0)):
+        v.setdefault(k, default)
+        if not v[k] > 0.0:
+            raise ConfigError(path, k, f"must be > 0, got {v[k]!r}")
+    C_wb = frames.C_nb_from_euler(*(math.radians(v[k]) for k in ("roll_deg", "pitch_deg",
+                                                                  "yaw_deg")))
+    return Prior(np.array([v["x_m"], v["y_m"], v["z_m"]]), C_wb, v["sigma_pos_m"],
+                 math.radians(v["sigma_att_deg"]))

@@ -1,0 +1,514 @@
+"""Finding the landmarks R, G, B in a BGR frame: colour classes, components, sub-pixel centroids.
+
+The landmarks are flat painted discs on the ground (map frame w, NED about the touchdown point).
+Seen from a glide slope a disc is a flat ellipse: 10 m at 1 km and 5 deg is ~18 x 1.5 px with the
+default camera, so every step is written for blobs of a few pixels.
+
+Pipeline (:func:`detect`)
+-------------------------
+1. **Image check**: 8-bit, 3 channels, the calibrated size, not black, not blown out
+   (else ``bad_image``).
+2. **Colour classes**: one HSV conversion; per landmark ``cv2.inRange`` on its hue/saturation/
+   value box (hue boxes with lo > hi wrap through 0, as red needs). Hue and saturation do not
+   change with exposure, so a 3x exposure change keeps the classes. The classes are packed as
+   bits into one label image (no morphology: it would erase a 1.5-px-tall disc).
+3. **One connected-components pass** over the packed image (``connectedComponentsWithStats``).
+4. **Sub-pixel centroid** of each candidate in a window around its box: weights are the pixel
+   chroma (max - min of B, G, R) above the local background for pixels of the right hue, so the
+   partly covered edge pixels count by how much of them the disc covers (area averaging). The
+   weighted second moments give the blob's axes; the centroid's sigma comes from the background
+   noise propagated through the centroid formula.
+5. **Identification**: one candidate per colour. With a :class:`Prediction` (from the prior
+   pose) candidates must lie in the search window and match the expected apparent area; the
+   nearest wins unless a second one is as good (``landmark_ambiguous``). Without one, the three
+   discs must look alike for their size: the combination with the most consistent apparent
+   size per metre of diameter wins, unless the runner-up is within a factor 1.5.
+
+With a prediction whose windows are small, only the windows are searched (tracking, ~1 ms).
+
+The centroid of a perspective image of a disc is not the image of the disc's centre; the bias
+is computed from the disc's image conic (:func:`disc_ellipse`) and removed in
+:mod:`companion.photogrammetry.pose`, where the pose is known.
+
+Rejection reasons (:class:`~companion.reasons.Reason`, the wire strings in parentheses), per
+landmark, and for the frame the first in this order: ``bad_image``, ``out_of_frame``
+(predicted outside the frame, or the chosen blob touches the border), ``too_small`` (a blob,
+or the prediction, below ``min_area_px`` or thinner than ``min_minor_px``),
+``landmark_ambiguous`` (two or more equally good blobs), ``landmark_missing`` (nothing of
+that colour).
+"""
+
+import dataclasses
+import itertools
+import math
+
+import cv2
+import numpy as np
+
+from companion.reasons import Reason
+
+
+# -- map ------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ColorRange:
+    """An HSV box in OpenCV units (H 0-179, S and V 0-255); ``h[0] > h[1]`` wraps through 0."""
+
+    h: tuple
+    s: tuple = (90, 255)
+    v: tuple = (40, 255)
+
+    def hue_contains(self, hue, margin=0):
+        """Boolean mask of hue values (any shape, OpenCV units) inside the hue box +- margin."""
+        lo, hi = self.h[0] - margin, self.h[1] + margin
+        if self.h[0] <= self.h[1]:
+            return (hue >= lo) & (hue <= hi)
+        return (hue >= lo % 180) | (hue <= hi)
+
+
+NAMED_COLORS = {
+    "red": ColorRange((170, 8)),
+    "green": ColorRange((40, 85)),
+    "blue": ColorRange((100, 130)),
+}
+
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class Landmark:
+    """A flat disc on the ground. position_w (3,) m in the map frame; diameter_m > 0."""
+
+    name: str
+    position_w: np.ndarray
+    diameter_m: float
+    color: ColorRange
+
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class LandmarkMap:
+    """The three landmarks, in the order R, G, B (see :mod:`companion.config` for the file)."""
+
+    landmarks: tuple
+
+    @property
+    def names(self):
+        return tuple(lm.name for lm in self.landmarks)
+
+    @property
+    def positions_w(self):
+        """(3, 3) m, one row per landmark, map frame."""
+        return np.array([lm.position_w for lm in self.landmarks], dtype=float)
+
+    @property
+    def circumcircle(self):
+        """Horizontal circle through the three landmarks: (centre north-east (2,) m, radius m).
+
+        The vertical cylinder on it is P3P's danger cylinder: a camera on it sees a degenerate
+        configuration (solutions merge, the Jacobian is singular)."""
+        p = self.positions_w[:, :2]
+        a, b, c = p
+        d = 2.0 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]))
+        sq = (p ** 2).sum(1)
+        ux = (sq[0] * (b[1] - c[1]) + sq[1] * (c[1] - a[1]) + sq[2] * (a[1] - b[1])) / d
+        uy = (sq[0] * (c[0] - b[0]) + sq[1] * (a[0] - c[0]) + sq[2] * (b[0] - a[0])) / d
+        centre = np.array([ux, uy])
+        return centre, float(np.linalg.norm(a - centre))
+
+
+# -- geometry of a disc's image ---------------------------------------------------------------------
+
+def disc_ellipse(r_cw_w, C_wc, landmark):
+    """The image of a horizontal disc in undistorted normalised coordinates.
+
+    r_cw_w: (3,) camera position, m, map frame; C_wc: (3, 3) camera-to-map DCM.
+    Returns (centroid (2,), second moments (2, 2), centre (2,)): the area centroid of the
+    image ellipse, its second-moment matrix (a uniform ellipse of semi-axes a, b has
+    eigenvalues a^2/4, b^2/4), and the projection of the disc's centre; or None when the disc
+    does not image to an ellipse (it crosses the camera's plane or lies behind it).
+
+    The disc lies in the plane ``d = const`` through its centre; the plane-to-image homography
+    H maps the circle's conic Q to ``H^-T Q H^-1`` (Hartley & Zisserman sec. 2.2.3), whose
+    centre is the area centroid - not the image of the disc's centre.
+    """
+    C_cw = C_wc.T
+    p = np.asarray(landmark.position_w, dtype=float)
+    # x_c ~ C_cw ([n, e, d] - r_c) with [n, e] = p[:2] + [x, y] on the disc plane
+    H = np.column_stack([C_cw[:, 0], C_cw[:, 1], C_cw @ (p - r_cw_w)])
+    rad = 0.5 * landmark.diameter_m
+    Q = np.diag([1.0, 1.0, -rad * rad])
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    Cq = Hi.T @ Q @ Hi
+    A, b, c = Cq[:2, :2], Cq[:2, 2], Cq[2, 2]
+    det = A[0, 0] * A[1, 1] - A[0, 1] ** 2
+    if not det > 0.0 or H[2, 2] <= 0.0:
+        return None
+    if A[0, 0] < 0.0:
+        A, b, c = -A, -b, -c
+    x0 = -np.linalg.solve(A, b)
+    k = float(x0 @ A @ x0 - c)
+    if not k > 0.0:
+        return None
+    M = np.linalg.inv(A / k) / 4.0
+    return x0, M, H[:2, 2] / H[2, 2]
+
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class Prediction:
+    """Where the landmarks should appear, from a prior pose (see ``pose.predict``).
+
+    uv_px (3, 2) predicted centroids, raw pixels; half_px (3, 2) search half-widths (u, v);
+    area_px (3,) expected blob areas; in_frame (3,) bool: the predicted blob lies inside the
+    image. Rows in the map's order.
+    """
+
+    uv_px: np.ndarray
+    half_px: np.ndarray
+    area_px: np.ndarray
+    in_frame: np.ndarray
+
+
+# -- detections -------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class Detection:
+    """One landmark found in a frame.
+
+    uv_px (2,) sub-pixel centroid, raw image pixels (pixel centres at integers); sigma_px (2,)
+    its one-sigma in u and v; area_px the blob's area in full-pixel equivalents; axes_px (2,)
+    major and minor axis lengths (full, px) from the second moments; touches_border: the
+    blob's window reaches the image edge.
+    """
+
+    name: str
+    uv_px: np.ndarray
+    sigma_px: np.ndarray
+    area_px: float
+    axes_px: np.ndarray
+    touches_border: bool = False
+
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class DetectionResult:
+    """reason (Reason.ACCEPTED when all three are found); detections: name -> Detection for the
+    landmarks found; per_landmark: name -> Reason for each landmark (ACCEPTED if found);
+    windowed: True if only the prediction's windows were searched."""
+
+    reason: Reason
+    detections: dict
+    per_landmark: dict
+    windowed: bool = False
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DetectorConfig:
+    """Detector thresholds.
+
+    min_area_px: smallest blob (full-pixel equivalents) that gives a usable centroid;
+    min_minor_px: thinnest blob (minor axis, px): a sliver under ~1 px spreads its edge over
+    rows the colour classes miss, and its centroid along the sliver biases by pixels;
+    area_ratio: accepted measured/expected area range when a prediction is given;
+    ambiguity_ratio: a runner-up within this factor of the best score makes a colour ambiguous;
+    window_max_frac: windows larger than this fraction of the frame mean a full-frame search;
+    dark_v, bright_frac: a frame whose median V is below dark_v, or with more than bright_frac
+    of its pixels saturated in all channels, is bad_image; sigma_floor_px: centroid sigma floor
+    (model error of area averaging and the residual of the perspective correction);
+    hue_margin: extra hue around the class box when weighting edge pixels; extra_sd_px: added
+    in quadrature to every centroid sigma for what the noise model does not see - set it for
+    compressed video (JPEG's 4:2:0 chroma subsampling moves colour centroids by 0.1-1 px;
+    0.4 px covers quality 85 in docs/photogrammetry.md).
+    """
+
+    min_area_px: float = 2.0
+    min_minor_px: float = 0.8
+    area_ratio: tuple = (0.25, 4.0)
+    ambiguity_ratio: float = 1.5
+    window_max_frac: float = 0.25
+    dark_v: float = 12.0
+    bright_frac: float = 0.5
+    sigma_floor_px: float = 0.05
+    extra_sd_px: float = 0.0
+    hue_margin: int = 8
+    max_candidates: int = 6
+
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
+_KERNEL_GATE = np.ones((3, 7), np.uint8)
+_REASON_ORDER = (Reason.OUT_OF_FRAME, Reason.TOO_SMALL, Reason.LANDMARK_AMBIGUOUS,
+                 Reason.LANDMARK_MISSING)
+
+
+def check_image(image, camera, config=DetectorConfig()):
+    """None if the frame is usable, else the Reason (bad_image). image: (H, W, 3) uint8 BGR."""
+    if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3
+            or image.shape[2] != 3 or image.shape[:2] != (camera.height_px, camera.width_px)):
+        return Reason.BAD_IMAGE
+    sample = image[::16, ::16]
+    v = sample.max(axis=2)
+    if float(np.median(v)) < config.dark_v:
+        return Reason.BAD_IMAGE
+    if float((sample.min(axis=2) >= 250).mean()) > config.bright_frac:
+        return Reason.BAD_IMAGE
+    return None
+
+
+def _in_range(hsv, color):
+    s, v = color.s, color.v
+    if color.h[0] <= color.h[1]:
+        return cv2.inRange(hsv, (color.h[0], s[0], v[0]), (color.h[1], s[1], v[1]))
+    return cv2.bitwise_or(cv2.inRange(hsv, (color.h[0], s[0], v[0]), (179, s[1], v[1])),
+                          cv2.inRange(hsv, (0, s[0], v[0]), (color.h[1], s[1], v[1])))
+
+
+@dataclasses.dataclass(slots=True)
+class _Candidate:
+    uv: np.ndarray
+    sigma: np.ndarray
+    area: float
+    axes: np.ndarray
+    border: bool
+
+
+def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
+    """Weighted centroid and moments of one component. box: (x, y, w, h) in the array's pixels;
+    origin: (x0, y0) of the array in the frame; full_shape: (H, W) of the frame.
+
+    Weights are the covered fraction of each pixel, estimated by projecting its colour minus
+    the local background onto (paint - background), which is exact for a linear mix
+    ``(1 - a) ground + a paint``; a chroma or saturation weight is not (blue paint on a
+    brownish ground first *loses* chroma as it covers a pixel). The paint colour is the median
+    of the component's own pixels, the background the median of the window's outer ring.
+    """
+    x, y, w, h = box
+    pad = 4
+    x0, y0 = max(x - pad, 0), max(y - pad, 0)
+    x1, y1 = min(x + w + pad, bgr.shape[1]), min(y + h + pad, bgr.shape[0])
+    sub = bgr[y0:y1, x0:x1].astype(np.float32)
+    lab = labels[y0:y1, x0:x1]
+    own = (lab == label) & ((classes[y0:y1, x0:x1] & bit) > 0)
+    ring = np.ones(own.shape, bool)
+    ring[1:-1, 1:-1] = False
+    ring &= lab == 0
+    if not ring.any():
+        return None
+    # background: a plane per channel fitted to the ring (the ground under a wide blob changes
+    # colour along it; a single median would bias the centroid by the trend)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    xc, yc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
+    A = np.column_stack([np.ones(int(ring.sum())), xx[ring] - xc, yy[ring] - yc])
+    coef, *_ = np.linalg.lstsq(A, sub[ring].astype(np.float64), rcond=None)
+    bg_img = coef[0] + (xx - xc)[..., None] * coef[1] + (yy - yc)[..., None] * coef[2]
+    bg = coef[0]
+    paint = np.median(sub[own] - bg_img[own], axis=0) + bg
+    dirn = paint - bg
+    # project on the chromatic part of (paint - bg) only: ground texture and exposure gradients
+    # are mostly changes of brightness, along (1, 1, 1), and would bias the centroid
+    proj = dirn - dirn.mean()
+    nn = float(dirn @ proj)
+    if nn < 25.0:  # paint colour within ~5 DN of the ground's: no contrast to measure
+        return None
+    cov = (sub - bg_img) @ (proj / nn)
+    gate = cv2.dilate(own.view(np.uint8), _KERNEL_GATE).view(bool)
+    gate &= (lab == 0) | (lab == label)
+    wgt = np.where(gate, cov, 0.0)
+    W = float(wgt.sum())
+    if W <= 0.0:
+        return None
+    u = float((wgt * xx).sum() / W)
+    v = float((wgt * yy).sum() / W)
+    du, dv = xx - u, yy - v
+    m = np.array([[(wgt * du * du).sum(), (wgt * du * dv).sum()],
+                  [0.0, (wgt * dv * dv).sum()]]) / W
+    m[1, 0] = m[0, 1]
+    # a pixel's own extent adds 1/12 px^2 to each axis of the sampled moments
+    lam = np.clip(np.linalg.eigvalsh(m) - 1.0 / 12.0, 0.0, None)
+    axes = 4.0 * np.sqrt(lam[::-1])
+    # noise of the coverage estimate from the background ring (MAD), at least 1 DN
+    ring_cov = cov[ring]
+    noise = max(1.4826 * float(np.median(np.abs(ring_cov - np.median(ring_cov)))),
+                1.0 / math.sqrt(nn))
+    # var of a weighted mean with independent weight noise: noise^2 sum(dx^2) / W^2
+    su = noise * math.sqrt(float((du[gate] ** 2).sum())) / W
+    sv = noise * math.sqrt(float((dv[gate] ** 2).sum())) / W
+    sigma = np.sqrt(np.square([su, sv]) + config.sigma_floor_px ** 2 + config.extra_sd_px ** 2)
+    ox, oy = origin
+    H, Wf = full_shape
+    border = (ox + x0 <= 0 or oy + y0 <= 0 or ox + x1 >= Wf or oy + y1 >= H)
+    return _Candidate(np.array([u + ox, v + oy]), sigma, W, axes, border)
+
+
+def _components(bgr, hsv, classes, colors, origin, full_shape, config):
+    """Candidates per colour index and the count of sub-threshold blobs per colour."""
+    # a 1-px sliver of a far disc breaks into pieces along its length: bridge 1-px gaps by
+    # labelling the dilated mask, and measure each group on its own (undilated) pixels
+    grown = cv2.dilate(classes, _KERNEL3)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    out = [[] for _ in colors]
+    tiny = [0] * len(colors)
+    if n <= 1:
+        return out, tiny
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    # biggest first; the rest can only add ambiguity, which max_candidates caps
+    order = np.argsort(-areas)[: 4 * config.max_candidates * len(colors)] + 1
+    for label in order:
+        x, y, w, h, a = (int(s) for s in stats[label])
+        sub_cls = classes[y:y + h, x:x + w][labels[y:y + h, x:x + w] == label]
+        counts = [int(np.count_nonzero(sub_cls & (1 << k))) for k in range(len(colors))]
+        idx = int(np.argmax(counts))
+        if counts[idx] == 0:
+            continue
+        cand = _measure(bgr, classes, labels, label, 1 << idx, (x, y, w, h), origin,
+                        full_shape, config)
+        if cand is None:
+            continue
+        if cand.area < config.min_area_px or cand.axes[1] < config.min_minor_px:
+            tiny[idx] += 1
+            continue
+        out[idx].append(cand)
+    return out, tiny
+
+
+def _classes(bgr, colors):
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    classes = None
+    for k, color in enumerate(colors):
+        bit = cv2.bitwise_and(_in_range(hsv, color), 1 << k)
+        classes = bit if classes is None else cv2.bitwise_or(classes, bit)
+    return hsv, classes
+
+
+def _choose_predicted(cands, k, prediction, config):
+    """Candidates of landmark k inside its window and of the expected area; nearest wins."""
+    uv0, half = prediction.uv_px[k], prediction.half_px[k]
+    lo, hi = config.area_ratio
+    good = []
+    for c in cands:
+        d = np.abs(c.uv - uv0) / half
+        ratio = c.area / max(prediction.area_px[k], 1e-9)
+        if (d <= 1.0).all() and lo <= ratio <= hi:
+            good.append((float(np.hypot(*d)), c))
+    if not good:
+        return None, Reason.LANDMARK_MISSING
+    good.sort(key=lambda g: g[0])
+    if len(good) > 1 and good[1][0] < config.ambiguity_ratio * good[0][0] + 0.1:
+        return None, Reason.LANDMARK_AMBIGUOUS
+    return good[0][1], Reason.ACCEPTED
+
+
+def _choose_unpredicted(cands, landmark_map, config):
+    """One candidate per colour whose apparent size per metre of diameter agrees best."""
+    picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
+    if any(len(c) > config.max_candidates for c in cands):
+        for k, c in enumerate(cands):
+            if len(c) > config.max_candidates:
+                reasons[k] = Reason.LANDMARK_AMBIGUOUS
+        return picks, reasons
+    pools = [c if c else [None] for c in cands]
+    diam = [lm.diameter_m for lm in landmark_map.landmarks]
+    scored = []
+    for combo in itertools.product(*pools):
+        sizes = [math.log(math.sqrt(c.area) / diam[k]) for k, c in enumerate(combo) if c is not None]
+        spread = (max(sizes) - min(sizes)) if len(sizes) > 1 else 0.0
+        scored.append((spread, combo))
+    scored.sort(key=lambda s: s[0])
+    best = scored[0]
+    for k in range(3):
+        if not cands[k]:
+            reasons[k] = Reason.LANDMARK_MISSING
+            continue
+        if len(cands[k]) == 1:
+            picks[k] = best[1][k]
+            continue
+        # another choice for this landmark that is nearly as consistent -> ambiguous
+        rivals = [s for s, combo in scored[1:] if combo[k] is not best[1][k]]
+        if rivals and rivals[0] <= best[0] + math.log(config.ambiguity_ratio):
+            reasons[k] = Reason.LANDMARK_AMBIGUOUS
+        else:
+            picks[k] = best[1][k]
+    return picks, reasons
+
+
+def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig(), windowed=None):
+    """Find the three landmarks in one frame.
+
+    Parameters
+    ----------
+    image : ndarray (H, W, 3) uint8
+        BGR frame of the calibrated size.
+    camera : Camera
+    landmark_map : LandmarkMap
+    prediction : Prediction or None
+        Expected positions and sizes from a prior pose; with small windows only they are
+        searched (tracking), otherwise the whole frame, with the prediction's checks.
+    config : DetectorConfig
+    windowed : bool or None
+        Search only the prediction's windows: None decides by their size (small windows:
+        yes), False always searches the whole frame.
+
+    Returns
+    -------
+    DetectionResult
+        Never raises on image content; a caller bug (a map of other than three) is ValueError.
+    """
+    if len(landmark_map.landmarks) != 3:
+        raise ValueError(f"landmark_map: expected 3 landmarks, got {len(landmark_map.landmarks)}")
+    names = landmark_map.names
+    bad = check_image(image, camera, config)
+    if bad is not None:
+        return DetectionResult(bad, {}, {n: bad for n in names})
+    colors = [lm.color for lm in landmark_map.landmarks]
+    full_shape = image.shape[:2]
+    H, W = full_shape
+    if prediction is None or windowed is False:
+        windowed = False
+    else:
+        wins = 4.0 * prediction.half_px[:, 0] * prediction.half_px[:, 1]
+        windowed = bool((wins <= config.window_max_frac * H * W).all())
+    cands = [[] for _ in range(3)]
+    tiny = [0] * 3
+    if windowed:
+        for k in range(3):
+            if not prediction.in_frame[k]:
+                continue
+            (u, v), (hu, hv) = prediction.uv_px[k], prediction.half_px[k]
+            x0, x1 = max(int(u - hu), 0), min(int(u + hu) + 2, W)
+            y0, y1 = max(int(v - hv), 0), min(int(v + hv) + 2, H)
+            if x1 - x0 < 3 or y1 - y0 < 3:
+                continue
+            crop = image[y0:y1, x0:x1]
+            hsv, classes = _classes(crop, [colors[k]])
+            c, t = _components(crop, hsv, classes, [colors[k]], (x0, y0), full_shape, config)
+            cands[k], tiny[k] = c[0], t[0]
+    else:
+        hsv, classes = _classes(image, colors)
+        cands, tiny = _components(image, hsv, classes, colors, (0, 0), full_shape, config)
+
+    picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
+    if prediction is not None:
+        for k in range(3):
+            if not prediction.in_frame[k]:
+                reasons[k] = Reason.OUT_OF_FRAME
+                continue
+            picks[k], reasons[k] = _choose_predicted(cands[k], k, prediction, config)
+            if picks[k] is None and reasons[k] is Reason.LANDMARK_MISSING and (
+                    tiny[k] or prediction.area_px[k] < config.min_area_px):
+                reasons[k] = Reason.TOO_SMALL
+    else:
+        picks, reasons = _choose_unpredicted(cands, landmark_map, config)
+        for k in range(3):
+            if reasons[k] is Reason.LANDMARK_MISSING and tiny[k]:
+                reasons[k] = Reason.TOO_SMALL
+    for k in range(3):
+        if picks[k] is not None and picks[k].border:
+            # a clipped blob's centroid is biased towards the inside
+            picks[k], reasons[k] = None, Reason.OUT_OF_FRAME
+    detections = {names[k]: Detection(names[k], p.uv, p.sigma, p.area, p.axes, p.border)
+                  for k, p in enumerate(picks) if p is not None}
+    per = dict(zip(names, reasons, strict=True))
+    reason = Reason.ACCEPTED
+    for r in _REASON_ORDER:
+        if r in reasons:
+            reason = r
+            break
+    return DetectionResult(reason, detections, per, windowed)

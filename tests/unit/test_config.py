@@ -1,0 +1,175 @@
+"""companion.config: landmark map, mount, prior (YAML) and the OpenCV calibration (FileStorage)."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from companion import config
+from companion.errors import ConfigError
+from companion.photogrammetry.camera import Camera
+
+GOOD_MAP = """\
+landmarks:
+  R: {position_m: [100.0, -30.0, 0.0], diameter_m: 15.0, color: red}
+  G: {position_m: [100.0, 30.0, 0.0], diameter_m: 15.0, color: green}
+  B: {position_m: [200.0, 0.0, 0.0], diameter_m: 15.0, color: {h: [100, 130], s: [90, 255], v: [40, 255]}}
+"""
+
+
+def write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_defaults_load():
+    lm = config.load_landmarks()
+    assert lm.names == ("R", "G", "B") and lm.positions_w.shape == (3, 3)
+    m = config.load_mount()
+    assert m.rpy_deg == (0.0, -2.0, 0.0) and np.allclose(m.r_cb_b, [0.5, 0.0, 0.1])
+    cam = config.load_calibration(isolated=False)
+    assert (cam.width_px, cam.height_px) == (1280, 720)
+    # 40 deg horizontal field of view
+    assert math.degrees(2 * math.atan(640 / cam.K[0, 0])) == pytest.approx(40.0)
+
+
+def test_landmarks_good_and_hsv(tmp_path):
+    lm = config.load_landmarks(write(tmp_path, "l.yaml", GOOD_MAP))
+    assert lm.landmarks[2].color.h == (100, 130)
+
+
+@pytest.mark.parametrize("old, new, key", [
+    ("  B: {position_m: [200.0, 0.0, 0.0], diameter_m: 15.0, color: {h: [100, 130], s: [90, 255], "
+     "v: [40, 255]}}\n", "", "landmarks.B"),
+    ("diameter_m: 15.0, color: red", "diameter_m: 0.0, color: red", "landmarks.R.diameter_m"),
+    ("color: green", "color: purple", "landmarks.G.color"),
+    ("h: [100, 130]", "h: [100, 190]", "landmarks.B.color.h"),
+    ("s: [90, 255]", "s: [200, 90]", "landmarks.B.color.s"),
+    ("[100.0, 30.0, 0.0]", "[100.0, 30.0]", "landmarks.G.position_m"),
+    ("[100.0, 30.0, 0.0]", "[100.0, -20.0, 0.0]", "landmarks.G"),  # overlaps R
+    ("[200.0, 0.0, 0.0]", "[100.0, 90.0, 0.0]", "landmarks"),  # collinear
+    ("diameter_m: 15.0, color: red", "diameter_m: 15.0, colour: red", "landmarks.R.colour"),
+    ("diameter_m: 15.0, color: red", "diameter_m: '15', color: red", "landmarks.R.diameter_m"),
+])
+def test_landmarks_refused_with_the_key(tmp_path, old, new, key):
+    assert old in GOOD_MAP
+    with pytest.raises(ConfigError) as exc:
+        config.load_landmarks(write(tmp_path, "l.yaml", GOOD_MAP.replace(old, new)))
+    assert exc.value.key == key and "l.yaml" in str(exc.value)
+
+
+def test_landmarks_whole_file_problems(tmp_path):
+    for text in ("landmarks: [1, 2\n", "- 1\n", ""):
+        with pytest.raises(ConfigError) as exc:
+            config.load_landmarks(write(tmp_path, "l.yaml", text))
+        assert exc.value.key is None
+    with pytest.raises(ConfigError) as exc:
+        config.load_landmarks(write(tmp_path, "l.yaml", GOOD_MAP + "  R: {}\n"))
+    assert exc.value.key == "landmarks.R" and "twice" in str(exc.value)
+    with pytest.raises(ConfigError):
+        config.load_landmarks(tmp_path / "absent.yaml")
+
+
+def test_mount(tmp_path):
+    assert config.load_mount(write(tmp_path, "m.yaml", "rpy_deg: [0, -5, 0]\n")).rpy_deg == (0, -5, 0)
+    for text, key in (("rpy_deg: [0, -5]\n", "rpy_deg"), ("rpy_deg: [0, 95, 0]\n", "rpy_deg[1]"),
+                      ("r_cb_b_m: [0, 0, .inf]\n", "r_cb_b_m[2]"), ("tilt: 3\n", "tilt")):
+        with pytest.raises(ConfigError) as exc:
+            config.load_mount(write(tmp_path, "m.yaml", text))
+        assert exc.value.key == key
+
+
+def test_prior(tmp_path):
+    text = "x_m: -500\ny_m: 2\nz_m: -44\nroll_deg: 1\npitch_deg: -3\nyaw_deg: 0\n"
+    p = config.load_prior(write(tmp_path, "p.yaml", text))
+    assert p.sigma_pos == 30.0 and p.sigma_att == pytest.approx(math.radians(5.0))
+    with pytest.raises(ConfigError) as exc:
+        config.load_prior(write(tmp_path, "p.yaml", text.replace("z_m: -44\n", "")))
+    assert exc.value.key == "z_m"
+    with pytest.raises(ConfigError) as exc:
+        config.load_prior(write(tmp_path, "p.yaml", text + "sigma_pos_m: -1\n"))
+    assert exc.value.key == "sigma_pos_m"
+
+
+# -- calibration -----------------------------------------------------------------------------------
+
+def opencv_written(tmp_path, **override):
+    """A calibration file written by cv2.FileStorage itself, as OpenCV's tools write it."""
+    path = tmp_path / "cam.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    vals = {"image_width": 1280, "image_height": 720,
+            "camera_matrix": np.array([[1000.0, 0, 640], [0, 1001.0, 360], [0, 0, 1]]),
+            "distortion_coefficients": np.array([[-0.1, 0.02, 0.001, 0.0, 0.0]])}
+    vals.update(override)
+    for k, v in vals.items():
+        if v is not None:
+            fs.write(k, v)
+    fs.release()
+    return path
+
+
+def test_calibration_written_by_filestorage_loads_both_ways(tmp_path):
+    path = opencv_written(tmp_path)
+    for isolated in (True, False):
+        cam = config.load_calibration(path, isolated=isolated)
+        assert cam.K[1, 1] == 1001.0 and cam.dist[0] == -0.1 and cam.height_px == 720
+    # and our writer round-trips
+    config.write_calibration(tmp_path / "b.yaml", cam)
+    back = config.load_calibration(tmp_path / "b.yaml", isolated=False)
+    assert np.array_equal(back.K, cam.K) and np.array_equal(back.dist, cam.dist)
+
+
+@pytest.mark.parametrize("override, key", [
+    ({"camera_matrix": None}, "camera_matrix"),
+    ({"distortion_coefficients": np.zeros((1, 3))}, "distortion_coefficients"),
+    ({"camera_matrix": np.eye(2)}, "camera_matrix"),
+    ({"camera_matrix": np.array([[-5.0, 0, 640], [0, 1000, 360], [0, 0, 1]])}, "camera_matrix"),
+    ({"camera_matrix": np.array([[1000.0, 0, 2000], [0, 1000, 360], [0, 0, 1]])}, "camera_matrix"),
+    ({"image_width": 12.5}, "image_width"),
+    ({"image_height": "tall"}, "image_height"),
+    ({"image_width": np.eye(3)}, "image_width"),
+])
+def test_calibration_refused_with_the_key(tmp_path, override, key):
+    with pytest.raises(ConfigError) as exc:
+        config.load_calibration(opencv_written(tmp_path, **override), isolated=False)
+    assert exc.value.key == key and "cam.yaml" in str(exc.value)
+
+
+def test_malformed_calibration_text(tmp_path):
+    good = opencv_written(tmp_path).read_text()
+    cases = [
+        (good.replace("rows: 3", "rows: 4", 1), "camera_matrix"),  # data count mismatch
+        (good.replace("dt: d", "dt: q", 1), "camera_matrix"),  # bad element type
+        (good + "image_width: 640\n", "image_width"),  # FileStorage keeps the first silently
+        ("%YAML:1.0\n---\n[[[[{{{", None),  # FileStorage raises SystemError
+        ("camera_matrix: 5\n", None),  # PyYAML-style file: no %YAML:1.0 header
+        ("\x00\x01binary", None),
+    ]
+    for text, key in cases:
+        p = write(tmp_path, "bad.yaml", text)
+        with pytest.raises(ConfigError) as exc:
+            config.load_calibration(p, isolated=False)
+        assert exc.value.key == key, (text[:40], str(exc.value))
+    # a crash of the parser in the child is a ConfigError, not a dead process
+    p = write(tmp_path, "bad.yaml", good)
+    orig = config._CHILD
+    try:
+        config._CHILD = "import os\nos.abort()\n"
+        with pytest.raises(ConfigError, match="crashed"):
+            config.load_calibration(p)
+    finally:
+        config._CHILD = orig
+
+
+def test_calibration_too_large_or_missing(tmp_path):
+    big = write(tmp_path, "big.yaml", "%YAML:1.0\n" + "#" * (2 << 20))
+    with pytest.raises(ConfigError, match="too large"):
+        config.load_calibration(big, isolated=False)
+    with pytest.raises(ConfigError, match="cannot read"):
+        config.load_calibration(tmp_path / "absent.yaml", isolated=False)
+
+
+def test_camera_type_is_ours():
+    assert isinstance(config.load_calibration(isolated=False), Camera)

@@ -1,0 +1,250 @@
+"""Camera model, disc-image geometry, P3P solution choice, covariance and the fix record
+(synthetic projections: no renderer, no detector)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion import earth, frames
+from companion.photogrammetry import pose
+from companion.photogrammetry.camera import (Camera, Mount, body_pose_from_camera,
+                                             camera_pose_from_body)
+from companion.photogrammetry.landmarks import NAMED_COLORS, Landmark, LandmarkMap, disc_ellipse
+from companion.reasons import Reason
+
+CAM = Camera.from_fov(1280, 720, 40.0, dist=(-0.05, 0.01, 0.001, -0.001, 0.0))
+MAP = LandmarkMap(tuple(Landmark(n, np.array(p, float), 15.0, NAMED_COLORS[c]) for n, p, c in
+                        zip("RGB", ([100, -30, 0], [100, 30, 0], [200, 0, 0]),
+                            ("red", "green", "blue"), strict=True)))
+MOUNT = Mount((0.0, -2.0, 0.0), np.array([0.5, 0.0, 0.1]))
+DEG = math.radians(1.0)
+
+
+def approach_pose(x_m, rpy_deg=(1.5, -3.5, 0.7), y_m=3.0):
+    """Body pose x_m before touchdown on the 5 deg glide: (r_bw_w (3,), C_wb)."""
+    r = np.array([-x_m, y_m, -x_m * math.tan(math.radians(5.0))])
+    return r, frames.C_nb_from_euler(*np.radians(rpy_deg))
+
+
+def centres_px(r_b, C_wb, camera=CAM, mount=MOUNT):
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+    return camera.project((MAP.positions_w - r_c) @ C_wc)
+
+
+# -- camera ----------------------------------------------------------------------------------------
+
+def test_normalised_round_trip_with_distortion(rng):
+    uv = rng.uniform([0, 0], [1279, 719], (200, 2))
+    back = CAM.px_from_normalised(CAM.normalised_from_px(uv))
+    # undistortPointsIter stops at 1e-10 in normalised units = 2e-7 px at f = 1758 px
+    assert np.abs(back - uv).max() < 1e-5
+
+
+def test_points_behind_the_camera_project_to_nan():
+    uv = CAM.project(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 10.0]]))
+    assert np.isnan(uv[0]).all() and np.allclose(uv[1], CAM.K[:2, 2])
+
+
+def test_mount_axes():
+    C = Mount().C_bc
+    assert np.allclose(C @ [0, 0, 1], [1, 0, 0])  # optical axis = body x
+    assert np.allclose(C @ [1, 0, 0], [0, 1, 0])  # image right = body y
+    assert np.allclose(C @ [0, 1, 0], [0, 0, 1])  # image down = body z
+    axis = Mount((0.0, -5.0, 0.0)).C_bc @ [0, 0, 1]
+    assert math.degrees(math.asin(axis[2])) == pytest.approx(5.0)  # 5 deg below body x
+
+
+def test_body_camera_pose_round_trip():
+    r_b, C_wb = approach_pose(500.0)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    r_b2, C_wb2 = body_pose_from_camera(r_c, C_wc, MOUNT)
+    assert np.allclose(r_b2, r_b, atol=1e-9) and np.allclose(C_wb2, C_wb, atol=1e-12)
+
+
+# -- disc images -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("x_m", [1000.0, 100.0, 20.0])
+def test_disc_ellipse_matches_sampled_disc(rng, x_m):
+    """The conic's centre and second moments against the mean and covariance of 200k disc points
+    projected one by one (standard error ~ 1/sqrt(200k) = 0.2 % of the semi-axis)."""
+    r_b, C_wb = approach_pose(x_m)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    lm = MAP.landmarks[2]
+    n = 200_000
+    rad = 0.5 * lm.diameter_m * np.sqrt(rng.uniform(size=n))
+    th = rng.uniform(0, 2 * np.pi, n)
+    p = lm.position_w + np.column_stack([rad * np.cos(th), rad * np.sin(th), np.zeros(n)])
+    pc = (p - r_c) @ C_wc
+    xy = pc[:, :2] / pc[:, 2:]
+    c, M, ctr = disc_ellipse(r_c, C_wc, lm)
+    semi = math.sqrt(np.linalg.eigvalsh(M).max()) * 2.0
+    assert np.abs(xy.mean(0) - c).max() < 0.01 * semi
+    assert np.allclose(np.cov(xy.T), M, atol=0.01 * semi ** 2)
+    pc0 = C_wc.T @ (lm.position_w - r_c)
+    assert np.allclose(ctr, pc0[:2] / pc0[2])
+
+
+def test_disc_behind_camera_has_no_ellipse():
+    r_b, C_wb = approach_pose(500.0, rpy_deg=(0.0, 0.0, 180.0))
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    assert disc_ellipse(r_c, C_wc, MAP.landmarks[0]) is None
+
+
+def test_centroid_bias_without_distortion_is_conic_centre_offset():
+    cam = Camera.from_fov(1280, 720, 40.0)
+    r_b, C_wb = approach_pose(30.0)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    c, _, ctr = disc_ellipse(r_c, C_wc, MAP.landmarks[0])
+    bias = pose.centroid_bias_px(cam, r_c, C_wc, MAP.landmarks[0])
+    assert np.allclose(bias, (c - ctr) * cam.f_px, atol=1e-6)
+    assert np.abs(bias).max() > 0.05  # at 30 m the correction matters (it is not a no-op)
+
+
+def test_circumcircle():
+    centre, radius = MAP.circumcircle
+    for p in MAP.positions_w[:, :2]:
+        assert np.linalg.norm(p - centre) == pytest.approx(radius)
+
+
+# -- P3P -------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("x_m", [1200.0, 800.0, 300.0, 60.0])
+@pytest.mark.parametrize("rpy_deg", [(0.0, -3.0, 0.0), (2.0, -4.0, 1.0), (-4.0, -1.0, -3.0)])
+def test_p3p_recovers_the_pose_from_exact_projections(x_m, rpy_deg):
+    r_b, C_wb = approach_pose(x_m, rpy_deg)
+    uv = centres_px(r_b, C_wb)
+    fix = pose.solve(0.0, uv, np.full((3, 2), 0.1), CAM, MOUNT, MAP, correct_centroids=False)
+    assert fix.reason is Reason.ACCEPTED
+    # exact data: only round-off of P3P's quartic and the iterative undistortion remain
+    assert np.abs(fix.r_bw_w - r_b).max() < 1e-4 * max(x_m, 100.0)
+    assert math.degrees(pose._angle(fix.C_wb, C_wb)) < 1e-5 * max(x_m, 100.0)
+    # the inverted look-back solution exists but is outside the envelope
+    assert len(pose._p3p(CAM.normalised_from_px(uv), MAP.positions_w)) >= 2
+    assert fix.n_solutions == 1
+
+
+STEEP = Mount((0.0, -60.0, 0.0))
+
+
+def _two_physical_solutions():
+    """A camera 150 m above the circle through the landmarks, looking 60 deg down (body nose
+    up 26 deg): P3P returns four poses, three of them physical; one 89 m away is kept."""
+    centre, _ = MAP.circumcircle
+    r_c = np.array([centre[0], 10.0, -150.0])
+    look = np.append(centre, 0.0) - r_c
+    pitch = math.radians(60.0) - math.atan2(150.0, math.hypot(*look[:2]))
+    C_wb = frames.C_nb_from_euler(0.0, pitch, math.atan2(look[1], look[0]))
+    uv = centres_px(r_c, C_wb, mount=STEEP)
+    assert CAM.in_image(uv).all()
+    sols = pose._p3p(CAM.normalised_from_px(uv), MAP.positions_w)
+    phys = [s for s in sols if pose._physical(s[0], s[1], s[1] @ STEEP.C_bc.T,
+                                             MAP.positions_w, pose.PoseLimits())]
+    distinct = [s for s in phys if np.linalg.norm(s[0] - r_c) > 5.0]
+    assert len(phys) >= 2 and distinct
+    return r_c, C_wb, uv, min(distinct, key=lambda s: np.linalg.norm(s[0] - r_c))
+
+
+def test_prior_picks_the_branch_and_no_prior_is_ambiguous():
+    r_c, C_wb, uv, other = _two_physical_solutions()
+    sig = np.full((3, 2), 0.1)
+    mount = STEEP
+    no_prior = pose.solve(0.0, uv, sig, CAM, mount, MAP, correct_centroids=False)
+    assert no_prior.reason is Reason.AMBIGUOUS_SOLUTION and no_prior.r_bw_w is None
+    gap = float(np.linalg.norm(other[0] - r_c))
+    # a rough prior: off by a third of the gap between the branches, sigma a quarter of it
+    rough = pose.Prior(r_c + np.array([gap / 3.0, 0.0, 0.0]), C_wb, sigma_pos=gap / 4.0,
+                       sigma_att=math.radians(10.0))
+    fix = pose.solve(0.0, uv, sig, CAM, mount, MAP, rough, correct_centroids=False)
+    assert fix.reason is Reason.ACCEPTED
+    assert np.linalg.norm(fix.r_bw_w - r_c) < 1e-3 * gap
+    # a prior at the other branch picks the other branch
+    C_wb_other = other[1] @ mount.C_bc.T
+    at_other = pose.Prior(other[0], C_wb_other, sigma_pos=gap / 4.0, sigma_att=math.radians(10.0))
+    fix2 = pose.solve(0.0, uv, sig, CAM, mount, MAP, at_other, correct_centroids=False)
+    assert fix2.reason is Reason.ACCEPTED and np.linalg.norm(fix2.r_bw_w - other[0]) < 1e-3 * gap
+    # a vague prior covers both: ambiguous; a prior far from both: no consistent solution
+    vague = pose.Prior(r_c, C_wb, sigma_pos=10.0 * gap, sigma_att=math.radians(90.0))
+    assert pose.solve(0.0, uv, sig, CAM, mount, MAP, vague).reason is Reason.AMBIGUOUS_SOLUTION
+    far = pose.Prior(r_c + np.array([0.0, 0.0, -20.0 * gap]), C_wb, sigma_pos=gap / 4.0,
+                     sigma_att=math.radians(2.0))
+    assert pose.solve(0.0, uv, sig, CAM, mount, MAP, far).reason is Reason.NO_CONSISTENT_SOLUTION
+
+
+def test_mirrored_image_has_no_physical_solution():
+    """R and G swapped left-right: the only poses that make that image are below the ground
+    or inverted."""
+    r_b, C_wb = approach_pose(500.0)
+    uv = centres_px(r_b, C_wb)
+    uv[:, 0] = 2 * CAM.K[0, 2] - uv[:, 0]
+    fix = pose.solve(0.0, uv, np.full((3, 2), 0.1), CAM, MOUNT, MAP)
+    assert fix.reason is Reason.NO_CONSISTENT_SOLUTION and fix.n_solutions == 0
+
+
+def test_physical_checks_each_fire():
+    r_b, C_wb = approach_pose(500.0)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    P = MAP.positions_w
+    lim = pose.PoseLimits()
+    assert pose._physical(r_c, C_wc, C_wb, P, lim)
+    below = r_c * np.array([1.0, 1.0, -1.0])
+    assert not pose._physical(below, C_wc, C_wb, P, lim)  # camera under the ground
+    back = C_wc @ np.diag([-1.0, 1.0, -1.0])
+    assert not pose._physical(r_c, back, C_wb, P, lim)  # landmarks behind the camera
+    inverted = C_wb @ frames.C_nb_from_euler(math.pi, 0.0, 0.0)
+    assert not pose._physical(r_c, C_wc, inverted, P, lim)  # outside the envelope (roll)
+
+
+def test_non_finite_centroids_are_a_caller_bug():
+    with pytest.raises(ValueError, match="uv_px"):
+        pose.solve(0.0, np.full((3, 2), np.nan), np.ones((3, 2)), CAM, MOUNT, MAP)
+
+
+# -- covariance ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("x_m", [900.0, 150.0])
+def test_pixel_covariance_matches_monte_carlo(rng, x_m):
+    """Pixel noise 0.2 px through P3P: the first-order covariance against 300 noisy solves. With
+    300 samples a sd is known to ~4 % (1/sqrt(2n)); the bound 0.8..1.25 leaves room for that
+    and for the P3P non-linearity, and fails for a wrong Jacobian (factor 2 = wrong step)."""
+    r_b, C_wb = approach_pose(x_m)
+    uv = centres_px(r_b, C_wb)
+    sig = np.full((3, 2), 0.2)
+    fix = pose.solve(0.0, uv, sig, CAM, MOUNT, MAP, correct_centroids=False)
+    errs = []
+    for _ in range(300):
+        f = pose.solve(0.0, uv + rng.normal(0.0, 0.2, uv.shape), sig, CAM, MOUNT, MAP,
+                       correct_centroids=False, covariance=pose.CovarianceMode.TABLE1)
+        assert f.reason is Reason.ACCEPTED
+        errs.append(np.concatenate([f.r_bw_w - r_b, frames.wrap_pi(np.subtract(f.rpy, fix.rpy))]))
+    emp = np.std(errs, axis=0)
+    pred = np.sqrt(np.diag(fix.cov))
+    assert np.all((emp / pred > 0.8) & (emp / pred < 1.25)), emp / pred
+    assert np.allclose(fix.cov, fix.cov.T) and np.linalg.eigvalsh(fix.cov).min() > 0.0
+
+
+def test_table1_covariance():
+    r_b, C_wb = approach_pose(700.0)
+    fix = pose.solve(0.0, centres_px(r_b, C_wb), np.full((3, 2), 0.1), CAM, MOUNT, MAP,
+                     covariance=pose.CovarianceMode.TABLE1)
+    assert np.allclose(fix.cov, pose.table1_cov(fix.range_m))
+    sd = pose.table1_sd(1000.0)
+    assert sd[:2] == pytest.approx((60.0, 45.0)) and math.degrees(sd[4]) == pytest.approx(2.0)
+
+
+# -- the filter's record ---------------------------------------------------------------------------
+
+def test_to_pose_fix():
+    lla0 = np.array([math.radians(55.0), math.radians(37.0), 150.0])
+    r_b, C_wb = approach_pose(900.0)
+    fix = pose.solve(1.5, centres_px(r_b, C_wb), np.full((3, 2), 0.1), CAM, MOUNT, MAP)
+    pf = fix.to_pose_fix(lla0)
+    assert pf.t == 1.5 and pf.is_finite()
+    assert np.allclose(earth.ned_from_lla([pf.lat, pf.lon, pf.h], lla0), fix.r_bw_w, atol=1e-6)
+    C_nw = earth.C_en(pf.lat, pf.lon).T @ earth.C_en(lla0[0], lla0[1])
+    assert np.allclose(frames.C_from_q(pf.q_nb), C_nw @ fix.C_wb, atol=1e-12)
+    # 900 m north of the origin the local level is 0.008 deg away from the map's
+    assert 1e-4 < pose._angle(C_nw, np.eye(3)) < 2e-4
+    assert np.trace(pf.cov) == pytest.approx(np.trace(fix.cov))
+    with pytest.raises(ValueError, match="rejected"):
+        pose.PsFix(0.0, Reason.LANDMARK_MISSING).to_pose_fix(lla0)

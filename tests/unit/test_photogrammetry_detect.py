@@ -1,0 +1,153 @@
+"""Rendered frame -> detection -> pose, and every rejection reason from a frame made for it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion import config, frames
+from companion.photogrammetry import pose
+from companion.photogrammetry.camera import camera_pose_from_body
+from companion.photogrammetry.landmarks import DetectorConfig, Landmark, LandmarkMap, detect
+from companion.reasons import Reason
+from sitl.camera_model import Effects, Patch, Renderer, green_field, landmark_patches, red_car
+
+CAM = config.load_calibration(isolated=False)
+MAP = config.load_landmarks()
+MOUNT = config.load_mount()
+PATCHES = landmark_patches(MAP.positions_w, [lm.diameter_m for lm in MAP.landmarks],
+                           ("red", "green", "blue"))
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    return Renderer.for_camera(CAM)
+
+
+def body(x_m, rpy_deg=(1.5, -3.0, 0.7), y_m=3.0):
+    r = np.array([-x_m, y_m, -x_m * math.tan(math.radians(5.0))])
+    return r, frames.C_nb_from_euler(*np.radians(rpy_deg))
+
+
+def frame(renderer, r_b, C_wb, patches=PATCHES, effects=Effects(), rng=None):
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    return renderer.render(r_c, C_wc, patches, effects, rng)
+
+
+def errors(fix, r_b, C_wb):
+    rpy = frames.rpy_from_q(frames.q_from_C(C_wb))
+    return np.concatenate([fix.r_bw_w - r_b, frames.wrap_pi(np.subtract(fix.rpy, rpy))])
+
+
+@pytest.mark.parametrize("x_m, rpy_deg", [(1000.0, (1.5, -3.0, 0.7)), (600.0, (-2.0, -4.0, -1.0)),
+                                          (150.0, (2.0, -2.0, 1.0)), (40.0, (0.0, -3.0, 0.0))])
+def test_rendered_frame_gives_the_pose_within_its_pixel_sigma(renderer, x_m, rpy_deg):
+    """Bound: 4 sigma of the fix's own pixel-noise covariance per axis, plus 2 cm / 0.01 deg for
+    what the 8-bit frame and the 8 x 8 supersampling leave (sub-0.05 px, seen as the floor)."""
+    r_b, C_wb = body(x_m, rpy_deg)
+    fix = pose.process_frame(0.0, frame(renderer, r_b, C_wb), CAM, MOUNT, MAP)
+    assert fix.reason is Reason.ACCEPTED, fix.detection.per_landmark
+    sd = np.sqrt(np.diag(fix.cov))
+    floor = np.array([0.02] * 3 + [math.radians(0.01)] * 3)
+    assert np.all(np.abs(errors(fix, r_b, C_wb)) <= 4.0 * sd + floor), errors(fix, r_b, C_wb) / sd
+    # the pixel sigma is far below Table 1 (the paper's PS is not ours): at least 5x better
+    assert np.all(sd[:3] < np.sqrt(np.diag(pose.table1_cov(fix.range_m)))[:3] / 5.0)
+
+
+def test_tracking_windows_give_the_same_fix(renderer):
+    r_b, C_wb = body(700.0)
+    img = frame(renderer, r_b, C_wb)
+    prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb, sigma_pos=5.0, sigma_att=math.radians(0.5))
+    full = pose.process_frame(0.0, img, CAM, MOUNT, MAP)
+    track = pose.process_frame(0.0, img, CAM, MOUNT, MAP, prior)
+    assert track.detection.windowed and not full.detection.windowed
+    assert track.reason is Reason.ACCEPTED
+    assert np.allclose(track.r_bw_w, full.r_bw_w, atol=1e-6)
+
+
+def test_exposure_noise_blur_jpeg_and_distractors(renderer, rng):
+    r_b, C_wb = body(500.0)
+    extra = [red_car((150.0, 60.0)), green_field((-150.0, -120.0))]
+    plain, jpeg = DetectorConfig(), DetectorConfig(extra_sd_px=0.4)
+    for eff, cfg in ((Effects(exposure=0.45), plain), (Effects(exposure=1.6), plain),
+                     (Effects(noise_sd=3.0, blur_sd_px=0.8, jpeg_quality=85), jpeg)):
+        fix = pose.process_frame(0.0, frame(renderer, r_b, C_wb, PATCHES + extra, eff, rng),
+                                 CAM, MOUNT, MAP, detector=cfg)
+        assert fix.reason is Reason.ACCEPTED, (eff, fix.detection.per_landmark)
+        sd = np.sqrt(np.diag(fix.cov))
+        # the detector's sigma grows with the noise it sees; JPEG needs extra_sd_px (its
+        # chroma subsampling biases colour centroids, which no per-pixel noise shows)
+        e = errors(fix, r_b, C_wb)
+        assert np.all(np.abs(e) <= 5.0 * sd + np.array([0.05] * 3 + [1e-3] * 3)), (eff, e / sd)
+
+
+def test_bad_image(renderer):
+    r_b, C_wb = body(500.0)
+    img = frame(renderer, r_b, C_wb)
+    for bad in (img[:, :-1], img[..., 0], img.astype(np.float32), np.zeros_like(img),
+                np.full_like(img, 255), None):
+        res = detect(bad, CAM, MAP)
+        assert res.reason is Reason.BAD_IMAGE and res.detections == {}
+
+
+def test_landmark_missing_and_the_json_side(renderer):
+    r_b, C_wb = body(500.0)
+    res = detect(frame(renderer, r_b, C_wb, PATCHES[:2]), CAM, MAP)
+    assert res.reason is Reason.LANDMARK_MISSING
+    assert set(res.detections) == {"R", "G"} and res.per_landmark["B"] is Reason.LANDMARK_MISSING
+
+
+def test_landmark_ambiguous(renderer):
+    """A second red disc of the same size: nothing tells them apart without a prior; with a
+    prior, the one at the predicted place wins."""
+    r_b, C_wb = body(500.0)
+    twin = Patch((100.0, -90.0), (15.0,), PATCHES[0].bgr)
+    img = frame(renderer, r_b, C_wb, PATCHES + [twin])
+    res = detect(img, CAM, MAP)
+    assert res.reason is Reason.LANDMARK_AMBIGUOUS and res.per_landmark["R"] is res.reason
+    prior = pose.Prior(r_b, C_wb, sigma_pos=5.0, sigma_att=math.radians(0.3))
+    assert pose.process_frame(0.0, img, CAM, MOUNT, MAP, prior).reason is Reason.ACCEPTED
+
+
+def test_size_consistency_rejects_a_small_red_car(renderer):
+    r_b, C_wb = body(300.0)
+    img = frame(renderer, r_b, C_wb, PATCHES + [red_car((110.0, -60.0), yaw_deg=90.0)])
+    res = detect(img, CAM, MAP)
+    assert res.reason is Reason.ACCEPTED
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    true_uv = CAM.project((MAP.positions_w[:1] - r_c) @ C_wc)[0]
+    assert np.linalg.norm(res.detections["R"].uv_px - true_uv) < 3.0
+
+
+def test_out_of_frame(renderer):
+    # yawed 13.5 deg left: G's centre is 1264.6 px, its ~100 px blob cut by the right edge
+    r_b, C_wb = body(150.0, (0.0, -3.0, -13.5))
+    img = frame(renderer, r_b, C_wb)
+    res = detect(img, CAM, MAP)
+    assert res.reason is Reason.OUT_OF_FRAME and res.per_landmark["G"] is res.reason
+    # yawed 17 deg: G is wholly outside; only the prediction can say so
+    r_b, C_wb = body(150.0, (0.0, -3.0, -17.0))
+    img = frame(renderer, r_b, C_wb)
+    assert detect(img, CAM, MAP).reason is Reason.LANDMARK_MISSING
+    prior = pose.Prior(r_b, C_wb, sigma_pos=3.0, sigma_att=math.radians(0.3))
+    assert pose.process_frame(0.0, img, CAM, MOUNT, MAP, prior).reason is Reason.OUT_OF_FRAME
+
+
+def test_too_small(renderer):
+    # 2 km out B (15 m, 2.1 km away) is ~12 x 0.7 px: thinner than a usable centroid
+    r_b, C_wb = body(2000.0)
+    res = detect(frame(renderer, r_b, C_wb), CAM, MAP)
+    assert res.reason is Reason.TOO_SMALL, res.per_landmark
+    # and with a prior the prediction says so even when the detector sees nothing at all
+    prior = pose.Prior(r_b, C_wb, sigma_pos=5.0, sigma_att=math.radians(0.3))
+    tiny = LandmarkMap(tuple(Landmark(lm.name, lm.position_w, 0.3, lm.color)
+                             for lm in MAP.landmarks))
+    img = frame(renderer, r_b, C_wb, [])
+    assert pose.process_frame(0.0, img, CAM, MOUNT, tiny, prior).reason is Reason.TOO_SMALL
+
+
+def test_garbage_frames_never_raise(rng):
+    for _ in range(3):
+        img = rng.integers(0, 256, (CAM.height_px, CAM.width_px, 3), dtype=np.uint8)
+        fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP)
+        assert isinstance(fix.reason, Reason)
