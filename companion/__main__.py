@@ -19,7 +19,7 @@ import json
 import math
 import sys
 
-from companion.errors import CompanionError
+from companion.errors import CompanionError, TransportError
 
 EXIT_OK = 0
 EXIT_REJECTED = 1
@@ -96,6 +96,23 @@ def build_parser():
                       help="pixel-noise propagation through P3P, or the paper's Table 1 "
                            "(default: %(default)s)")
     pose.set_defaults(handler=_cmd_pose)
+
+    run = commands.add_parser(
+        "run", help="the service: fuse the autopilot's IMU with camera fixes, send vision",
+        description="Connect to the autopilot over MAVLink 2, run the SINS and the filter on its IMU, "
+                    "fuse the camera's landmark detections, and send VISION_POSITION_ESTIMATE and "
+                    "VISION_SPEED_ESTIMATE while fusing. Logs to stderr (journald under systemd).")
+    run.add_argument("--config", default=None, metavar="companion.yaml",
+                     help="service configuration (default: the shipped example, which documents "
+                          "every key)")
+    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    run.set_defaults(handler=_cmd_run)
+
+    check = commands.add_parser("check-config", help="validate a service configuration and exit",
+                                description="Load companion.yaml and every file it names; exit 0 "
+                                            "if all is valid, 2 with the key and file otherwise.")
+    check.add_argument("config", metavar="companion.yaml")
+    check.set_defaults(handler=_cmd_check_config)
     return parser
 
 
@@ -164,6 +181,36 @@ def _cmd_pose(args):
     ok = fix.reason is Reason.ACCEPTED
     print(json.dumps(_pose_json("ok" if ok else str(fix.reason), fix)))
     return EXIT_OK if ok else EXIT_REJECTED
+
+
+def _load_service(path):
+    from companion import config
+
+    return config.load_service(path if path is not None else config.DEFAULT_SERVICE)
+
+
+def _cmd_run(args):
+    import asyncio
+    import logging
+
+    from companion import daemon
+
+    service = _load_service(args.config)  # a ConfigError stops start-up here, before the loop
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return asyncio.run(daemon.Daemon(service).run())
+    except OSError as exc:
+        raise TransportError(f"cannot open {service.connection} or the detections input: {exc}") from None
+
+
+def _cmd_check_config(args):
+    service = _load_service(args.config)
+    link = service.connection
+    where = f"{link.host}:{link.port}" if link.kind != "serial" else f"{link.device},{link.baud}"
+    print(f"companion check-config: {service.path}: valid; MAVLink {link.kind} {where}, output "
+          f"{service.settings.output_frame} at {service.settings.output_rate_hz:g} Hz")
+    return EXIT_OK
 
 
 def main(argv=None):

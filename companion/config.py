@@ -30,6 +30,7 @@ Sections (the service config of a later issue adds its own below, reusing the sa
 Default files ship in ``companion/data/`` (:data:`DATA_DIR`).
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -436,3 +437,144 @@ def load_prior(path):
                                                                   "yaw_deg")))
     return Prior(np.array([v["x_m"], v["y_m"], v["z_m"]]), C_wb, v["sigma_pos_m"],
                  math.radians(v["sigma_att_deg"]))
+
+
+# -- the service (companion run) ------------------------------------------------------------------
+
+DEFAULT_SERVICE = DATA_DIR / "companion.yaml"
+_SERVICE_SECTIONS = {
+    "mavlink": ("connection", "system_id", "imu_message", "imu_rate_hz"),
+    "camera": ("detections", "calibration", "landmarks", "mount", "detection_sigma_px"),
+    "touchdown": ("lat_deg", "lon_deg", "h_m"),
+    "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
+    "filter": ("fusion_horizon_s", "gate_probability", "measurements"),
+    "output": ("rate_hz", "frame", "shadow", "pos_sd_limit_m", "min_fixes", "max_rejected_streak",
+               "coast_limit_s"),
+    "service": ("state_dir", "log_interval_s"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Service:
+    """A loaded service config: the Session's settings and what the daemon itself needs.
+
+    connection, detections: mavlink_io.Endpoint; state_dir: Path (the persisted reset counter);
+    log_interval_s: how often the counters are logged; path: the file it came from.
+    """
+
+    settings: object
+    connection: object
+    detections: object
+    state_dir: Path
+    log_interval_s: float
+    path: Path
+
+
+def _positive(section, key, path, default, prefix, integer=False):
+    value = number(section.get(key, default), path, f"{prefix}.{key}")
+    if not value > 0.0 or (integer and value != int(value)):
+        raise ConfigError(path, f"{prefix}.{key}", f"must be a positive {'whole ' if integer else ''}"
+                                                   f"number, got {value!r}")
+    return int(value) if integer else value
+
+
+def _choice(section, key, path, default, prefix, choices):
+    value = section.get(key, default)
+    if value not in choices:
+        raise ConfigError(path, f"{prefix}.{key}", f"must be one of {', '.join(map(str, choices))}, "
+                                                   f"got {value!r}")
+    return value
+
+
+def _endpoint(text, path, key):
+    from companion import mavlink_io
+
+    if not isinstance(text, str):
+        raise ConfigError(path, key, f"expected a connection string, got {type_name(text)}")
+    try:
+        return mavlink_io.parse_connection(text)
+    except ValueError as exc:
+        raise ConfigError(path, key, str(exc)) from None
+
+
+def _file(section, key, path, prefix, default):
+    """A file named relative to the config's folder, or the shipped default."""
+    value = section.get(key)
+    if value is None:
+        return default
+    if not isinstance(value, str):
+        raise ConfigError(path, f"{prefix}.{key}", f"expected a file name, got {type_name(value)}")
+    return (Path(path).parent / value).resolve()
+
+
+def load_service(path=DEFAULT_SERVICE):
+    """Read and validate the service config (``companion.yaml``; the shipped one documents every
+    key). Every referenced file is loaded too, so a bad one stops start-up naming it."""
+    from companion.eskf import ImuNoise
+    from companion.estimator import FilterConfig
+    from companion.session import ServiceSettings
+    from companion.vision import FixForm
+
+    path = Path(path)
+    data = read_yaml(path)
+    _mapping(data, path, None, tuple(_SERVICE_SECTIONS), ("mavlink", "touchdown"))
+    sections = {name: _mapping(data.get(name) or {}, path, name, keys)
+                for name, keys in _SERVICE_SECTIONS.items()}
+    mav, cam, td = sections["mavlink"], sections["camera"], sections["touchdown"]
+    imu, flt, out, svc = sections["imu"], sections["filter"], sections["output"], sections["service"]
+    if "connection" not in mav:
+        raise ConfigError(path, "mavlink.connection", "missing")
+    for k in ("lat_deg", "lon_deg", "h_m"):
+        if k not in td:
+            raise ConfigError(path, f"touchdown.{k}",
+                              "missing (the surveyed touchdown point; h is ellipsoidal)")
+    lat = number(td["lat_deg"], path, "touchdown.lat_deg")
+    if not -90.0 < lat < 90.0:
+        raise ConfigError(path, "touchdown.lat_deg", f"must be strictly between -90 and 90, got {lat!r}")
+    touchdown = (math.radians(lat), math.radians(number(td["lon_deg"], path, "touchdown.lon_deg")),
+                 number(td["h_m"], path, "touchdown.h_m"))
+    deg_h = math.radians(1.0) / 3600.0
+    noise = ImuNoise(_positive(imu, "gyro_noise_dph_rthz", path, 10.0, "imu") * deg_h,
+                     _positive(imu, "accel_noise_mps2_rthz", path, 7e-4, "imu"),
+                     _positive(imu, "gyro_bias_dph", path, 10.0, "imu") * deg_h,
+                     _positive(imu, "accel_bias_mps2", path, 0.05, "imu"))
+    measurements = _choice(flt, "measurements", path, 6, "filter", (5, 6))
+    horizon = number(flt.get("fusion_horizon_s", 0.5), path, "filter.fusion_horizon_s")
+    gate = number(flt.get("gate_probability", 0.999), path, "filter.gate_probability")
+    try:
+        filter_config = FilterConfig(noise, fix_form=FixForm.XY_ATT if measurements == 5 else FixForm.XYZ_ATT,
+                                     fusion_horizon=horizon, gate_probability=gate)
+    except ValueError as exc:
+        raise ConfigError(path, "filter", str(exc)) from None
+    system_id = mav.get("system_id")
+    if system_id is not None and (isinstance(system_id, bool) or not isinstance(system_id, int)
+                                  or not 1 <= system_id <= 255):
+        raise ConfigError(path, "mavlink.system_id", f"must be null or 1-255, got {system_id!r}")
+    shadow = out.get("shadow", False)
+    if not isinstance(shadow, bool):
+        raise ConfigError(path, "output.shadow", f"expected true or false, got {shadow!r}")
+    settings = ServiceSettings(
+        touchdown,
+        load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION)),
+        parse_mount(cam.get("mount") or {}, path, "camera.mount"),
+        load_landmarks(_file(cam, "landmarks", path, "camera", DEFAULT_LANDMARKS)),
+        filter_config,
+        imu_message=_choice(mav, "imu_message", path, "auto", "mavlink", ("auto", "HIGHRES_IMU", "RAW_IMU")),
+        imu_rate_hz=_positive(mav, "imu_rate_hz", path, 200.0, "mavlink"),
+        output_rate_hz=_positive(out, "rate_hz", path, 30.0, "output"),
+        output_frame=_choice(out, "frame", path, "ekf_origin", "output", ("ekf_origin", "touchdown")),
+        detection_sigma_px=_positive(cam, "detection_sigma_px", path, 0.5, "camera"),
+        pos_sd_limit_m=_positive(out, "pos_sd_limit_m", path, 10.0, "output"),
+        min_fixes=_positive(out, "min_fixes", path, 5, "output", integer=True),
+        max_rejected_streak=_positive(out, "max_rejected_streak", path, 5, "output", integer=True),
+        coast_limit_s=_positive(out, "coast_limit_s", path, 5.0, "output"),
+        system_id=system_id, shadow=shadow)
+    detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
+    if detections.kind != "udpin":
+        raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")
+    state_dir = svc.get("state_dir", "/var/lib/companion")
+    if not isinstance(state_dir, str):
+        raise ConfigError(path, "service.state_dir", f"expected a folder name, got {type_name(state_dir)}")
+    return Service(settings, _endpoint(mav["connection"], path, "mavlink.connection"), detections,
+                   (path.parent / state_dir).resolve(),
+                   _positive(svc, "log_interval_s", path, 10.0, "service"), path)

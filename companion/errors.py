@@ -8,6 +8,7 @@ are ``ValueError``. What remains are files and settings the user gave us that we
 * :class:`InputFileError` - a data file is unreadable or malformed; the message names the
   file and, where there is one, the line and column.
 * :class:`OutputFileError` - an output file cannot be created or written.
+* :class:`TransportError` - the MAVLink link or the camera input cannot be opened.
 
 ``__main__`` turns every :class:`CompanionError` into a one-line message and exit status 2.
 """
@@ -73,3 +74,7 @@ class InputFileError(CompanionError):
 
 class OutputFileError(CompanionError):
     """An output file cannot be created, written or moved into place."""
+
+
+class TransportError(CompanionError):
+    """The MAVLink link or the camera input cannot be opened (address in use, no route...)."""

@@ -135,6 +135,21 @@ class Codec:
         self.received += len(good)
         return good
 
+    def set_source_system(self, system_id):
+        """Send as system_id from now on (the autopilot's, once its HEARTBEAT is known)."""
+        self._mav.srcSystem = int(system_id)
+
+    def statustext(self, severity, text):
+        """STATUSTEXT bytes (MAV_SEVERITY severity); text cut to the 50 characters it carries."""
+        text = text[:50].encode("ascii", "replace")
+        return self._mav.statustext_encode(int(severity), text).pack(self._mav)
+
+    def set_message_interval(self, target_system, message_id, interval_us):
+        """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (511) to the autopilot (component 1)."""
+        return self._mav.command_long_encode(
+            int(target_system), 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(message_id),
+            float(interval_us), 0, 0, 0, 0, 0).pack(self._mav)
+
     def heartbeat(self):
         """Our HEARTBEAT: an onboard controller, not an autopilot."""
         return self._mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,

@@ -1,0 +1,39 @@
+# companion service configuration: every key, with its default. Heights are ellipsoidal (WGS-84).
+mavlink:
+  # MAVProxy-style: udpin:HOST:PORT (listen; reply to whoever talks), udpout:HOST:PORT, tcp:HOST:PORT
+  connection: udpin:0.0.0.0:14550
+  system_id: null          # our MAVLink system id; null: the autopilot's (component is 197, VIO)
+  imu_message: auto        # auto (HIGHRES_IMU when it comes, else RAW_IMU) | HIGHRES_IMU | RAW_IMU
+  imu_rate_hz: 200         # asked for with MAV_CMD_SET_MESSAGE_INTERVAL
+camera:
+  detections: udpin:127.0.0.1:14600   # pixel detections, one JSON object per frame:
+                                      # {"time_usec": capture time on the autopilot's IMU clock,
+                                      #  "uv_px": [[u, v] of R, [u, v] of G, [u, v] of B]}
+  calibration: null        # OpenCV calibration file (cv2.FileStorage); null: the shipped default
+  landmarks: null          # landmarks.yaml (touchdown-frame NED); null: the shipped default
+  mount: {rpy_deg: [0.0, -2.0, 0.0], r_cb_b_m: [0.5, 0.0, 0.1]}
+  detection_sigma_px: 0.5  # one-sigma of a landmark centroid
+touchdown:                 # the surveyed touchdown point: the landmark frame's origin
+  lat_deg: 55.0
+  lon_deg: 37.0
+  h_m: 150.0               # ellipsoidal
+imu:                       # the filter's belief about the autopilot's IMU
+  gyro_noise_dph_rthz: 10.0
+  gyro_bias_dph: 10.0
+  accel_noise_mps2_rthz: 7.0e-4
+  accel_bias_mps2: 0.05
+filter:
+  fusion_horizon_s: 0.5    # how late a camera fix may arrive and still be fused at its capture time
+  gate_probability: 0.999  # chi-square NIS gate
+  measurements: 6          # 6: x, y, z, roll, pitch, yaw; 5: the paper's (no height)
+output:
+  rate_hz: 30              # VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE while fusing
+  frame: ekf_origin        # NED about the autopilot's EKF origin (GPS_GLOBAL_ORIGIN) | touchdown
+  shadow: false            # true: compute and log, send no vision (first flights)
+  pos_sd_limit_m: 10.0     # no output while the position sigma is larger
+  min_fixes: 5             # accepted fixes before the first output
+  max_rejected_streak: 5   # no output after this many rejected fixes in a row
+  coast_limit_s: 5.0       # no output this long after the last accepted fix
+service:
+  state_dir: /var/lib/companion   # the persisted reset_counter (relative: to this file's folder)
+  log_interval_s: 10.0     # counters to the log

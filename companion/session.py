@@ -1,0 +1,402 @@
+"""The service's synchronous brain: MAVLink messages and camera detections in, bytes to send out.
+
+Everything the daemon (the asyncio shell) does not do lives here, so that it is deterministic
+and testable without sockets: every input comes with its arrival time ``now_ns`` on our
+monotonic clock, every output is MAVLink bytes for the autopilot. The daemon calls
+:meth:`Session.on_bytes` for each datagram or read, :meth:`Session.on_detections` for each
+camera frame's detections, :meth:`Session.tick_output` at the output rate and
+:meth:`Session.tick_second` once a second.
+
+What it does, in order of the message flow:
+
+* identity: our HEARTBEAT as an onboard controller (component 197) with the autopilot's system id
+  once its HEARTBEAT arrives (unless configured); it then asks for the streams it needs with
+  MAV_CMD_SET_MESSAGE_INTERVAL and repeats each request every second until that message arrives
+  (a COMMAND_ACK does not say which message it acknowledges; the ack results are counted). With
+  ``imu_message: auto`` it asks for HIGHRES_IMU and, if none has come after 3 s (ArduPilot builds
+  it only with AP_MAVLINK_MSG_HIGHRES_IMU_ENABLED), for RAW_IMU, and uses HIGHRES_IMU whenever
+  it comes;
+* time: TIMESYNC requests are answered with our clock; our own requests learn the offset; the
+  core runs on the autopilot's IMU clock, our outputs are stamped on ours;
+* initialisation: the SINS starts from the autopilot's solution while it is trusted (GPS_RAW_INT
+  fix type >= 3 and, where EKF_STATUS_REPORT is sent, attitude, velocity and absolute horizontal
+  position flagged good), re-aligning every ``realign_s`` until the phase leaves idle; the
+  ellipsoidal height comes from GPS_RAW_INT's alt_ellipsoid (MSL + undulation otherwise);
+* the autopilot's clock going back by more than a second (a reboot) resets the filter and bumps
+  the reset counter;
+* detections: the three landmark centroids of a frame, stamped at capture on the autopilot's IMU
+  clock, go through P3P with the SINS prediction as prior, then into the filter at their own time
+  (the estimator's delayed-fusion horizon absorbs the camera latency);
+* outputs: VISION_POSITION_ESTIMATE and VISION_SPEED_ESTIMATE while fusing, only while the output
+  is believable: enough accepted fixes, no streak of rejected ones, position sigma within the
+  limit, and the last accepted fix no older than the coasting limit.
+"""
+
+import dataclasses
+import logging
+import math
+
+import numpy as np
+
+from companion import earth, frames, mavlink_io
+from companion.estimator import Estimator
+from companion.phases import AutopilotState, PhaseMachine
+from companion.photogrammetry.pose import Prior, solve
+from companion.reasons import Reason
+from companion.strapdown import NavState
+from companion.timesync import TimeSync
+
+log = logging.getLogger(__name__)
+
+MAV_AUTOPILOT_INVALID = 8
+MAV_TYPE_GCS = 6
+MAV_MODE_FLAG_SAFETY_ARMED = 0x80
+EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
+CLOCK_JUMP_US = 1_000_000
+STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
+           "SCALED_PRESSURE", "EKF_STATUS_REPORT")
+
+
+@dataclasses.dataclass(frozen=True)
+class ServiceSettings:
+    """The service's settings (loaded and validated by companion.config).
+
+    touchdown_lla: (lat, lon rad, ellipsoidal h m) of the landmark frame's origin; camera, mount,
+    landmark_map: photogrammetry objects; filter: FilterConfig; imu_message: "auto",
+    "HIGHRES_IMU" or "RAW_IMU"; imu_rate_hz, output_rate_hz; output_frame: "ekf_origin" or "touchdown";
+    detection_sigma_px: centroid one-sigma; pos_sd_limit_m: largest position sigma we send;
+    min_fixes: accepted fixes before the first output; max_rejected_streak; coast_limit_s;
+    realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision.
+    """
+
+    touchdown_lla: tuple
+    camera: object
+    mount: object
+    landmark_map: object
+    filter: object
+    imu_message: str = "auto"
+    imu_rate_hz: float = 200.0
+    output_rate_hz: float = 30.0
+    output_frame: str = "ekf_origin"
+    detection_sigma_px: float = 0.5
+    pos_sd_limit_m: float = 10.0
+    min_fixes: int = 5
+    max_rejected_streak: int = 5
+    coast_limit_s: float = 5.0
+    realign_s: float = 1.0
+    system_id: int | None = None
+    shadow: bool = False
+
+
+@dataclasses.dataclass
+class _Autopilot:
+    system_id: int | None = None
+    autopilot: int = 0
+    vehicle_type: int = 0
+    custom_mode: int = 0
+    armed: bool = False
+    landed_state: int | None = None
+    gps_fix: int = 0
+    undulation_m: float | None = None
+    ekf_flags: int | None = None
+    position: tuple | None = None  # (time_boot_ms, lat, lon, alt_msl_m, vn, ve, vd)
+    q_nb: tuple | None = None
+    origin: tuple | None = None  # (lat rad, lon rad, alt_msl_m)
+
+
+class Session:
+    """One link to one autopilot. Attributes: ``estimator`` (None until aligned), ``phases``,
+    ``timesync``, ``reset_counter``, ``counters`` (str -> int)."""
+
+    def __init__(self, settings, reset_counter=0):
+        self.settings = settings
+        self.codec = mavlink_io.Codec(settings.system_id or 1)
+        self.timesync = TimeSync()
+        self.phases = PhaseMachine()
+        self.estimator = None
+        self.reset_counter = reset_counter
+        self.counters = {}
+        self.ap = _Autopilot()
+        self._seconds = 0
+        self._last_imu_us = None
+        self._last_align_t = -math.inf
+        self._accepted = 0
+        self._rejected_streak = 0
+        self._last_fix_t = None
+        self._sent_vision = False
+
+    # -- inputs ------------------------------------------------------------------------------
+
+    def on_bytes(self, data, now_ns):
+        """Bytes from the autopilot's link; returns the bytes to send back (a list)."""
+        out = []
+        for msg in self.codec.feed(data):
+            out += self.on_message(msg, now_ns)
+        self.counters["bad_data"] = self.codec.bad_data
+        return out
+
+    def on_message(self, msg, now_ns):
+        kind = msg.get_type()
+        self._count(f"rx_{kind.lower()}")
+        handler = getattr(self, f"_on_{kind.lower()}", None)
+        return handler(msg, now_ns) if handler is not None else []
+
+    def on_detections(self, time_usec, uv_px, now_ns):
+        """The R, G, B centroids (3, 2) px of a frame captured at time_usec (autopilot IMU clock).
+        Returns bytes to send (STATUSTEXT of a phase change)."""
+        est = self.estimator
+        if est is None:
+            self._count("fix_no_sins")
+            return []
+        t = time_usec * 1e-6
+        nav = est.nav()
+        touchdown = np.array(self.settings.touchdown_lla)
+        r_bw_w = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), touchdown)
+        sd = np.sqrt(np.diag(est.P))
+        prior = Prior(r_bw_w, self._C_wn(nav) @ nav.C_nb, sigma_pos=float(max(sd[0:3].max(), 1.0)),
+                      sigma_att=float(max(sd[6:9].max(), math.radians(0.5))))
+        sigma = np.full((3, 2), self.settings.detection_sigma_px)
+        ps = solve(t, uv_px, sigma, self.settings.camera, self.settings.mount, self.settings.landmark_map,
+                   prior=prior)
+        if ps.reason is not Reason.ACCEPTED:
+            return self._fix_outcome(ps.reason, now_ns)
+        result = est.on_pose_fix(ps.to_pose_fix(self.settings.touchdown_lla))
+        if result.accepted:
+            self._last_fix_t = t
+        return self._fix_outcome(result.reason, now_ns)
+
+    # -- periodic ---------------------------------------------------------------------------
+
+    def tick_second(self, now_ns):
+        """Heartbeat, our TIMESYNC request, stream requests not yet acknowledged."""
+        self._seconds += 1
+        out = [self.codec.heartbeat(), self.codec.timesync(0, now_ns)]
+        if self.ap.system_id is not None:
+            out += self._stream_requests()
+        return out
+
+    def tick_output(self, now_ns):
+        """VPE + VSE when fusing and believable; [] otherwise."""
+        why_not = self.output_blocked()
+        if why_not:
+            self._count(f"output_blocked_{why_not}")
+            return []
+        nav = self.estimator.nav()
+        origin = self._output_origin()
+        r_n = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), origin)
+        rpy = nav.rpy
+        P = self.estimator.P
+        # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian
+        J_inv = np.linalg.inv(frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2]))
+        T = np.eye(6)
+        T[3:, 3:] = J_inv
+        idx = list(range(0, 3)) + list(range(6, 9))
+        cov6 = T @ P[np.ix_(idx, idx)] @ T.T
+        usec = self.timesync.local_from_remote_us(int(nav.t * 1e6))
+        if usec is None:
+            usec = now_ns // 1000  # until TIMESYNC converges: the arrival-time convention
+        self._count("tx_vision_position_estimate")
+        self._sent_vision = True
+        if self.settings.shadow:
+            return []
+        return [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter),
+                self.codec.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], self.reset_counter)]
+
+    def output_blocked(self):
+        """Why no output may go out now (a short snake_case word), or None."""
+        est = self.estimator
+        if est is None:
+            return "not_aligned"
+        if self.phases.phase.value != "fusing":
+            return "not_fusing"
+        if est.fault:
+            return "filter_fault"
+        if self._accepted < self.settings.min_fixes:
+            return "not_converged"
+        if self._rejected_streak >= self.settings.max_rejected_streak:
+            return "rejected_streak"
+        if self._last_fix_t is None or est.sins.t - self._last_fix_t > self.settings.coast_limit_s:
+            return "coast_limit"
+        if math.sqrt(np.linalg.eigvalsh(est.P[0:3, 0:3]).max()) > self.settings.pos_sd_limit_m:
+            return "covariance_limit"
+        if self.settings.output_frame == "ekf_origin" and self._output_origin() is None:
+            return "no_origin"
+        return None
+
+    # -- message handlers ---------------------------------------------------------------------
+
+    def _on_heartbeat(self, msg, now_ns):
+        if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type == MAV_TYPE_GCS:
+            return []
+        ap = self.ap
+        first = ap.system_id is None
+        ap.system_id = msg.get_srcSystem()
+        ap.autopilot, ap.vehicle_type, ap.custom_mode = msg.autopilot, msg.type, msg.custom_mode
+        ap.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        out = []
+        if first:
+            if self.settings.system_id is None:
+                self.codec.set_source_system(ap.system_id)
+            out += self._statustext(f"companion: autopilot {ap.autopilot} type {ap.vehicle_type} "
+                                    f"on system {ap.system_id}")
+            out += self._stream_requests()
+        return out + self._update_phase()
+
+    def _on_command_ack(self, msg, now_ns):
+        self._count(f"ack_{msg.command}_{msg.result}")
+        return []
+
+    def _on_timesync(self, msg, now_ns):
+        reply = TimeSync.answer(msg.tc1, msg.ts1, now_ns)
+        if reply is not None:
+            return [self.codec.timesync(*reply)]
+        self.timesync.on_reply(msg.tc1, msg.ts1, now_ns)
+        return []
+
+    def _on_gps_raw_int(self, msg, now_ns):
+        self.ap.gps_fix = msg.fix_type
+        alt_ellipsoid = getattr(msg, "alt_ellipsoid", 0)
+        if alt_ellipsoid:
+            self.ap.undulation_m = (alt_ellipsoid - msg.alt) * 1e-3
+        return []
+
+    def _on_ekf_status_report(self, msg, now_ns):
+        self.ap.ekf_flags = msg.flags
+        return []
+
+    def _on_global_position_int(self, msg, now_ns):
+        self.ap.position = (msg.time_boot_ms, math.radians(msg.lat * 1e-7), math.radians(msg.lon * 1e-7),
+                            msg.alt * 1e-3, msg.vx * 1e-2, msg.vy * 1e-2, msg.vz * 1e-2)
+        return []
+
+    def _on_attitude_quaternion(self, msg, now_ns):
+        self.ap.q_nb = (msg.q1, msg.q2, msg.q3, msg.q4)
+        return []
+
+    def _on_gps_global_origin(self, msg, now_ns):
+        self.ap.origin = (math.radians(msg.latitude * 1e-7), math.radians(msg.longitude * 1e-7),
+                          msg.altitude * 1e-3)
+        return []
+
+    def _on_extended_sys_state(self, msg, now_ns):
+        self.ap.landed_state = msg.landed_state
+        return self._update_phase()
+
+    def _on_raw_imu(self, msg, now_ns):
+        return self._imu(msg)
+
+    def _on_highres_imu(self, msg, now_ns):
+        return self._imu(msg)
+
+    def _imu(self, msg):
+        kind, wanted = msg.get_type(), self.settings.imu_message
+        if wanted == "auto":
+            wanted = "HIGHRES_IMU" if self.counters.get("rx_highres_imu") else "RAW_IMU"
+        if kind != wanted:
+            return []
+        sample = mavlink_io.imu_sample(msg)
+        if isinstance(sample, Reason):
+            self._count(f"imu_{sample.value}")
+            return []
+        out = []
+        if self._last_imu_us is not None and sample.time_usec < self._last_imu_us - CLOCK_JUMP_US:
+            out += self._reset("the autopilot's clock went back (reboot?)")
+        self._last_imu_us = sample.time_usec
+        t = sample.time_usec * 1e-6
+        idle = self.phases.phase.value == "idle"
+        due = idle and t - self._last_align_t >= self.settings.realign_s
+        if self._trusted() and (self.estimator is None or due):
+            out += self._align(t)
+        if self.estimator is not None:
+            reason = self.estimator.on_imu(t, *sample.omega_ib_b, *sample.f_ib_b)
+            if reason is not Reason.ACCEPTED:
+                self._count(f"imu_{reason.value}")
+        return out
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _trusted(self):
+        ap = self.ap
+        ekf_ok = ap.ekf_flags is None or ap.ekf_flags & EKF_GOOD == EKF_GOOD
+        return ap.gps_fix >= 3 and ekf_ok and ap.position is not None and ap.q_nb is not None
+
+    def _align(self, t):
+        """(Re)start the SINS from the autopilot's solution at IMU time t."""
+        ap = self.ap
+        _, lat, lon, alt_msl, vn, ve, vd = ap.position
+        h = alt_msl + (ap.undulation_m or 0.0)
+        first = self.estimator is None
+        self.estimator = Estimator(NavState(t, lat, lon, h, np.array([vn, ve, vd]), np.array(ap.q_nb)),
+                                   self.settings.filter)
+        self._last_align_t = t
+        self._accepted = 0
+        self._rejected_streak = 0
+        self._last_fix_t = None
+        self._count("aligned")
+        if first:
+            return self._statustext("companion: SINS aligned from the autopilot's GNSS solution")
+        return []
+
+    def _reset(self, why):
+        self.estimator = None
+        self._last_align_t = -math.inf
+        if self._sent_vision:
+            self.reset_counter = (self.reset_counter + 1) % 256
+        self._count("resets")
+        log.warning("filter reset: %s", why)
+        return self._statustext(f"companion: filter reset: {why}")
+
+    def _fix_outcome(self, reason, now_ns):
+        self._count(f"fix_{reason.value}")
+        if reason is Reason.ACCEPTED:
+            self._accepted += 1
+            self._rejected_streak = 0
+        else:
+            self._rejected_streak += 1
+        return self._update_phase()
+
+    def _update_phase(self):
+        ap = self.ap
+        state = None
+        if ap.system_id is not None:
+            state = AutopilotState(ap.autopilot, ap.vehicle_type, ap.custom_mode, ap.armed, ap.landed_state)
+        recent = self._last_fix_t is not None and self._rejected_streak < self.settings.max_rejected_streak
+        converged = self.estimator is not None and self._accepted >= self.settings.min_fixes
+        transition = self.phases.update(state, landmarks_acquired=recent, converged=converged)
+        if transition is None:
+            return []
+        log.info("phase %s -> %s: %s", transition.old, transition.new, transition.why)
+        return self._statustext(f"companion: {transition.old} -> {transition.new}: {transition.why}")
+
+    def _stream_requests(self):
+        """SET_MESSAGE_INTERVAL for every stream that has not arrived yet."""
+        imu_interval = int(1e6 / self.settings.imu_rate_hz)
+        imu = self.settings.imu_message
+        if imu == "auto":
+            no_highres = self._seconds >= 3 and not self.counters.get("rx_highres_imu")
+            imu = "RAW_IMU" if no_highres else "HIGHRES_IMU"
+        out = []
+        for name, interval in [(imu, imu_interval)] + [(name, 100_000) for name in STREAMS]:
+            if not self.counters.get(f"rx_{name.lower()}"):
+                msg_id = getattr(mavlink_io.mavlink, f"MAVLINK_MSG_ID_{name}")
+                out.append(self.codec.set_message_interval(self.ap.system_id, msg_id, interval))
+        return out
+
+    def _output_origin(self):
+        if self.settings.output_frame == "touchdown":
+            return np.array(self.settings.touchdown_lla)
+        if self.ap.origin is None:
+            return None
+        lat, lon, alt_msl = self.ap.origin
+        return np.array([lat, lon, alt_msl + (self.ap.undulation_m or 0.0)])
+
+    def _C_wn(self, nav):
+        """Local NED at the vehicle -> touchdown NED axes (a 1 km baseline turns them 0.009 deg)."""
+        td = self.settings.touchdown_lla
+        return earth.C_en(td[0], td[1]).T @ earth.C_en(nav.lat, nav.lon)
+
+    def _statustext(self, text):
+        return [self.codec.statustext(6, text)]  # MAV_SEVERITY_INFO
+
+    def _count(self, key):
+        self.counters[key] = self.counters.get(key, 0) + 1

@@ -1,0 +1,84 @@
+"""A scripted autopilot and camera for service tests: the events of an ArduPlane-like approach.
+
+``approach_events`` yields, in time order, (t_s, "mavlink", message) and (t_s, "detections",
+(capture time_usec, uv (3, 2) px)) from the simulator's truth; the test decides how to deliver
+them (straight into a Session, or over real sockets to a daemon). The autopilot's clock reads
+BOOT_US at t = 0.
+"""
+
+import math
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion import earth, frames
+from companion.photogrammetry.camera import camera_pose_from_body
+from sitl.trajectory import PROFILES, landing_approach
+
+TOUCHDOWN = (math.radians(55.0), math.radians(37.0), 150.0)
+UNDULATION = 15.0  # m, ellipsoid above MSL here
+BOOT_US = 10_000_000
+
+
+def autopilot_packer():
+    return mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+
+
+def approach_events(rng, camera, mount, landmark_map, *, duration_s=60.0, gnss_lost_s=5.0,
+                    latency_s=0.05, reboot_at_s=None, imu_rate_hz=200):
+    """Events of the paper-profile approach from 1000 m; see the module docstring."""
+    ap = autopilot_packer()
+    motion, _ = landing_approach(np.array(TOUCHDOWN), PROFILES["paper"])
+    t = np.arange(int(duration_s * imu_rate_hz) + 1) / imu_rate_hz
+    omega, f = motion.imu_rates(t)
+    omega = omega + rng.normal(0, 1e-4, omega.shape)
+    f = f + rng.normal(0, 2e-3, f.shape)
+    lla, v, _, C = motion.truth(t)
+    origin = earth.lla_from_ned(np.zeros(3), np.array(TOUCHDOWN))
+    per_10hz = imu_rate_hz // 10
+    pending = []
+    for k in range(t.size):
+        t_us = BOOT_US + int(round(t[k] * 1e6))
+        if reboot_at_s is not None and t[k] >= reboot_at_s:
+            t_us -= BOOT_US  # the autopilot rebooted: its clock starts again from zero
+        if k % imu_rate_hz == 0:
+            yield t[k], "mavlink", ap.heartbeat_encode(1, 3, 0x80 | 1, 10, 4)  # ArduPlane AUTO, armed
+            yield t[k], "mavlink", ap.extended_sys_state_encode(0, 4)  # landed_state LANDING
+            yield t[k], "mavlink", ap.gps_global_origin_encode(
+                int(math.degrees(origin[0]) * 1e7), int(math.degrees(origin[1]) * 1e7),
+                int((origin[2] - UNDULATION) * 1000))
+        if k % per_10hz == 0:
+            lat_e7, lon_e7 = (int(round(math.degrees(a) * 1e7)) for a in lla[k, :2])
+            alt_msl_mm = int((lla[k, 2] - UNDULATION) * 1000)
+            fix_type = 3 if t[k] < gnss_lost_s else 0
+            yield t[k], "mavlink", ap.gps_raw_int_encode(t_us, fix_type, lat_e7, lon_e7, alt_msl_mm, 100, 100,
+                                                         1000, 0, 12, alt_ellipsoid=int(lla[k, 2] * 1000))
+            yield t[k], "mavlink", ap.global_position_int_encode(t_us // 1000, lat_e7, lon_e7, alt_msl_mm, 0,
+                                                                 *(int(round(c * 100)) for c in v[k]), 0)
+            q = frames.q_from_C(C[k])
+            yield t[k], "mavlink", ap.attitude_quaternion_encode(t_us // 1000, *q, 0, 0, 0)
+            r_bw_w = earth.ned_from_lla(lla[k], np.array(TOUCHDOWN))
+            C_wb = earth.C_en(TOUCHDOWN[0], TOUCHDOWN[1]).T @ earth.C_en(lla[k, 0], lla[k, 1]) @ C[k]
+            r_cw_w, C_wc = camera_pose_from_body(r_bw_w, C_wb, mount)
+            uv = camera.project((landmark_map.positions_w - r_cw_w) @ C_wc) + rng.normal(0, 0.3, (3, 2))
+            if np.isfinite(uv).all() and camera.in_image(uv, 2.0).all():
+                pending.append((t[k] + latency_s, (t_us, uv)))
+        yield t[k], "mavlink", ap.highres_imu_encode(t_us, *f[k], *omega[k], 0, 0, 0, 1000, 0, 0, 20, 0x3F)
+        while pending and pending[0][0] <= t[k]:
+            yield t[k], "detections", pending.pop(0)[1]
+
+
+def truth_ned(t_s):
+    """True NED position (m) about the touchdown point at approach time t_s (s)."""
+    motion, _ = landing_approach(np.array(TOUCHDOWN), PROFILES["paper"])
+    lla, _, _, _ = motion.truth(np.atleast_1d(t_s))
+    return earth.ned_from_lla(lla, np.array(TOUCHDOWN))
+
+
+def is_wrong(msg, r_true):
+    """The product's wrong position: Mahalanobis distance of the sent position's error under its
+    sent 3 x 3 covariance above chi2_3(1 - 1e-9) = 44.8."""
+    c = msg.covariance
+    P = np.array([[c[0], c[1], c[2]], [c[1], c[6], c[7]], [c[2], c[7], c[11]]])
+    e = np.array([msg.x, msg.y, msg.z]) - r_true
+    return float(e @ np.linalg.solve(P, e)) > 44.8
