@@ -1,0 +1,33 @@
+"""`companion-sitl landing`, the main job: companion run, the emulated autopilot and the camera as
+three processes on loopback UDP, a full approach. Real processes, real sockets."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def landing(tmp_path, *args):
+    out = tmp_path / "landing.json"
+    proc = subprocess.run([sys.executable, "-m", "sitl", "landing", "--json", str(out), *args],
+                          capture_output=True, text=True, timeout=900)
+    return proc, (json.loads(out.read_text()) if out.exists() else None)
+
+
+@pytest.mark.parametrize("vehicle, imu", [("plane", "highres"), ("plane", "raw")])
+def test_plane_lands_on_vision(tmp_path, vehicle, imu):
+    proc, r = landing(tmp_path, "--vehicle", vehicle, "--imu", imu, "--seed", "3")
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
+    assert r["daemon_exit_code"] == 0 and r["wrong_positions"] == 0 and r["mavlink1_frames"] == 0
+    # 30 Hz +- 10 % on the simulated clock (speed 1 here, so the daemon's clock agrees)
+    assert 27.0 <= r["vpe_rate_hz"] <= 33.0, r
+    assert r["vse_count"] == r["vpe_count"]
+    # vision from the first seconds of the 45 s approach (fixes from 1000 m) to the end
+    assert r["first_vpe_range_m"] > 800.0 and r["vpe_count"] > 0.8 * 30 * 40
+    # Bounds from the simulator's Monte Carlo on this approach with pixel-covariance fixes:
+    # position sigma < 0.1 m after the first seconds, attitude < 0.05 deg; the RMS over the whole
+    # approach includes the first seconds of convergence from the 5 m hand-over.
+    assert r["pos_err_rms_m"] < 2.0 and r["att_err_rms_deg"] < 0.5
+    assert r["attitude_beyond_10deg"] == 0
+    assert r["fixes_accepted"] > 300
