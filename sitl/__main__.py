@@ -2,6 +2,11 @@
 
 Commands
 --------
+landing
+    The SITL loopback landing: companion run, the emulated autopilot and the camera as separate
+    processes on loopback (:func:`sitl.landing.run`); the main job.
+autopilot, camera
+    The emulated autopilot and camera on their own (``landing`` starts them).
 reproduce
     The paper's two scenarios (and ours) as a seeded Monte Carlo with report.json, figures and
     compare.md (:func:`sitl.reproduce.run`).
@@ -42,6 +47,47 @@ def build_parser():
     parser = argparse.ArgumentParser(prog="companion-sitl",
                                      description="Simulator for the companion navigation core.")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    land = commands.add_parser(
+        "landing", help="the SITL loopback landing with companion run in the loop",
+        description="Start companion run, an emulated ArduPilot and the camera (detections) as "
+                    "separate processes on loopback UDP, fly the approach, and print what the "
+                    "autopilot received against truth. Exit 0 when vision came, no wrong position "
+                    "was sent and the daemon stopped cleanly.")
+    land.add_argument("--vehicle", choices=("plane", "copter"), default="plane")
+    land.add_argument("--profile", choices=("paper", "fixed-wing"), default=None,
+                      help="approach profile (default: fixed-wing for plane, paper for copter)")
+    land.add_argument("--scenario", default="consumer-mems",
+                      help="IMU scenario: mems, fog, consumer-mems or a YAML file (default: %(default)s)")
+    land.add_argument("--camera", choices=("detections",), default="detections",
+                      help="what the camera sends (rendered images over TCP are not available yet)")
+    land.add_argument("--imu", choices=("highres", "raw"), default="highres",
+                      help="HIGHRES_IMU, or RAW_IMU quantised as ArduPilot fills it")
+    land.add_argument("--speed", type=_positive, default=1.0, help="simulated-clock speed (default: 1)")
+    land.add_argument("--gnss-lost-s", type=float, default=5.0, help="GNSS lost at this time, s")
+    land.add_argument("--seed", type=int, default=1)
+    land.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
+    land.set_defaults(handler=_cmd_landing)
+    for name, what in (("autopilot", "the emulated autopilot"), ("camera", "the emulated camera")):
+        sub = commands.add_parser(name, help=f"{what} on its own (landing starts it)")
+        sub.add_argument("--profile", choices=("paper", "fixed-wing"), default="fixed-wing")
+        sub.add_argument("--scenario", default="consumer-mems")
+        sub.add_argument("--seed", type=int, default=1)
+        sub.add_argument("--speed", type=_positive, default=1.0)
+        sub.add_argument("--start-at", type=float, default=None, metavar="UNIX_TIME",
+                         help="wall-clock start of the simulated clock (default: now + 0.5 s)")
+        if name == "autopilot":
+            sub.add_argument("--companion", required=True, metavar="HOST:PORT",
+                             help="where companion run listens (its udpin)")
+            sub.add_argument("--vehicle", choices=("plane", "copter"), default="plane")
+            sub.add_argument("--imu", choices=("highres", "raw"), default="highres")
+            sub.add_argument("--gnss-lost-s", type=float, default=5.0)
+            sub.add_argument("--report", default=None, metavar="OUT.json")
+            sub.set_defaults(handler=_cmd_autopilot)
+        else:
+            sub.add_argument("--detections", required=True, metavar="HOST:PORT",
+                             help="where companion run receives detections")
+            sub.add_argument("--latency-s", type=float, default=0.05)
+            sub.set_defaults(handler=_cmd_camera)
     r = commands.add_parser(
         "reproduce", help="reproduce the paper's scenarios: report.json, figures, compare.md",
         description="Seeded Monte Carlo of the landing approach through the closed-loop filter; "
@@ -100,6 +146,70 @@ def _count(text):
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
     return value
+
+
+def _cmd_landing(args):
+    from sitl import landing
+
+    rc, _ = landing.run(vehicle=args.vehicle, profile=args.profile, scenario=args.scenario,
+                        speed=args.speed, seed=args.seed, imu=args.imu, gnss_lost_s=args.gnss_lost_s,
+                        json_out=args.json)
+    return rc
+
+
+def _clock(args):
+    import time
+
+    from sitl.clock import SimClock
+
+    return SimClock(args.start_at if args.start_at is not None else time.time() + 0.5, args.speed)
+
+
+def _cmd_autopilot(args):
+    import json
+
+    from sitl import autopilot, landing
+
+    try:
+        peer = landing.parse_hostport(args.companion)
+        motion, t_td, truth = landing.flight(args.profile, args.scenario, args.seed)
+    except (ValueError, CompanionError) as exc:
+        print(f"companion-sitl autopilot: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    emulator = autopilot.Emulator(truth, t_td, landing.TOUCHDOWN, vehicle=args.vehicle, imu=args.imu,
+                                  gnss_lost_s=args.gnss_lost_s)
+    clock = _clock(args)
+    with autopilot.open_socket() as sock:
+        emulator.fly(clock, sock, peer)
+    report = emulator.report(motion)
+    report["late_s"] = clock.late_s
+    if clock.late_s > 0.05 * args.speed:
+        print(f"companion-sitl autopilot: the machine did not keep up: up to {clock.late_s:.3f} simulated s "
+              "behind schedule", file=sys.stderr)
+    if args.report:
+        with open(args.report, "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=1)
+    return EXIT_OK
+
+
+def _cmd_camera(args):
+    import numpy as np
+
+    from companion import config
+    from sitl import autopilot, camera_stream, landing
+
+    try:
+        host_port = landing.parse_hostport(args.detections)
+        motion, t_td = landing.landing_approach(np.array(landing.TOUCHDOWN), landing.PROFILES[args.profile])
+    except (ValueError, KeyError) as exc:
+        print(f"companion-sitl camera: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(2)[1])
+    frames = camera_stream.detections(motion, np.arange(1, int(t_td * 10) + 1) / 10.0,
+                                      config.load_calibration(), config.load_mount(), config.load_landmarks(),
+                                      landing.TOUCHDOWN, rng)
+    camera_stream.run(_clock(args), frames, host_port, autopilot.BOOT_US, args.latency_s)
+    return EXIT_OK
 
 
 def _cmd_reproduce(args):
