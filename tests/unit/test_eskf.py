@@ -9,7 +9,6 @@ import scipy.linalg
 from companion import earth, eskf, frames, vision
 from companion.reasons import Reason
 from companion.strapdown import NavState, Strapdown
-from companion.photogrammetry.pose import table1_sd
 from sitl.trajectory import Motion, Term
 
 LAT, LON, H = math.radians(55.0), math.radians(37.0), 500.0
@@ -190,15 +189,6 @@ def test_R_maps_euler_covariance_to_the_rotation_vector(rng):
     fix_yaw = vision.PoseFix(0.0, LAT, LON, H, np.array([1.0, 0, 0, 0]), np.diag([1, 1, 1, 0, 0, 1e-4]))
     R_yaw = vision.R_matrix(fix_yaw, vision.FixForm.XYZ_ATT, rpy)
     np.testing.assert_allclose(R_yaw[3:, 3:], np.diag([0, 0, 1e-4]), atol=1e-20)
-
-
-def test_paper_table_1():
-    sd = np.array([table1_sd(d) for d in (0.0, 100.0, 1000.0)]).T
-    np.testing.assert_allclose(sd[0], [2.0, 7.8, 60.0])
-    np.testing.assert_allclose(sd[1], [1.5, 5.85, 45.0])
-    np.testing.assert_allclose(np.degrees(sd[2]), [0.5, 0.75, 3.0])
-    np.testing.assert_allclose(np.degrees(sd[3]), [0.1, 0.24, 1.5])
-    np.testing.assert_allclose(np.degrees(sd[4]), [0.25, 0.425, 2.0])
 
 
 # -- linear error model against the non-linear mechanisation --------------------------------

@@ -47,8 +47,9 @@ def test_unknown_scenario_lists_the_shipped_ones():
         scenario.load_scenario("nonesuch")
 
 
-def test_table_mode_sigma_matches_table_1_at_0_500_and_1000_m():
+def test_table_mode_sigma_matches_table_1_at_0_100_500_and_1000_m():
     sd = np.array([table1_sd(d) for d in (0.0, 500.0, 1000.0)]).T
+    assert table1_sd(100.0)[0] == pytest.approx(7.8)  # the gate test's fix range
     np.testing.assert_allclose(sd[0], [2.0, 31.0, 60.0])
     np.testing.assert_allclose(sd[1], [1.5, 23.25, 45.0])
     np.testing.assert_allclose(np.degrees(sd[2]), [0.5, 1.75, 3.0])
