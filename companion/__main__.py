@@ -7,6 +7,14 @@ ins
 pose
     One photogrammetric fix from one camera frame (:func:`companion.photogrammetry.pose.
     process_frame`), printed as one JSON object on stdout.
+run, check-config
+    The service (:class:`companion.daemon.Daemon`) and its config check.
+status
+    The running service's state and counters (its Unix socket), as JSON; exit 2 when nothing
+    listens.
+check
+    The pre-flight report (:func:`companion.daemon.check`): exit 0 ready, 1 not ready (the
+    reasons are printed), 2 for a bad config or a link that cannot be opened.
 
 Exit status: 0 success; 2 usage, configuration, input- or output-file error (a one-line
 message on stderr, no traceback); 130 interrupted. ``pose`` also exits 1 when the frame gives
@@ -113,6 +121,34 @@ def build_parser():
                                             "if all is valid, 2 with the key and file otherwise.")
     check.add_argument("config", metavar="companion.yaml")
     check.set_defaults(handler=_cmd_check_config)
+
+    status = commands.add_parser(
+        "status", help="print the running service's state and counters (JSON)",
+        description="Connect to the Unix socket of a running `companion run` (service.status_socket "
+                    "of the config, or --socket) and print its state and counters as JSON. Exit 2 "
+                    "when nothing listens there.")
+    where = status.add_mutually_exclusive_group()
+    where.add_argument("--config", default=None, metavar="companion.yaml",
+                       help="the service's configuration (default: the shipped example)")
+    where.add_argument("--socket", default=None, metavar="PATH", help="the status socket itself")
+    status.set_defaults(handler=_cmd_status)
+
+    pre = commands.add_parser(
+        "check", help="pre-flight report: listen to the autopilot and camera, say if ready",
+        description="Connect with the config (no vision is sent, nothing is persisted), listen for "
+                    "--seconds, and report: the autopilot found, the IMU message and the rate "
+                    "received, TIMESYNC, whether GNSS/EKF are trusted for alignment, our attitude "
+                    "against the autopilot's (ArduPilot refuses to arm beyond 10 deg), the output "
+                    "frame and origin, camera detections and barometer. Exit 0 ready, 1 not ready "
+                    "(with the reasons), 2 for a bad config or a link that cannot be opened. "
+                    "Stop `companion run` first: both use the same ports.")
+    pre.add_argument("--config", default=None, metavar="companion.yaml",
+                     help="service configuration (default: the shipped example)")
+    pre.add_argument("--seconds", type=_positive_seconds, default=5.0, metavar="S",
+                     help="how long to listen (default: %(default)s)")
+    pre.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    pre.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    pre.set_defaults(handler=_cmd_check)
     return parser
 
 
@@ -211,6 +247,67 @@ def _cmd_check_config(args):
     print(f"companion check-config: {service.path}: valid; MAVLink {link.kind} {where}, output "
           f"{service.settings.output_frame} at {service.settings.output_rate_hz:g} Hz")
     return EXIT_OK
+
+
+def _cmd_status(args):
+    from companion import daemon
+
+    path = args.socket if args.socket is not None else _load_service(args.config).status_socket
+    try:
+        text = daemon.read_status(path)
+        status = json.loads(text)
+    except (FileNotFoundError, ConnectionRefusedError):
+        print(f"companion status: error: nothing listens on {path} (is `companion run` running, "
+              "with this config?)", file=sys.stderr)
+        return EXIT_USAGE
+    except (OSError, ValueError) as exc:
+        print(f"companion status: error: {path}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(status, indent=2))
+    return EXIT_OK
+
+
+def _cmd_check(args):
+    import asyncio
+    import logging
+
+    from companion import daemon
+
+    service = _load_service(args.config)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        ready, reasons, warnings, status = asyncio.run(daemon.check(service, args.seconds))
+    except OSError as exc:
+        raise TransportError(f"cannot open {service.connection} or the detections input: {exc}") from None
+    report = {"ready": ready, "reasons": reasons, "warnings": warnings, **status}
+    if args.json:
+        print(json.dumps(report, default=str))
+    else:
+        for line in _check_lines(report):
+            print(line)
+    return EXIT_OK if ready else EXIT_REJECTED
+
+
+def _check_lines(r):
+    ap, imu, ts, att = r["autopilot"], r["imu"], r["timesync"], r["attitude_vs_autopilot_deg"]
+    rate = "no samples" if imu["rate_hz"] is None else f"{imu['rate_hz']:.1f} Hz"
+    yield (f"autopilot: autopilot {ap['autopilot']} type {ap['vehicle_type']} on system {ap['system_id']}"
+           if ap["found"] else "autopilot: no HEARTBEAT")
+    yield f"imu: {imu['message'] or 'none'} at {rate} (requested {imu['requested_hz']:g} Hz)"
+    yield (f"timesync: converged, offset {ts['offset_ns'] * 1e-6:.3f} ms" if ts["converged"]
+           else "timesync: not converged")
+    yield (f"gnss/ekf: {'trusted' if ap['trusted'] else 'NOT trusted'} (fix type {ap['gnss_fix_type']}, "
+           f"EKF flags {ap['ekf_flags']})")
+    yield ("attitude vs autopilot: unknown" if att is None else
+           f"attitude vs autopilot: roll/pitch {att['roll_pitch']:.2f} deg, "
+           f"yaw {att['yaw']:.2f} deg (limit 10)")
+    yield f"output: {r['output']['frame']}, origin {'known' if r['output']['origin_known'] else 'UNKNOWN'}"
+    yield f"camera: {r['camera']['detections']} detections, {r['camera']['accepted']} accepted"
+    yield f"baro: {r['baro']['samples']} samples, {r['baro']['refused']} refused"
+    if r["warnings"]:
+        yield f"warnings: {', '.join(r['warnings'])}"
+    yield "READY" if r["ready"] else f"NOT READY: {', '.join(r['reasons'])}"
 
 
 def main(argv=None):

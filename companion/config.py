@@ -447,11 +447,13 @@ _SERVICE_SECTIONS = {
     "camera": ("detections", "calibration", "landmarks", "mount", "detection_sigma_px"),
     "touchdown": ("lat_deg", "lon_deg", "h_m"),
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
-    "filter": ("fusion_horizon_s", "gate_probability", "measurements"),
+    "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
     "output": ("rate_hz", "frame", "shadow", "pos_sd_limit_m", "min_fixes", "max_rejected_streak",
                "coast_limit_s"),
-    "service": ("state_dir", "log_interval_s"),
+    "service": ("state_dir", "log_interval_s", "status_socket"),
 }
+DEFAULT_STATUS_SOCKET = "/run/companion/status.sock"
+_UNIX_PATH_MAX = 107  # sun_path is 108 bytes on Linux, with its terminating NUL
 
 
 @dataclasses.dataclass(frozen=True)
@@ -459,7 +461,8 @@ class Service:
     """A loaded service config: the Session's settings and what the daemon itself needs.
 
     connection, detections: mavlink_io.Endpoint; state_dir: Path (the persisted reset counter);
-    log_interval_s: how often the counters are logged; path: the file it came from.
+    log_interval_s: how often the counters are logged; path: the file it came from;
+    status_socket: Path of the Unix socket ``companion status`` reads.
     """
 
     settings: object
@@ -468,6 +471,7 @@ class Service:
     state_dir: Path
     log_interval_s: float
     path: Path
+    status_socket: Path = Path(DEFAULT_STATUS_SOCKET)
 
 
 def _positive(section, key, path, default, prefix, integer=False):
@@ -492,9 +496,13 @@ def _endpoint(text, path, key):
     if not isinstance(text, str):
         raise ConfigError(path, key, f"expected a connection string, got {type_name(text)}")
     try:
-        return mavlink_io.parse_connection(text)
+        endpoint = mavlink_io.parse_connection(text)
     except ValueError as exc:
         raise ConfigError(path, key, str(exc)) from None
+    if endpoint.kind == "serial" and mavlink_io.termios_speed(endpoint.baud) is None:
+        raise ConfigError(path, key, f"{endpoint.baud} baud is not a standard serial speed "
+                                     "(e.g. 57600, 115200, 460800, 921600)")
+    return endpoint
 
 
 def _file(section, key, path, prefix, default):
@@ -553,6 +561,9 @@ def load_service(path=DEFAULT_SERVICE):
     shadow = out.get("shadow", False)
     if not isinstance(shadow, bool):
         raise ConfigError(path, "output.shadow", f"expected true or false, got {shadow!r}")
+    baro_aiding = flt.get("baro_aiding", True)
+    if not isinstance(baro_aiding, bool):
+        raise ConfigError(path, "filter.baro_aiding", f"expected true or false, got {baro_aiding!r}")
     settings = ServiceSettings(
         touchdown,
         load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION)),
@@ -568,13 +579,20 @@ def load_service(path=DEFAULT_SERVICE):
         min_fixes=_positive(out, "min_fixes", path, 5, "output", integer=True),
         max_rejected_streak=_positive(out, "max_rejected_streak", path, 5, "output", integer=True),
         coast_limit_s=_positive(out, "coast_limit_s", path, 5.0, "output"),
-        system_id=system_id, shadow=shadow)
+        system_id=system_id, shadow=shadow, baro_aiding=baro_aiding)
     detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
     if detections.kind != "udpin":
         raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")
     state_dir = svc.get("state_dir", "/var/lib/companion")
     if not isinstance(state_dir, str):
         raise ConfigError(path, "service.state_dir", f"expected a folder name, got {type_name(state_dir)}")
+    status_socket = svc.get("status_socket", DEFAULT_STATUS_SOCKET)
+    if not isinstance(status_socket, str) or not status_socket:
+        raise ConfigError(path, "service.status_socket", f"expected a socket path, got {status_socket!r}")
+    status_socket = (path.parent / status_socket).resolve()
+    if len(str(status_socket).encode()) > _UNIX_PATH_MAX:
+        raise ConfigError(path, "service.status_socket",
+                          f"{status_socket} is longer than the {_UNIX_PATH_MAX} bytes of a Unix socket path")
     return Service(settings, _endpoint(mav["connection"], path, "mavlink.connection"), detections,
                    (path.parent / state_dir).resolve(),
-                   _positive(svc, "log_interval_s", path, 10.0, "service"), path)
+                   _positive(svc, "log_interval_s", path, 10.0, "service"), path, status_socket)

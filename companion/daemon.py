@@ -1,30 +1,49 @@
-"""``companion run``: the asyncio shell around the Session. The only asyncio module.
+"""``companion run`` and ``companion check``: the asyncio shell around the Session. The only
+asyncio module.
 
-Tasks: the MAVLink link (a UDP datagram endpoint, or a TCP stream), the detections input (UDP,
-one JSON object per frame), a once-a-second tick (heartbeat, TIMESYNC, stream requests,
-watchdog), the output tick at the configured rate, and the periodic counters log. Bytes arrive
-through asyncio transports and go straight into the Session, which is synchronous and fast;
-nothing blocks the loop. SIGTERM and SIGINT stop it in order. The reset counter is persisted in
-the state folder and bumped at every start, so that a restart is a reference-frame change for
-the autopilot.
+Tasks: the MAVLink link (a UDP datagram endpoint, a TCP stream, or a serial device read with
+``loop.add_reader``), the detections input (UDP, one JSON object per frame), a once-a-second tick
+(heartbeat, TIMESYNC, stream requests, watchdog), the output tick at the configured rate, the
+periodic counters log, and the status server (a Unix socket: each connection gets
+:meth:`Session.status` as one JSON object and is closed). Bytes arrive through asyncio
+transports and go straight into the Session, which is synchronous and fast; nothing blocks the
+loop. SIGTERM and SIGINT stop it in order. The reset counter is persisted in the state folder
+and bumped at every start, so that a restart is a reference-frame change for the autopilot.
+
+Serial: the device is opened non-blocking, in raw mode at the configured baud rate; writes that
+the device cannot take now are buffered (up to ``SERIAL_TX_BUFFER`` bytes, the rest dropped and
+counted) and flushed when it is writable again; a read or write error closes the device and the
+once-a-second tick reopens it.
+
+:func:`check` is ``companion check``: the same Daemon in shadow (no vision sent, the reset
+counter neither bumped nor saved, no sd_notify, no status socket), listening for a few seconds,
+then :meth:`Session.preflight` on what it saw.
 
 Bad input is counted, never raised: a datagram that is not MAVLink is ``bad_data``; a detections
 datagram that is not the expected JSON is ``detections_malformed``.
 """
 
 import asyncio
+import dataclasses
 import json
 import logging
+import math
 import os
 import signal
 import socket
+import stat
+import termios
 import time
+import tty
 
 import numpy as np
 
+from companion import mavlink_io
 from companion.session import Session
 
 log = logging.getLogger(__name__)
+SERIAL_TX_BUFFER = 65536  # bytes: ~0.7 s at 921600 baud; more means the link is not draining
+CHECK_TIMESYNC_HZ = 5.0  # companion check asks for TIMESYNC faster, to converge within seconds
 
 
 def _now_ns():
@@ -44,7 +63,7 @@ class _MavlinkLink(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr):
         self.peer = addr if self.daemon.endpoint.kind == "udpin" else self.peer
-        self.daemon.send(self.daemon.session.on_bytes(data, _now_ns()))
+        self.daemon.receive(data)
 
     def error_received(self, exc):
         self.daemon.count("link_errors")
@@ -69,30 +88,161 @@ class _DetectionsInput(asyncio.DatagramProtocol):
             self.daemon.count("detections_malformed")
             log.debug("malformed detections datagram: %s", exc)
             return
-        self.daemon.send(self.daemon.session.on_detections(time_usec, uv_px, _now_ns()))
+        self.daemon.guarded(self.daemon.session.on_detections, time_usec, uv_px)
+
+
+class _SerialLink:
+    """A serial device as the MAVLink link: raw, non-blocking, read through loop.add_reader."""
+
+    def __init__(self, daemon, loop, device, baud):
+        self.daemon, self.loop, self.device, self.baud = daemon, loop, device, baud
+        self.fd = None
+        self._tx = bytearray()
+
+    def open(self):
+        """Open and configure the device; raises OSError (the caller decides what it means)."""
+        fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            tty.setraw(fd)
+            attrs = termios.tcgetattr(fd)
+            speed = mavlink_io.termios_speed(self.baud)
+            attrs[4] = attrs[5] = speed  # ispeed, ospeed
+            attrs[2] |= termios.CLOCAL | termios.CREAD  # no modem control, enable the receiver
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        except OSError:
+            os.close(fd)
+            raise
+        except termios.error as exc:  # not a terminal (e.g. a regular file or /dev/null)
+            os.close(fd)
+            raise OSError(f"{self.device} is not a serial device: {exc}") from None
+        self.fd = fd
+        self._tx.clear()
+        self.loop.add_reader(fd, self._readable)
+        log.info("serial link %s open at %d baud", self.device, self.baud)
+
+    def close(self):
+        if self.fd is None:
+            return
+        self.loop.remove_reader(self.fd)
+        self.loop.remove_writer(self.fd)
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass
+        self.fd = None
+
+    def _fail(self, what, exc):
+        self.daemon.count("link_errors")
+        log.warning("serial link %s: %s failed (%s); reopening every second", self.device, what, exc)
+        self.close()
+
+    def _readable(self):
+        while self.fd is not None:
+            try:
+                data = os.read(self.fd, 65536)
+            except BlockingIOError:
+                return
+            except OSError as exc:  # EIO: the device went away (USB unplugged, pty closed)
+                self._fail("read", exc)
+                return
+            if not data:
+                self._fail("read", "end of file")
+                return
+            self.daemon.receive(data)
+
+    def write(self, data):
+        if self.fd is None:
+            self.daemon.count("link_tx_dropped")
+            return
+        if self._tx:  # keep the order: behind what is already waiting
+            self._queue(data)
+            return
+        try:
+            n = os.write(self.fd, data)
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            self._fail("write", exc)
+            return
+        if n < len(data):
+            self._queue(data[n:])
+            self.loop.add_writer(self.fd, self._writable)
+
+    def _queue(self, data):
+        if len(self._tx) + len(data) > SERIAL_TX_BUFFER:
+            self.daemon.count("link_tx_dropped")
+            return
+        self._tx += data
+
+    def _writable(self):
+        try:
+            n = os.write(self.fd, self._tx)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._fail("write", exc)
+            return
+        del self._tx[:n]
+        if not self._tx:
+            self.loop.remove_writer(self.fd)
 
 
 class Daemon:
-    """One service instance. ``run()`` returns when ``stop`` is set."""
+    """One service instance. ``run()`` returns when ``stop`` is set.
 
-    def __init__(self, service):
+    check: the ``companion check`` mode (shadow, nothing persisted, no status socket, no
+    sd_notify, TIMESYNC requested at CHECK_TIMESYNC_HZ); see :func:`check`.
+    """
+
+    def __init__(self, service, *, check=False):
         self.service = service
         self.endpoint = service.connection
-        self.session = Session(service.settings, reset_counter=self._bump_reset_counter())
+        self.check_mode = check
+        settings = dataclasses.replace(service.settings, shadow=True) if check else service.settings
+        self._saved_reset_counter = None
+        reset_counter = 0 if check else self._bump_reset_counter()
+        self.session = Session(settings, reset_counter=reset_counter)
         self.stop = asyncio.Event()
         self.counters = {}
+        self.started_ns = _now_ns()
         self._link = None
         self._tcp_writer = None
+        self._serial = None
+        self._status_inode = None
 
     def count(self, key):
         self.counters[key] = self.counters.get(key, 0) + 1
+
+    def receive(self, data):
+        """Bytes from the MAVLink link, whatever the transport."""
+        self.guarded(self.session.on_bytes, data)
+
+    def guarded(self, handler, *args):
+        """handler(*args, now_ns) and send what it returns; a bug of ours is logged and counted
+        (``handler_errors``), never raised into the transport's callback."""
+        try:
+            outputs = handler(*args, _now_ns())
+        except Exception:
+            self.count("handler_errors")
+            log.exception("%s failed", getattr(handler, "__name__", handler))
+            return
+        self.send(outputs)
 
     def send(self, outputs):
         for data in outputs:
             if self._tcp_writer is not None:
                 self._tcp_writer.write(data)
+            elif self._serial is not None:
+                self._serial.write(data)
             elif self._link is not None:
                 self._link.write(data)
+
+    def status(self):
+        """The Session's status with the daemon's own counters and uptime."""
+        st = self.session.status()
+        st["daemon"] = {"uptime_s": (_now_ns() - self.started_ns) * 1e-9, "link": str(self.endpoint.kind),
+                        "counters": dict(sorted(self.counters.items()))}
+        return st
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -103,15 +253,23 @@ class Daemon:
         det = self.service.detections
         det_transport, _ = await loop.create_datagram_endpoint(lambda: _DetectionsInput(self),
                                                                local_addr=(det.host, det.port))
-        link_transport = await self._open_link(loop)
-        log.info("companion running: MAVLink %s, detections udpin:%s:%d, reset_counter %d",
-                 self.endpoint, det.host, det.port, self.session.reset_counter)
-        _notify("READY=1")
+        try:
+            link_transport = await self._open_link(loop)
+        except BaseException:
+            det_transport.close()
+            raise
+        status_server = None if self.check_mode else await self._serve_status()
+        log.info("companion %s: MAVLink %s, detections udpin:%s:%d, reset_counter %d",
+                 "check" if self.check_mode else "running", self.endpoint, det.host, det.port,
+                 self.session.reset_counter)
+        self._notify("READY=1")
         try:
             async with asyncio.TaskGroup() as tasks:
                 tasks.create_task(self._every(1.0, self._tick_second))
                 tasks.create_task(self._every(1.0 / self.service.settings.output_rate_hz, self._tick_output))
                 tasks.create_task(self._every(self.service.log_interval_s, self._log_counters))
+                if self.check_mode:
+                    tasks.create_task(self._every(1.0 / CHECK_TIMESYNC_HZ, self._tick_timesync))
                 if self._tcp_reader is not None:
                     tasks.create_task(self._read_tcp())
                 await self.stop.wait()
@@ -124,9 +282,46 @@ class Daemon:
                 link_transport.close()
             if self._tcp_writer is not None:
                 self._tcp_writer.close()
+            if self._serial is not None:
+                self._serial.close()
+            if status_server is not None:
+                status_server.close()
+                _unlink_socket(self.service.status_socket, self._status_inode)
             self._log_counters()
-            _notify("STOPPING=1")
+            self._notify("STOPPING=1")
         return 0
+
+    def _notify(self, state):
+        if not self.check_mode:
+            _notify(state)
+
+    # -- companion status ----------------------------------------------------------------------
+
+    async def _serve_status(self):
+        """The Unix socket server of ``companion status``; None (navigation goes on) if it
+        cannot be created."""
+        path = self.service.status_socket
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if _socket_in_use(path):
+                raise OSError(f"another companion serves {path}")
+            _unlink_socket(path)  # a stale socket left by a killed instance
+            server = await asyncio.start_unix_server(self._status_client, path=str(path))
+        except OSError as exc:
+            log.error("no status socket at %s (companion status will not work): %s", path, exc)
+            return None
+        self._status_inode = os.stat(path).st_ino
+        return server
+
+    async def _status_client(self, reader, writer):
+        try:
+            writer.write(json.dumps(_finite(self.status()), allow_nan=False, default=str).encode() + b"\n")
+            await writer.drain()
+        except Exception as exc:  # a client that went away, or a bug: never out of the task
+            self.count("status_errors")
+            log.warning("status request failed: %s: %s", type(exc).__name__, exc)
+        finally:
+            writer.close()
 
     async def _open_link(self, loop):
         ep = self.endpoint
@@ -143,8 +338,9 @@ class Daemon:
         if ep.kind == "tcp":
             self._tcp_reader, self._tcp_writer = await asyncio.open_connection(ep.host, ep.port)
             return None
-        raise NotImplementedError("serial links are not implemented yet; use udpin/udpout/tcp "
-                                  "(e.g. through mavlink-router)")
+        self._serial = _SerialLink(self, loop, ep.device, ep.baud)
+        self._serial.open()  # a device that is not there at start is a start-up error
+        return None
 
     async def _read_tcp(self):
         while not self.stop.is_set():
@@ -153,13 +349,17 @@ class Daemon:
                 log.warning("TCP link closed by the autopilot side")
                 self.stop.set()
                 return
-            self.send(self.session.on_bytes(data, _now_ns()))
+            self.receive(data)
 
     async def _every(self, period_s, tick):
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         while not self.stop.is_set():
-            tick()
+            try:
+                tick()
+            except Exception:  # a bug of ours: logged with context, the service goes on
+                self.count("tick_errors")
+                log.exception("%s failed", tick.__name__)
             next_t += period_s
             delay = next_t - loop.time()
             if delay < -period_s:  # fell behind (a stall): restart the schedule, count it
@@ -171,10 +371,19 @@ class Daemon:
                 pass
 
     def _tick_second(self):
+        if self._serial is not None and self._serial.fd is None:
+            try:
+                self._serial.open()
+            except OSError as exc:
+                self.count("link_reopen_failed")
+                log.debug("serial link %s: cannot reopen: %s", self._serial.device, exc)
         self.send(self.session.tick_second(_now_ns()))
-        if self.session.reset_counter != self._saved_reset_counter:
+        if not self.check_mode and self.session.reset_counter != self._saved_reset_counter:
             self._save_reset_counter(self.session.reset_counter)
-        _notify("WATCHDOG=1")
+        self._notify("WATCHDOG=1")
+
+    def _tick_timesync(self):
+        self.send([self.session.timesync_request(_now_ns())])
 
     def _tick_output(self):
         self.send(self.session.tick_output(_now_ns()))
@@ -211,6 +420,62 @@ class Daemon:
 
 class _Stop(Exception):
     pass
+
+
+def _finite(value):
+    """value with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _unlink_socket(path, inode=None):
+    """Remove path if it is a socket (never a regular file a wrong config points at), and only
+    ours (inode) when given."""
+    try:
+        st = os.lstat(path)
+        if stat.S_ISSOCK(st.st_mode) and inode in (None, st.st_ino):
+            os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _socket_in_use(path):
+    """Whether something accepts connections on the Unix socket at path (connect is immediate)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        try:
+            s.connect(str(path))
+        except OSError:
+            return False
+    return True
+
+
+async def check(service, seconds):
+    """``companion check``: listen for ``seconds`` with the config, then judge. Returns
+    (ready, reasons, warnings, status)."""
+    daemon = Daemon(service, check=True)
+    loop = asyncio.get_running_loop()
+    loop.call_later(seconds, daemon.stop.set)
+    await daemon.run()
+    status = daemon.status()
+    ready, reasons, warnings = daemon.session.preflight(status)
+    return ready, reasons, warnings, status
+
+
+def read_status(path, timeout_s=2.0):
+    """``companion status``: the JSON text a running daemon serves on its Unix socket at path.
+    Raises OSError (FileNotFoundError, ConnectionRefusedError: nothing listens) or TimeoutError."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout_s)
+        s.connect(str(path))
+        chunks = []
+        while chunk := s.recv(65536):
+            chunks.append(chunk)
+    return b"".join(chunks).decode()
 
 
 def _notify(state):

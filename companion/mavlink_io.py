@@ -87,6 +87,13 @@ def pressure_altitude_m(pressure_hpa):
     return 44330.77 * (1.0 - (pressure_hpa / 1013.25) ** 0.190263)
 
 
+def termios_speed(baud):
+    """The termios speed constant of a baud rate (int), or None if the platform has none."""
+    import termios
+
+    return getattr(termios, f"B{int(baud)}", None)
+
+
 def upper_triangle(cov):
     """The 21 elements of a 6 x 6 covariance's upper-right triangle, row-major, as MAVLink's
     pose covariance lays them out (diagonal at 0, 6, 11, 15, 18, 20). cov: (6, 6)."""
@@ -183,6 +190,13 @@ class Endpoint:
     port: int = 0
     device: str = ""
     baud: int = 0
+
+    def __str__(self):
+        """The connection string, as written in the config."""
+        if self.kind == "serial":
+            return f"{self.device},{self.baud}"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.kind}:{host}:{self.port}"
 
 
 def parse_connection(text):

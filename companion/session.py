@@ -27,9 +27,26 @@ What it does, in order of the message flow:
 * detections: the three landmark centroids of a frame, stamped at capture on the autopilot's IMU
   clock, go through P3P with the SINS prediction as prior, then into the filter at their own time
   (the estimator's delayed-fusion horizon absorbs the camera latency);
+* barometric aiding: SCALED_PRESSURE's ``press_abs`` gives the ISA pressure altitude; referred to
+  the SINS's ellipsoidal height by a stored offset, it closes the strapdown's aided vertical loop
+  (``VerticalMode.AIDED``). The loop is outside the filter's error model (which takes the vertical
+  channel as free): while it runs, the filter's vertical velocity, height and accelerometer-bias
+  correlations describe dynamics the SINS does not have. So with fixes that measure height
+  (``xyz_att``, the camera's height being absolute) the loop runs only once they have ended
+  (no accepted fix for ``BARO_FIX_HOLD_S``: the landmarks leave the view near touchdown), with
+  the offset referred to the height corrected by the last accepted fix; before the first fix
+  and while they come, the channel is free, as without a barometer (a loop closed from the
+  alignment until the first fix made the SITL landing gate most of its fixes). With ``xy_att``
+  fixes (no height) the barometer is the only height aid: the offset is taken at alignment (or
+  at the first sample after it) and the loop runs throughout. A pressure that is not finite or
+  outside 300-1100 hPa is refused and counted; the loop also opens when no sample has come for
+  ``BARO_STALE_S`` of IMU time (counted once per episode);
 * outputs: VISION_POSITION_ESTIMATE and VISION_SPEED_ESTIMATE while fusing, only while the output
   is believable: enough accepted fixes, no streak of rejected ones, position sigma within the
   limit, and the last accepted fix no older than the coasting limit.
+
+:meth:`Session.status` is the state and counters as one JSON-ready dict (``companion status``
+reads it from the daemon); :meth:`Session.preflight` judges it for ``companion check``.
 """
 
 import dataclasses
@@ -43,8 +60,9 @@ from companion.estimator import Estimator
 from companion.phases import AutopilotState, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
 from companion.reasons import Reason
-from companion.strapdown import NavState
+from companion.strapdown import NavState, VerticalMode
 from companion.timesync import TimeSync
+from companion.vision import FixForm
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +71,11 @@ MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 0x80
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
 CLOCK_JUMP_US = 1_000_000
+BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
+BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
+BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
+ARM_ATTITUDE_LIMIT_DEG = 10.0  # ArduPilot's pre-arm check of vision attitude against the AHRS
+IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the requested rate
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
            "SCALED_PRESSURE", "EKF_STATUS_REPORT")
 
@@ -66,7 +89,8 @@ class ServiceSettings:
     "HIGHRES_IMU" or "RAW_IMU"; imu_rate_hz, output_rate_hz; output_frame: "ekf_origin" or "touchdown";
     detection_sigma_px: centroid one-sigma; pos_sd_limit_m: largest position sigma we send;
     min_fixes: accepted fixes before the first output; max_rejected_streak; coast_limit_s;
-    realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision.
+    realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
+    baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel.
     """
 
     touchdown_lla: tuple
@@ -86,6 +110,7 @@ class ServiceSettings:
     realign_s: float = 1.0
     system_id: int | None = None
     shadow: bool = False
+    baro_aiding: bool = True
 
 
 @dataclasses.dataclass
@@ -124,6 +149,14 @@ class Session:
         self._rejected_streak = 0
         self._last_fix_t = None
         self._sent_vision = False
+        self._imu_kind = None  # the IMU message in use
+        self._imu_used = 0  # valid samples of it received (for the rate)
+        self._imu_window = None  # (samples, time_usec) at the last tick_second
+        self.imu_rate_hz = None  # the rate actually received, on the autopilot's clock
+        self._baro = None  # (time s on the autopilot's clock, ISA pressure altitude m)
+        self._baro_offset_m = None  # ellipsoidal height of the SINS minus the pressure altitude
+        self._baro_aiding = False
+        self._baro_stale = False
 
     # -- inputs ------------------------------------------------------------------------------
 
@@ -163,6 +196,7 @@ class Session:
         result = est.on_pose_fix(ps.to_pose_fix(self.settings.touchdown_lla))
         if result.accepted:
             self._last_fix_t = t
+            self._rereference_baro()
         return self._fix_outcome(result.reason, now_ns)
 
     # -- periodic ---------------------------------------------------------------------------
@@ -170,10 +204,15 @@ class Session:
     def tick_second(self, now_ns):
         """Heartbeat, our TIMESYNC request, stream requests not yet acknowledged."""
         self._seconds += 1
-        out = [self.codec.heartbeat(), self.codec.timesync(0, now_ns)]
+        self._measure_imu_rate()
+        out = [self.codec.heartbeat(), self.timesync_request(now_ns)]
         if self.ap.system_id is not None:
             out += self._stream_requests()
         return out
+
+    def timesync_request(self, now_ns):
+        """Our TIMESYNC request (bytes); tick_second sends one, ``companion check`` more."""
+        return self.codec.timesync(0, now_ns)
 
     def tick_output(self, now_ns):
         """VPE + VSE when fusing and believable; [] otherwise."""
@@ -222,6 +261,115 @@ class Session:
         if self.settings.output_frame == "ekf_origin" and self._output_origin() is None:
             return "no_origin"
         return None
+
+    # -- state, for companion status and companion check ----------------------------------------
+
+    def status(self):
+        """The state and counters as a JSON-ready dict (str keys; numbers, strings, None, bools).
+
+        phase; autopilot (found, ids, mode, GNSS fix, EKF flags, trusted for alignment, origin
+        known); aligned and how; imu (message in use, rate actually received on the autopilot's
+        clock over the last tick_second window, samples); timesync; fixes by reason; output
+        (frame, shadow, why blocked now, VPE computed and sent, blocked counts by reason); baro; attitude
+        against the autopilot's ATTITUDE_QUATERNION (deg); camera detections received;
+        reset_counter; messages received by type; every counter.
+        """
+        ap, c = self.ap, self.counters
+        ts = self.timesync
+        est = self.estimator
+
+        def prefixed(prefix):
+            return {k[len(prefix):]: v for k, v in sorted(c.items()) if k.startswith(prefix)}
+
+        fixes = prefixed("fix_")
+        return {
+            "phase": self.phases.phase.value,
+            "autopilot": {"found": ap.system_id is not None, "system_id": ap.system_id,
+                          "autopilot": ap.autopilot, "vehicle_type": ap.vehicle_type,
+                          "custom_mode": ap.custom_mode, "armed": ap.armed, "landed_state": ap.landed_state,
+                          "gnss_fix_type": ap.gps_fix, "ekf_flags": ap.ekf_flags,
+                          "trusted": self._trusted(), "origin_known": ap.origin is not None},
+            "aligned": est is not None,
+            "alignment": {"source": "autopilot_gnss" if est is not None else None,
+                          "count": c.get("aligned", 0),
+                          "t_s": None if self._last_align_t == -math.inf else self._last_align_t},
+            "imu": {"message": self._imu_kind, "rate_hz": self.imu_rate_hz, "samples": self._imu_used,
+                    "requested_hz": self.settings.imu_rate_hz},
+            "timesync": {"converged": ts.converged, "offset_ns": ts.offset_ns, "last_rtt_ns": ts.last_rtt_ns,
+                         "resets": ts.resets, "refused_rtt": ts.refused_rtt},
+            "fixes": fixes,
+            "camera": {"detections": sum(fixes.values()), "accepted": fixes.get("accepted", 0)},
+            "output": {"frame": self.settings.output_frame, "origin_known": self._output_origin() is not None,
+                       "shadow": self.settings.shadow, "blocked": self.output_blocked(),
+                       "computed": c.get("tx_vision_position_estimate", 0),
+                       "sent": 0 if self.settings.shadow else c.get("tx_vision_position_estimate", 0),
+                       "blocked_counts": prefixed("output_blocked_")},
+            "baro": {"enabled": self.settings.baro_aiding, "aiding": self._baro_aiding,
+                     "samples": c.get("baro_samples", 0),
+                     "refused": c.get("baro_non_finite", 0) + c.get("baro_out_of_range", 0),
+                     "offset_m": self._baro_offset_m,
+                     "pressure_altitude_m": None if self._baro is None else self._baro[1]},
+            "attitude_vs_autopilot_deg": self.attitude_difference_deg(),
+            "reset_counter": self.reset_counter,
+            "resets": c.get("resets", 0),
+            "messages": prefixed("rx_"),
+            "bad_data": c.get("bad_data", 0),
+            "counters": dict(sorted(c.items())),
+        }
+
+    def attitude_difference_deg(self):
+        """Our attitude against the autopilot's last ATTITUDE_QUATERNION: {"roll_pitch": tilt
+        between the two down axes, "yaw": heading difference}, deg; None before both exist.
+        (The quaternion is up to one stream period older than our solution.)"""
+        if self.estimator is None or self.ap.q_nb is None:
+            return None
+        nav = self.estimator.nav()
+        C_ap = frames.C_from_q(np.array(self.ap.q_nb))
+        down = float(np.clip(nav.C_nb[:, 2] @ C_ap[:, 2], -1.0, 1.0))
+        yaw = nav.rpy[2] - frames.rpy_from_q(np.array(self.ap.q_nb))[2]
+        yaw = (yaw + math.pi) % (2.0 * math.pi) - math.pi
+        return {"roll_pitch": math.degrees(math.acos(down)), "yaw": abs(math.degrees(yaw))}
+
+    def preflight(self, status=None):
+        """``companion check``'s verdict on a :meth:`status`: (ready, reasons, warnings), the
+        reasons and warnings as short snake_case words."""
+        st = self.status() if status is None else status
+        reasons, warnings = [], []
+        if not st["autopilot"]["found"]:
+            reasons.append("no_autopilot")
+        rate = st["imu"]["rate_hz"]
+        if st["imu"]["samples"] == 0:
+            reasons.append("no_imu")
+        elif rate is None or rate < IMU_RATE_READY * self.settings.imu_rate_hz:
+            reasons.append("imu_rate_low")
+        if not st["timesync"]["converged"]:
+            reasons.append("timesync_not_converged")
+        if not st["autopilot"]["trusted"]:
+            reasons.append("gnss_or_ekf_not_trusted")
+        if not st["aligned"]:
+            reasons.append("not_aligned")
+        att = st["attitude_vs_autopilot_deg"]
+        if att is not None and max(att.values()) > ARM_ATTITUDE_LIMIT_DEG:
+            reasons.append("attitude_mismatch")
+        if not st["output"]["origin_known"]:
+            reasons.append("no_origin")
+        if st["camera"]["detections"] == 0:
+            warnings.append("no_detections")
+        if self.settings.baro_aiding and st["baro"]["samples"] == 0:
+            warnings.append("no_baro")
+        return not reasons, reasons, warnings
+
+    def _measure_imu_rate(self):
+        """The IMU rate over the window since the last call, on the autopilot's clock."""
+        now = (self._imu_used, self._last_imu_us)
+        last, self._imu_window = self._imu_window, now
+        if last is None or now[1] is None or last[1] is None:
+            return
+        samples, span_us = now[0] - last[0], now[1] - last[1]
+        if samples == 0:
+            self.imu_rate_hz = 0.0
+        elif span_us > 0:
+            self.imu_rate_hz = samples / (span_us * 1e-6)
 
     # -- message handlers ---------------------------------------------------------------------
 
@@ -294,6 +442,8 @@ class Session:
             wanted = "HIGHRES_IMU" if self.counters.get("rx_highres_imu") else "RAW_IMU"
         if kind != wanted:
             return []
+        if kind != self._imu_kind:
+            self._imu_kind, self._imu_used, self._imu_window = kind, 0, None
         sample = mavlink_io.imu_sample(msg)
         if isinstance(sample, Reason):
             self._count(f"imu_{sample.value}")
@@ -308,10 +458,55 @@ class Session:
         if self._trusted() and (self.estimator is None or due):
             out += self._align(t)
         if self.estimator is not None:
+            self._update_baro_aid(t)
             reason = self.estimator.on_imu(t, *sample.omega_ib_b, *sample.f_ib_b)
             if reason is not Reason.ACCEPTED:
                 self._count(f"imu_{reason.value}")
+        self._imu_used += 1
         return out
+
+    def _on_scaled_pressure(self, msg, now_ns):
+        pressure_hpa = msg.press_abs
+        if not math.isfinite(pressure_hpa):
+            self._count("baro_non_finite")
+            return []
+        if not BARO_RANGE_HPA[0] <= pressure_hpa <= BARO_RANGE_HPA[1]:
+            self._count("baro_out_of_range")
+            return []
+        self._count("baro_samples")
+        self._baro = (msg.time_boot_ms * 1e-3, mavlink_io.pressure_altitude_m(pressure_hpa))
+        est = self.estimator
+        if est is not None and self.settings.baro_aiding:
+            if self._baro_offset_m is None:
+                self._baro_offset_m = est.sins.h - self._baro[1]
+            self._update_baro_aid(est.sins.t)
+        return []
+
+    def _rereference_baro(self):
+        """After an accepted fix that measures height: refer the pressure altitude to the
+        corrected SINS height, so that when the fixes end the barometer carries the camera's
+        height on (not the alignment's, which may be metres off)."""
+        if (not self.settings.baro_aiding or self._baro is None
+                or self.settings.filter.fix_form is not FixForm.XYZ_ATT):
+            return
+        self._baro_offset_m = self.estimator.sins.h - self._baro[1]
+        self._update_baro_aid(self.estimator.sins.t)
+
+    def _update_baro_aid(self, t):
+        """Set (or clear) the SINS's aiding height for IMU time t: the referred pressure
+        altitude, unless it is stale or the camera holds the height (before, or within
+        BARO_FIX_HOLD_S of, an accepted xyz_att fix; see the module docstring)."""
+        referred = self._baro is not None and self._baro_offset_m is not None
+        stale = referred and t - self._baro[0] > BARO_STALE_S
+        camera_height = self.settings.filter.fix_form is FixForm.XYZ_ATT
+        held = camera_height and (self._last_fix_t is None or t - self._last_fix_t <= BARO_FIX_HOLD_S)
+        aid = referred and not stale and not held
+        if stale and not self._baro_stale:
+            self._count("baro_stale")
+            log.warning("barometric aiding stopped: no SCALED_PRESSURE for %.1f s", BARO_STALE_S)
+        self._baro_stale = stale
+        self.estimator.sins.h_aid = self._baro[1] + self._baro_offset_m if aid else None
+        self._baro_aiding = aid
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -326,8 +521,14 @@ class Session:
         _, lat, lon, alt_msl, vn, ve, vd = ap.position
         h = alt_msl + (ap.undulation_m or 0.0)
         first = self.estimator is None
+        vertical = VerticalMode.AIDED if self.settings.baro_aiding else VerticalMode.FREE
         self.estimator = Estimator(NavState(t, lat, lon, h, np.array([vn, ve, vd]), np.array(ap.q_nb)),
-                                   self.settings.filter)
+                                   self.settings.filter, vertical=vertical)
+        # the pressure altitude referred to the ellipsoidal height we start from; a sample older
+        # than BARO_STALE_S is not used, and the first one after alignment sets it instead
+        baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S
+        self._baro_offset_m = h - self._baro[1] if baro_fresh and self.settings.baro_aiding else None
+        self._baro_aiding = False
         self._last_align_t = t
         self._accepted = 0
         self._rejected_streak = 0
@@ -339,6 +540,8 @@ class Session:
 
     def _reset(self, why):
         self.estimator = None
+        self._baro = self._baro_offset_m = None
+        self._baro_aiding = False
         self._last_align_t = -math.inf
         if self._sent_vision:
             self.reset_counter = (self.reset_counter + 1) % 256

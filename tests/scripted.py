@@ -4,9 +4,14 @@
 (capture time_usec, uv (3, 2) px)) from the simulator's truth; the test decides how to deliver
 them (straight into a Session, or over real sockets to a daemon). The autopilot's clock reads
 BOOT_US at t = 0.
+
+Off by default (so that the events above stay as they are): ``baro_hz`` adds SCALED_PRESSURE,
+the ISA pressure of the true MSL height; ``accel_bias_mps2`` adds a constant accelerometer bias.
+``play_realtime`` paces events in real time for the tests over real sockets, pty or processes.
 """
 
 import math
+import time
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -24,15 +29,27 @@ def autopilot_packer():
     return mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
 
 
+def isa_pressure_hpa(h_msl_m):
+    """ISA static pressure (hPa) at an MSL height (m): the inverse of the pressure altitude."""
+    return 1013.25 * (1.0 - h_msl_m / 44330.77) ** (1.0 / 0.190263)
+
+
 def approach_events(rng, camera, mount, landmark_map, *, duration_s=60.0, gnss_lost_s=5.0,
-                    latency_s=0.05, reboot_at_s=None, imu_rate_hz=200):
-    """Events of the paper-profile approach from 1000 m; see the module docstring."""
+                    latency_s=0.05, reboot_at_s=None, imu_rate_hz=200, baro_hz=0, baro_noise_m=0.1,
+                    accel_bias_mps2=None):
+    """Events of the paper-profile approach from 1000 m; see the module docstring.
+
+    baro_hz: SCALED_PRESSURE rate (0: none; must divide imu_rate_hz), its height noise
+    baro_noise_m (1 sigma, drawn from rng only when on); accel_bias_mps2: (3,) m/s^2 added to
+    every specific-force sample (None: none)."""
     ap = autopilot_packer()
     motion, _ = landing_approach(np.array(TOUCHDOWN), PROFILES["paper"])
     t = np.arange(int(duration_s * imu_rate_hz) + 1) / imu_rate_hz
     omega, f = motion.imu_rates(t)
     omega = omega + rng.normal(0, 1e-4, omega.shape)
     f = f + rng.normal(0, 2e-3, f.shape)
+    if accel_bias_mps2 is not None:
+        f = f + np.asarray(accel_bias_mps2, dtype=float)
     lla, v, _, C = motion.truth(t)
     origin = earth.lla_from_ned(np.zeros(3), np.array(TOUCHDOWN))
     per_10hz = imu_rate_hz // 10
@@ -63,6 +80,9 @@ def approach_events(rng, camera, mount, landmark_map, *, duration_s=60.0, gnss_l
             uv = camera.project((landmark_map.positions_w - r_cw_w) @ C_wc) + rng.normal(0, 0.3, (3, 2))
             if np.isfinite(uv).all() and camera.in_image(uv, 2.0).all():
                 pending.append((t[k] + latency_s, (t_us, uv)))
+        if baro_hz and k % (imu_rate_hz // baro_hz) == 0:
+            h_msl = lla[k, 2] - UNDULATION + rng.normal(0, baro_noise_m)
+            yield t[k], "mavlink", ap.scaled_pressure_encode(t_us // 1000, isa_pressure_hpa(h_msl), 0.0, 2000)
         yield t[k], "mavlink", ap.highres_imu_encode(t_us, *f[k], *omega[k], 0, 0, 0, 1000, 0, 0, 20, 0x3F)
         while pending and pending[0][0] <= t[k]:
             yield t[k], "detections", pending.pop(0)[1]
@@ -82,3 +102,25 @@ def is_wrong(msg, r_true):
     P = np.array([[c[0], c[1], c[2]], [c[1], c[6], c[7]], [c[2], c[7], c[11]]])
     e = np.array([msg.x, msg.y, msg.z]) - r_true
     return float(e @ np.linalg.solve(P, e)) > 44.8
+
+
+def timesync_reply(ap, msg, start_ns):
+    """The scripted autopilot's answer (bytes) to our TIMESYNC request msg, on its clock (BOOT_US at
+    start_ns, our monotonic ns), or None when msg is not a request."""
+    if msg.get_type() != "TIMESYNC" or msg.tc1 != 0:
+        return None
+    return ap.timesync_encode(BOOT_US * 1000 + time.monotonic_ns() - start_ns, msg.ts1).pack(ap)
+
+
+def play_realtime(events, start_ns, *, send, poll, hooks=()):
+    """Deliver (t, kind, payload) events at start_ns + t on the monotonic clock: send(kind,
+    payload) for each; poll() is called while waiting (it reads and answers); each (t_s, fn) of
+    hooks runs once when t_s has passed."""
+    hooks = sorted(hooks, key=lambda h: h[0])
+    for t, kind, payload in events:
+        while time.monotonic_ns() - start_ns < t * 1e9:
+            if not poll():
+                time.sleep(0.0005)
+        send(kind, payload)
+        while hooks and hooks[0][0] <= t:
+            hooks.pop(0)[1]()

@@ -1,6 +1,8 @@
 # companion service configuration: every key, with its default. Heights are ellipsoidal (WGS-84).
 mavlink:
-  # MAVProxy-style: udpin:HOST:PORT (listen; reply to whoever talks), udpout:HOST:PORT, tcp:HOST:PORT
+  # MAVProxy-style: udpin:HOST:PORT (listen; reply to whoever talks), udpout:HOST:PORT, tcp:HOST:PORT,
+  # or a serial device DEVICE,BAUD (e.g. /dev/ttyAMA0,921600: raw 8N1, no flow control; a standard
+  # termios speed)
   connection: udpin:0.0.0.0:14550
   system_id: null          # our MAVLink system id; null: the autopilot's (component is 197, VIO)
   imu_message: auto        # auto (HIGHRES_IMU when it comes, else RAW_IMU) | HIGHRES_IMU | RAW_IMU
@@ -26,6 +28,9 @@ filter:
   fusion_horizon_s: 0.5    # how late a camera fix may arrive and still be fused at its capture time
   gate_probability: 0.999  # chi-square NIS gate
   measurements: 6          # 6: x, y, z, roll, pitch, yaw; 5: the paper's (no height)
+  baro_aiding: true        # SCALED_PRESSURE aids the SINS's vertical channel (5 s loop): with
+                           # measurements 6 once the fixes end, referred to the last fix's height;
+                           # with 5 from alignment on, referred to the height there
 output:
   rate_hz: 30              # VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE while fusing
   frame: ekf_origin        # NED about the autopilot's EKF origin (GPS_GLOBAL_ORIGIN) | touchdown
@@ -37,3 +42,5 @@ output:
 service:
   state_dir: /var/lib/companion   # the persisted reset_counter (relative: to this file's folder)
   log_interval_s: 10.0     # counters to the log
+  status_socket: /run/companion/status.sock  # Unix socket `companion status` reads (relative: to
+                                             # this file's folder; systemd: RuntimeDirectory=companion)

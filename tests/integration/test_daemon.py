@@ -35,7 +35,7 @@ camera: {{detections: "udpin:127.0.0.1:{det_port}", mount: {{rpy_deg: [0, -2, 0]
 touchdown: {{lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}}
 imu: {{gyro_noise_dph_rthz: 10.0, gyro_bias_dph: 5.0, accel_noise_mps2_rthz: 5.0e-4, accel_bias_mps2: 0.02}}
 output: {{rate_hz: 30, frame: ekf_origin}}
-service: {{state_dir: state, log_interval_s: 1.0}}
+service: {{state_dir: state, log_interval_s: 1.0, status_socket: status.sock}}
 """)
     proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg)],
                             stderr=subprocess.PIPE, text=True)

@@ -2,6 +2,7 @@
 detections in, VISION_POSITION_ESTIMATE out, checked against truth. No sockets: the bytes are
 real MAVLink 2 produced and parsed by pymavlink."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,6 +12,7 @@ from companion import config
 from companion.eskf import ImuNoise
 from companion.estimator import FilterConfig
 from companion.session import ServiceSettings, Session
+from companion.vision import FixForm
 from tests.scripted import BOOT_US, TOUCHDOWN, approach_events, autopilot_packer, is_wrong, truth_ned
 
 LOCAL_NS = 5_000_000_000  # our monotonic clock at t = 0
@@ -78,3 +80,69 @@ def test_an_autopilot_reboot_resets_the_filter_and_bumps_the_counter(rng):
     sent, _ = fly(session, rng, duration_s=30.0, reboot_at_s=20.0)
     assert session.counters["resets"] == 1 and session.reset_counter == 1
     assert {m.reset_counter for m in sent} == {0}  # the GNSS was lost: no re-alignment, no output after
+
+
+def height_errors(session, rng, skip_s=0.0, **kw):
+    """Deliver only the autopilot's messages (no camera: nothing corrects the height) from skip_s
+    on; returns (t s, SINS ellipsoidal height minus truth m) once a second."""
+    ap = autopilot_packer()
+    s = session.settings
+    out, last = [], -1.0
+    motion = None
+    for t, kind, payload in approach_events(rng, s.camera, s.mount, s.landmark_map, **kw):
+        if kind != "mavlink" or t < skip_s:
+            continue
+        session.on_bytes(payload.pack(ap), LOCAL_NS + int(t * 1e9))
+        if t - last >= 1.0 and session.estimator is not None:
+            last = t
+            if motion is None:
+                from sitl.trajectory import PROFILES, landing_approach
+                motion, _ = landing_approach(np.array(TOUCHDOWN), PROFILES["paper"])
+            out.append((t, session.estimator.nav().h - motion.truth(np.array([t]))[0][0, 2]))
+    return np.array(out)
+
+
+def settings_xy(**kw):
+    """settings() with the paper's 5-row fixes (no height): the barometer aids from alignment."""
+    base = settings(**kw)
+    return dataclasses.replace(base, filter=dataclasses.replace(base.filter, fix_form=FixForm.XY_ATT))
+
+
+def test_barometric_aiding_bounds_the_vertical_channel():
+    # Given a 0.03 m/s^2 accelerometer bias (mostly along down on this shallow glide) and no
+    # camera fixes: the free vertical channel drifts by about bias * t^2 / 2 = 24 m in 40 s.
+    bias = (0.0, 0.0, 0.03)
+    free = Session(settings_xy(baro_aiding=False))
+    errors_free = height_errors(free, np.random.default_rng(7), duration_s=40.0, baro_hz=10,
+                                accel_bias_mps2=bias)
+    aided = Session(settings_xy())
+    errors_aided = height_errors(aided, np.random.default_rng(7), duration_s=40.0, baro_hz=10,
+                                 accel_bias_mps2=bias)
+    assert abs(errors_free[-1, 1]) > 15.0, errors_free[-1]
+    # With SCALED_PRESSURE at 10 Hz (0.1 m noise): the loop's steady-state error to a constant
+    # bias is bias * tau^2 = 0.75 m (tau = 5 s), plus the offset taken from one 0.1 m sample.
+    late = errors_aided[errors_aided[:, 0] > 10.0, 1]
+    assert np.abs(late).max() < 1.5, late
+    assert aided.counters["baro_samples"] == 401 and aided.status()["baro"]["aiding"]
+    assert "baro_samples" in free.counters and free.status()["baro"]["offset_m"] is None
+
+
+def test_with_height_fixes_the_barometer_takes_over_when_they_end():
+    # Given fixes with height until 20 s, then none (the landmarks out of view), and a
+    # 0.05 m/s^2 accelerometer bias the filter has only partly estimated by then.
+    def flown(baro_aiding):
+        session = Session(settings(baro_aiding=baro_aiding))
+        fly(session, np.random.default_rng(4), duration_s=20.0, baro_hz=10, accel_bias_mps2=(0, 0, 0.05))
+        assert not session.status()["baro"]["aiding"]  # the camera holds the height while it sees
+        errors = height_errors(session, np.random.default_rng(4), duration_s=50.0, baro_hz=10,
+                               accel_bias_mps2=(0, 0, 0.05), skip_s=20.0)
+        return session, errors
+
+    aided, errors_aided = flown(True)
+    free, errors_free = flown(False)
+    assert aided.status()["baro"]["aiding"]
+    # 30 s of coast: the free channel drifts on the residual bias (3.3 m here); the aided one
+    # stays within the loop's steady state to that residual (residual * tau^2, ~0.2 m) plus the
+    # height error at the last fix (0.1 m here): 1 m leaves room for another seed
+    assert np.abs(errors_aided[:, 1]).max() < 1.0, errors_aided
+    assert np.abs(errors_free[-1, 1]) > 2.0, errors_free[-1]

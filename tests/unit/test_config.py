@@ -1,6 +1,7 @@
 """companion.config: landmark map, mount, prior (YAML) and the OpenCV calibration (FileStorage)."""
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -173,3 +174,40 @@ def test_calibration_too_large_or_missing(tmp_path):
 
 def test_camera_type_is_ours():
     assert isinstance(config.load_calibration(isolated=False), Camera)
+
+
+SERVICE = """\
+mavlink: {connection: "udpin:127.0.0.1:14550"}
+touchdown: {lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}
+"""
+
+
+def test_service_new_keys_defaults_and_relative_paths(tmp_path):
+    s = config.load_service(write(tmp_path, "c.yaml", SERVICE))
+    assert s.status_socket == Path(config.DEFAULT_STATUS_SOCKET) and s.settings.baro_aiding
+    s = config.load_service(write(tmp_path, "c.yaml", SERVICE + "service: {status_socket: run/s.sock}\n"
+                                  "filter: {baro_aiding: false}\n"))
+    assert s.status_socket == (tmp_path / "run" / "s.sock").resolve() and not s.settings.baro_aiding
+    s = config.load_service(write(tmp_path, "c.yaml", SERVICE.replace("udpin:127.0.0.1:14550",
+                                                                      "/dev/ttyAMA0,921600")))
+    assert (s.connection.kind, s.connection.device, s.connection.baud) == ("serial", "/dev/ttyAMA0", 921600)
+
+
+@pytest.mark.parametrize("extra, key", [
+    ("service: {status_socket: 5}\n", "service.status_socket"),
+    ("service: {status_socket: ''}\n", "service.status_socket"),
+    (f"service: {{status_socket: /{'x' * 120}.sock}}\n", "service.status_socket"),
+    ("filter: {baro_aiding: 1}\n", "filter.baro_aiding"),
+    ("service: {status_sock: a}\n", "service.status_sock"),
+])
+def test_service_new_keys_refused_with_the_key(tmp_path, extra, key):
+    with pytest.raises(ConfigError) as exc:
+        config.load_service(write(tmp_path, "c.yaml", SERVICE + extra))
+    assert exc.value.key == key and "c.yaml" in str(exc.value)
+
+
+def test_service_serial_baud_must_be_a_standard_speed(tmp_path):
+    with pytest.raises(ConfigError) as exc:
+        config.load_service(write(tmp_path, "c.yaml", SERVICE.replace("udpin:127.0.0.1:14550",
+                                                                      "/dev/ttyAMA0,123456")))
+    assert exc.value.key == "mavlink.connection" and "123456 baud" in str(exc.value)

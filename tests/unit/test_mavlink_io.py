@@ -115,3 +115,17 @@ def test_bad_connection_strings_are_refused(text):
 def test_pressure_altitude():
     assert mavlink_io.pressure_altitude_m(1013.25) == 0.0
     assert mavlink_io.pressure_altitude_m(898.75) == pytest.approx(1000.0, abs=1.0)  # ISA table
+
+
+def test_termios_speeds():
+    import termios
+
+    assert mavlink_io.termios_speed(921600) == termios.B921600
+    assert mavlink_io.termios_speed(57600) == termios.B57600
+    assert mavlink_io.termios_speed(123456) is None
+
+
+@pytest.mark.parametrize("text", ["udpin:0.0.0.0:14550", "udpout:[::1]:14550", "tcp:10.0.0.2:5760",
+                                  "/dev/ttyAMA0,921600"])
+def test_endpoints_print_as_their_connection_string(text):
+    assert str(mavlink_io.parse_connection(text)) == text

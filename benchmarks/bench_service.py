@@ -1,0 +1,209 @@
+"""Service latency and CPU: the Session in process, and ``companion run`` as a process.
+
+In process (no sockets; GC on, as in the daemon): the scripted approach of ``tests/scripted.py``
+(200 Hz HIGHRES_IMU, detections at 10 Hz, 50 ms camera latency) is delivered to a Session with
+``time.perf_counter_ns`` around each call, after the first ``--warmup`` seconds (alignment and
+convergence). Printed, median and p99 in ms:
+
+* IMU -> output: ``on_bytes`` of one IMU message (mechanisation, covariance every 0.1 s) plus the
+  ``tick_output`` that encodes the VPE + VSE from that state: the compute on the path. The daemon
+  emits outputs on a 30 Hz tick, so the state reaches the wire after a further wait of up to one
+  tick period (uniform, 0-33 ms), which is the output rate's choice, not a cost;
+* detection -> first VPE using it: ``on_detections`` (P3P with the SINS prior, then the fix fused
+  at its capture time through the delayed-fusion replay) plus the next ``tick_output``;
+* the same pieces alone.
+
+Through the daemon (``--daemon``, default on): ``companion run`` on loopback UDP fed in real time
+for ``--seconds``; CPU = (utime + stime of the process, /proc/PID/stat) / wall over the fed part,
+and detection -> first VPE arriving after it at the scripted peer (this one includes the 30 Hz
+tick's wait and two loopback hops; detections before the first VPE are left out, since nothing
+is sent before fusing). Run from the repo root::
+
+    python benchmarks/bench_service.py [--seconds 30] [--no-daemon]
+
+Prints figures; asserts nothing.
+"""
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from companion import config  # noqa: E402
+from companion.session import Session  # noqa: E402
+from tests.integration.test_session import LOCAL_NS, settings  # noqa: E402
+from tests.scripted import (BOOT_US, approach_events, autopilot_packer, play_realtime,  # noqa: E402
+                            timesync_reply)
+
+
+def pct(values_ns):
+    a = np.asarray(values_ns) * 1e-6
+    return f"median {np.median(a):7.3f} ms   p99 {np.percentile(a, 99):7.3f} ms   (n={a.size})"
+
+
+def in_process(seconds, warmup):
+    session = Session(settings())
+    ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    rng = np.random.default_rng(1)
+    s = session.settings
+    imu_ns, det_ns, out_ns = [], [], []
+    imu_path, det_path = [], []
+    last_second = last_output = -1.0
+    pending_det = None
+    clock = time.perf_counter_ns
+
+    def answer(outputs, now_ns, t):
+        for data in outputs:
+            for out in ground.parse_buffer(data) or []:
+                if out.get_type() == "TIMESYNC" and out.tc1 == 0:
+                    remote_ns = BOOT_US * 1000 + int(t * 1e9) + 100_000
+                    session.on_bytes(ap.timesync_encode(remote_ns, out.ts1).pack(ap), now_ns + 200_000)
+
+    for t, kind, payload in approach_events(rng, s.camera, s.mount, s.landmark_map, duration_s=seconds):
+        now_ns = LOCAL_NS + int(t * 1e9)
+        measuring = t >= warmup
+        if kind == "mavlink":
+            data = payload.pack(ap)
+            is_imu = payload.get_type() == "HIGHRES_IMU"
+            t0 = clock()
+            outputs = session.on_bytes(data, now_ns)
+            t1 = clock()
+            if is_imu and measuring:
+                imu_ns.append(t1 - t0)
+                # the output driven by this sample: encode it now (not sent; counters aside)
+                t2 = clock()
+                session.tick_output(now_ns)
+                imu_path.append(t1 - t0 + clock() - t2)
+            answer(outputs, now_ns, t)
+        else:
+            t0 = clock()
+            outputs = session.on_detections(*payload, now_ns)
+            dt = clock() - t0
+            if measuring:
+                det_ns.append(dt)
+                pending_det = dt
+            answer(outputs, now_ns, t)
+        if t - last_second >= 1.0:
+            last_second = t
+            answer(session.tick_second(now_ns), now_ns, t)
+        if t - last_output >= 1.0 / 30:
+            last_output = t
+            t0 = clock()
+            session.tick_output(now_ns)
+            dt = clock() - t0
+            if measuring:
+                out_ns.append(dt)
+                if pending_det is not None:
+                    det_path.append(pending_det + dt)
+                    pending_det = None
+    print(f"in process ({seconds:g} s approach, measured after {warmup:g} s; phase {session.phases.phase}, "
+          f"fixes accepted {session.counters.get('fix_accepted', 0)})")
+    print(f"  IMU -> output (on_bytes + tick_output)        {pct(imu_path)}")
+    print(f"  detection -> first VPE (on_detections + tick) {pct(det_path)}")
+    print(f"  on_bytes(IMU) alone                           {pct(imu_ns)}")
+    print(f"  on_detections alone                           {pct(det_ns)}")
+    print(f"  tick_output alone                             {pct(out_ns)}")
+
+
+def free_udp_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_s(pid):
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def through_daemon(seconds):
+    tmp = Path(tempfile.mkdtemp(prefix="bench_service"))
+    mav_port, det_port = free_udp_port(), free_udp_port()
+    cfg = tmp / "companion.yaml"
+    cfg.write_text(f"""
+mavlink: {{connection: "udpin:127.0.0.1:{mav_port}"}}
+camera: {{detections: "udpin:127.0.0.1:{det_port}"}}
+touchdown: {{lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}}
+imu: {{gyro_noise_dph_rthz: 10.0, gyro_bias_dph: 5.0, accel_noise_mps2_rthz: 5.0e-4, accel_bias_mps2: 0.02}}
+service: {{state_dir: state, status_socket: status.sock}}
+""")
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg),
+                             "--log-level", "WARNING"], stderr=subprocess.DEVNULL)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    det = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    s = config.load_service(cfg).settings
+    time.sleep(1.5)
+    start = time.monotonic_ns()
+    det_sent, vpe_at = [], []
+
+    def poll():
+        try:
+            data = sock.recv(65536)
+        except BlockingIOError:
+            return False
+        now = time.monotonic_ns()
+        for msg in ground.parse_buffer(data) or []:
+            if msg.get_type() == "VISION_POSITION_ESTIMATE":
+                vpe_at.append(now)
+            reply = timesync_reply(ap, msg, start)
+            if reply is not None:
+                sock.sendto(reply, ("127.0.0.1", mav_port))
+        return True
+
+    def send(kind, payload):
+        if kind == "mavlink":
+            sock.sendto(payload.pack(ap), ("127.0.0.1", mav_port))
+        else:
+            det.sendto(json.dumps({"time_usec": payload[0], "uv_px": payload[1].tolist()}).encode(),
+                       ("127.0.0.1", det_port))
+            det_sent.append(time.monotonic_ns())
+
+    cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
+    events = approach_events(np.random.default_rng(2), s.camera, s.mount, s.landmark_map, duration_s=seconds)
+    play_realtime(events, start, send=send, poll=poll)
+    cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=20)
+    vpe = np.array(vpe_at)
+    lat = []
+    for t in det_sent:
+        if not vpe.size or t < vpe[0]:  # while not yet fusing no VPE goes out at all
+            continue
+        k = np.searchsorted(vpe, t)
+        if k < vpe.size:
+            lat.append(vpe[k] - t)
+    print(f"through the daemon ({seconds:g} s on loopback UDP, 200 Hz IMU + 10 Hz detections, "
+          f"{len(vpe_at)} VPE received)")
+    print(f"  CPU: {cpu1 - cpu0:.2f} s over {wall1 - wall0:.2f} s wall = "
+          f"{100 * (cpu1 - cpu0) / (wall1 - wall0):.1f} % of one core")
+    if lat:
+        print(f"  detection sent -> next VPE received (incl. the 30 Hz tick) {pct(lat)}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--warmup", type=float, default=8.0)
+    parser.add_argument("--no-daemon", action="store_true")
+    args = parser.parse_args()
+    in_process(args.seconds, args.warmup)
+    if not args.no_daemon:
+        through_daemon(args.seconds)
+
+
+if __name__ == "__main__":
+    main()

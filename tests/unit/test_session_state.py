@@ -1,0 +1,119 @@
+"""The Session's status, pre-flight verdict and barometer guards, on a short scripted stream
+(tests/integration/test_session.py flies the whole approach)."""
+
+import json
+import math
+
+import numpy as np
+
+from companion import frames, mavlink_io
+from companion.session import Session
+from tests.integration.test_session import LOCAL_NS, fly, settings, settings_xy
+from tests.scripted import BOOT_US, autopilot_packer
+
+
+def flown(rng, seconds=6.0, xy=False, **kw):
+    session = Session((settings_xy if xy else settings)(**kw))
+    fly(session, rng, duration_s=seconds, baro_hz=10, gnss_lost_s=100.0)
+    return session
+
+
+def pressure(session, hpa, t_s):
+    ap = autopilot_packer()
+    msg = ap.scaled_pressure_encode(int(BOOT_US / 1000 + t_s * 1000), hpa, 0.0, 2000)
+    return session.on_bytes(msg.pack(ap), LOCAL_NS + int(t_s * 1e9))
+
+
+def test_status_reports_the_state_as_json(rng):
+    session = flown(rng)
+    st = session.status()
+    json.dumps(st, allow_nan=False)  # JSON as it is, no NaN
+    assert st["phase"] == "fusing" and st["aligned"] and st["alignment"]["source"] == "autopilot_gnss"
+    assert st["autopilot"]["found"] and st["autopilot"]["system_id"] == 1 and st["autopilot"]["trusted"]
+    assert st["imu"]["message"] == "HIGHRES_IMU"
+    # the scripted stream is exactly 200 Hz on the autopilot's clock: a window holds 200 samples
+    assert st["imu"]["rate_hz"] == 200.0
+    # the scripted reply is 0.1 ms late on a 0.2 ms round trip: the offset is right to < 1 ms
+    assert st["timesync"]["converged"]
+    assert abs(st["timesync"]["offset_ns"] - (BOOT_US * 1000 - LOCAL_NS)) < 1e6
+    assert st["fixes"]["accepted"] > 30 and st["output"]["blocked"] is None and st["output"]["sent"] > 0
+    assert st["messages"]["highres_imu"] == 1201 and st["baro"]["samples"] == 61
+    # xyz_att fixes: the camera holds the height while they come, the barometer waits
+    assert not st["baro"]["aiding"] and st["baro"]["offset_m"] is not None and st["reset_counter"] == 0
+
+
+def test_preflight_on_a_healthy_stream_and_on_nothing(rng):
+    ready, reasons, warnings = flown(rng).preflight()
+    assert (ready, reasons, warnings) == (True, [], [])
+    ready, reasons, warnings = Session(settings()).preflight()
+    assert not ready and reasons == ["no_autopilot", "no_imu", "timesync_not_converged",
+                                     "gnss_or_ekf_not_trusted", "not_aligned", "no_origin"]
+    assert warnings == ["no_detections", "no_baro"]
+
+
+def test_preflight_flags_an_attitude_beyond_the_arming_limit(rng):
+    session = flown(rng, seconds=2.0)
+    C = frames.C_from_q(np.array(session.ap.q_nb)) @ frames.C_nb_from_euler(math.radians(12.0), 0.0, 0.0)
+    session.ap.q_nb = tuple(frames.q_from_C(C))
+    att = session.attitude_difference_deg()
+    assert abs(att["roll_pitch"] - 12.0) < 0.5 and att["yaw"] < 0.5  # 0.5 deg: 0.1 s of SINS drift
+    assert "attitude_mismatch" in session.preflight()[1]
+
+
+def test_bad_pressures_are_refused_and_counted(rng):
+    session = flown(rng, seconds=2.0, xy=True)
+    assert session.estimator.sins.h_aid is not None
+    h_aid = session.estimator.sins.h_aid
+    for hpa in (math.nan, math.inf, 5000.0, 0.0):
+        pressure(session, hpa, 2.0)
+    assert session.counters["baro_non_finite"] == 2 and session.counters["baro_out_of_range"] == 2
+    assert session.estimator.sins.h_aid == h_aid and session.status()["baro"]["refused"] == 4
+
+
+def test_baro_aiding_stops_when_the_pressure_stops(rng):
+    session = flown(rng, seconds=2.0, xy=True)
+    assert session.estimator.sins.h_aid is not None
+    ap = autopilot_packer()
+    for k in range(1, 301):  # 1.5 s of IMU alone
+        t_us = BOOT_US + 2_000_000 + k * 5000
+        session.on_bytes(ap.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1000, 0, 0, 20, 0x3F)
+                         .pack(ap), LOCAL_NS)
+    assert session.estimator.sins.h_aid is None and session.counters["baro_stale"] == 1
+    assert not session.status()["baro"]["aiding"]
+    pressure(session, 990.0, 3.6)  # it comes back: aiding again, with the offset kept
+    assert session.estimator.sins.h_aid is not None and session.status()["baro"]["aiding"]
+    assert session.counters["baro_stale"] == 1  # once per episode, not per sample
+
+
+def test_with_height_fixes_the_barometer_waits_for_them_to_end(rng):
+    session = flown(rng, seconds=3.0)
+    assert session.estimator.sins.h_aid is None and session.counters["fix_accepted"] > 10
+    offset = session.status()["baro"]["offset_m"]  # referred at the last accepted fix
+    ap = autopilot_packer()
+    for k in range(1, 241):  # 1.2 s of IMU and barometer, no fixes
+        t_us = BOOT_US + 3_000_000 + k * 5000
+        session.on_bytes(ap.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1000, 0, 0, 20, 0x3F)
+                         .pack(ap), LOCAL_NS)
+        if k % 20 == 0:
+            pressure(session, 995.0, 3.0 + k * 0.005)
+    st = session.status()["baro"]
+    assert st["aiding"] and st["offset_m"] == offset and session.counters.get("baro_stale", 0) == 0
+    assert session.estimator.sins.h_aid == mavlink_io.pressure_altitude_m(995.0) + offset
+
+
+def test_imu_rate_is_measured_on_the_autopilot_clock():
+    session = Session(settings())
+    ap = autopilot_packer()
+    session.on_bytes(ap.heartbeat_encode(1, 3, 0x80 | 1, 10, 4).pack(ap), LOCAL_NS)
+    t_us = BOOT_US
+    for second in range(3):
+        session.tick_second(LOCAL_NS)
+        for _ in range(50 if second < 2 else 0):  # 50 Hz, then nothing
+            t_us += 20_000
+            session.on_bytes(ap.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1000, 0, 0, 20, 0x3F)
+                             .pack(ap), LOCAL_NS)
+        if second == 1:
+            session.tick_second(LOCAL_NS)
+            assert session.imu_rate_hz == 50.0
+    session.tick_second(LOCAL_NS)
+    assert session.imu_rate_hz == 0.0
