@@ -448,7 +448,8 @@ _SERVICE_SECTIONS = {
     "touchdown": ("lat_deg", "lon_deg", "h_m"),
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
     "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
-    "output": ("rate_hz", "frame", "shadow", "pos_sd_limit_m", "min_fixes", "max_rejected_streak",
+    "output": ("rate_hz", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m", "min_fixes",
+               "max_rejected_streak",
                "coast_limit_s"),
     "service": ("state_dir", "log_interval_s", "status_socket"),
 }
@@ -480,6 +481,13 @@ def _positive(section, key, path, default, prefix, integer=False):
         raise ConfigError(path, f"{prefix}.{key}", f"must be a positive {'whole ' if integer else ''}"
                                                    f"number, got {value!r}")
     return int(value) if integer else value
+
+
+def _non_negative(section, key, path, default, prefix):
+    value = number(section.get(key, default), path, f"{prefix}.{key}")
+    if value < 0.0:
+        raise ConfigError(path, f"{prefix}.{key}", f"must be >= 0, got {value!r}")
+    return value
 
 
 def _choice(section, key, path, default, prefix, choices):
@@ -576,6 +584,7 @@ def load_service(path=DEFAULT_SERVICE):
         output_frame=_choice(out, "frame", path, "ekf_origin", "output", ("ekf_origin", "touchdown")),
         detection_sigma_px=_positive(cam, "detection_sigma_px", path, 0.5, "camera"),
         pos_sd_limit_m=_positive(out, "pos_sd_limit_m", path, 10.0, "output"),
+        pos_sd_floor_m=_non_negative(out, "pos_sd_floor_m", path, 0.2, "output"),
         min_fixes=_positive(out, "min_fixes", path, 5, "output", integer=True),
         max_rejected_streak=_positive(out, "max_rejected_streak", path, 5, "output", integer=True),
         coast_limit_s=_positive(out, "coast_limit_s", path, 5.0, "output"),

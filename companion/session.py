@@ -49,6 +49,7 @@ What it does, in order of the message flow:
 reads it from the daemon); :meth:`Session.preflight` judges it for ``companion check``.
 """
 
+import collections
 import dataclasses
 import logging
 import math
@@ -60,7 +61,7 @@ from companion.estimator import Estimator
 from companion.phases import AutopilotState, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
 from companion.reasons import Reason
-from companion.strapdown import NavState, VerticalMode
+from companion.strapdown import ImuLimits, NavState, VerticalMode
 from companion.timesync import TimeSync
 from companion.vision import FixForm
 
@@ -71,6 +72,7 @@ MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 0x80
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
 CLOCK_JUMP_US = 1_000_000
+FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
@@ -88,6 +90,7 @@ class ServiceSettings:
     landmark_map: photogrammetry objects; filter: FilterConfig; imu_message: "auto",
     "HIGHRES_IMU" or "RAW_IMU"; imu_rate_hz, output_rate_hz; output_frame: "ekf_origin" or "touchdown";
     detection_sigma_px: centroid one-sigma; pos_sd_limit_m: largest position sigma we send;
+    pos_sd_floor_m: added (in quadrature) to the sent position sigma for unmodelled errors;
     min_fixes: accepted fixes before the first output; max_rejected_streak; coast_limit_s;
     realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
     baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel.
@@ -104,6 +107,7 @@ class ServiceSettings:
     output_frame: str = "ekf_origin"
     detection_sigma_px: float = 0.5
     pos_sd_limit_m: float = 10.0
+    pos_sd_floor_m: float = 0.2
     min_fixes: int = 5
     max_rejected_streak: int = 5
     coast_limit_s: float = 5.0
@@ -143,6 +147,7 @@ class Session:
         self.counters = {}
         self.ap = _Autopilot()
         self._seconds = 0
+        self._future = collections.deque(maxlen=FUTURE_FIXES)  # frames ahead of the IMU stream
         self._last_imu_us = None
         self._last_align_t = -math.inf
         self._accepted = 0
@@ -176,11 +181,24 @@ class Session:
 
     def on_detections(self, time_usec, uv_px, now_ns):
         """The R, G, B centroids (3, 2) px of a frame captured at time_usec (autopilot IMU clock).
-        Returns bytes to send (STATUSTEXT of a phase change)."""
+        Returns bytes to send (STATUSTEXT of a phase change).
+
+        A frame stamped ahead of the latest IMU sample (the IMU stream runs late, the camera is on
+        time) is held, up to FUTURE_FIXES of them, and fused when the IMU time reaches it."""
         est = self.estimator
         if est is None:
             self._count("fix_no_sins")
             return []
+        if time_usec * 1e-6 > est.sins.t + est.config.max_fix_age:
+            if len(self._future) == self._future.maxlen:
+                self._count("fix_dropped_future_full")
+            self._future.append((time_usec, np.asarray(uv_px, dtype=float)))
+            self._count("fix_held_for_imu")
+            return []
+        return self._fuse_detection(time_usec, uv_px, now_ns)
+
+    def _fuse_detection(self, time_usec, uv_px, now_ns):
+        est = self.estimator
         t = time_usec * 1e-6
         nav = est.nav()
         touchdown = np.array(self.settings.touchdown_lla)
@@ -231,6 +249,9 @@ class Session:
         T[3:, 3:] = J_inv
         idx = list(range(0, 3)) + list(range(6, 9))
         cov6 = T @ P[np.ix_(idx, idx)] @ T.T
+        # what the filter cannot know: camera calibration, mount and landmark survey errors, and
+        # the correlated part of the fixes' errors (a P3P bias at short range), as a floor
+        cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
         usec = self.timesync.local_from_remote_us(int(nav.t * 1e6))
         if usec is None:
             usec = now_ns // 1000  # until TIMESYNC converges: the arrival-time convention
@@ -431,12 +452,12 @@ class Session:
         return self._update_phase()
 
     def _on_raw_imu(self, msg, now_ns):
-        return self._imu(msg)
+        return self._imu(msg, now_ns)
 
     def _on_highres_imu(self, msg, now_ns):
-        return self._imu(msg)
+        return self._imu(msg, now_ns)
 
-    def _imu(self, msg):
+    def _imu(self, msg, now_ns):
         kind, wanted = msg.get_type(), self.settings.imu_message
         if wanted == "auto":
             wanted = "HIGHRES_IMU" if self.counters.get("rx_highres_imu") else "RAW_IMU"
@@ -455,13 +476,17 @@ class Session:
         t = sample.time_usec * 1e-6
         idle = self.phases.phase.value == "idle"
         due = idle and t - self._last_align_t >= self.settings.realign_s
-        if self._trusted() and (self.estimator is None or due):
+        # align only on a stream at its rate: a pre-request trickle (2 Hz) would be all gaps
+        imu_ok = self.imu_rate_hz is not None and self.imu_rate_hz >= 0.8 * self.settings.imu_rate_hz
+        if self._trusted() and imu_ok and (self.estimator is None or due):
             out += self._align(t)
         if self.estimator is not None:
             self._update_baro_aid(t)
             reason = self.estimator.on_imu(t, *sample.omega_ib_b, *sample.f_ib_b)
             if reason is not Reason.ACCEPTED:
                 self._count(f"imu_{reason.value}")
+            while self._future and self._future[0][0] * 1e-6 <= t + self.estimator.config.max_fix_age:
+                out += self._fuse_detection(*self._future.popleft(), now_ns)
         self._imu_used += 1
         return out
 
@@ -522,8 +547,11 @@ class Session:
         h = alt_msl + (ap.undulation_m or 0.0)
         first = self.estimator is None
         vertical = VerticalMode.AIDED if self.settings.baro_aiding else VerticalMode.FREE
+        # an interval longer than 10 nominal samples is a gap, not integrated (the covariance grows
+        # over it): a stream still at its pre-request trickle does not feed the SINS
+        limits = ImuLimits(max_gap=10.0 / self.settings.imu_rate_hz)
         self.estimator = Estimator(NavState(t, lat, lon, h, np.array([vn, ve, vd]), np.array(ap.q_nb)),
-                                   self.settings.filter, vertical=vertical)
+                                   self.settings.filter, vertical=vertical, limits=limits)
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S
@@ -533,6 +561,7 @@ class Session:
         self._accepted = 0
         self._rejected_streak = 0
         self._last_fix_t = None
+        self._future.clear()
         self._count("aligned")
         if first:
             return self._statustext("companion: SINS aligned from the autopilot's GNSS solution")
@@ -540,6 +569,7 @@ class Session:
 
     def _reset(self, why):
         self.estimator = None
+        self._future.clear()
         self._baro = self._baro_offset_m = None
         self._baro_aiding = False
         self._last_align_t = -math.inf
@@ -572,15 +602,18 @@ class Session:
         return self._statustext(f"companion: {transition.old} -> {transition.new}: {transition.why}")
 
     def _stream_requests(self):
-        """SET_MESSAGE_INTERVAL for every stream that has not arrived yet."""
+        """SET_MESSAGE_INTERVAL for every stream that has not arrived yet (the IMU: at its rate)."""
         imu_interval = int(1e6 / self.settings.imu_rate_hz)
         imu = self.settings.imu_message
         if imu == "auto":
             no_highres = self._seconds >= 3 and not self.counters.get("rx_highres_imu")
             imu = "RAW_IMU" if no_highres else "HIGHRES_IMU"
         out = []
+        # the IMU until it comes at 80 % of the rate asked for (an autopilot may send a trickle
+        # of it before the request, e.g. ArduPilot's SRx_RAW_SENS default); the others until they come
+        imu_short = self.imu_rate_hz is None or self.imu_rate_hz < 0.8 * self.settings.imu_rate_hz
         for name, interval in [(imu, imu_interval)] + [(name, 100_000) for name in STREAMS]:
-            if not self.counters.get(f"rx_{name.lower()}"):
+            if (name == imu and imu_short) or not self.counters.get(f"rx_{name.lower()}"):
                 msg_id = getattr(mavlink_io.mavlink, f"MAVLINK_MSG_ID_{name}")
                 out.append(self.codec.set_message_interval(self.ap.system_id, msg_id, interval))
         return out

@@ -61,6 +61,7 @@ class Emulator:
         self.timesync_offsets_ns = []  # companion clock minus ours, from our requests
         self.acks = []
         self.k = 0
+        self.t_now = 0.0  # the autopilot's clock is the time of the sample it is at, even when late
         self.sock = None
         self.peer = None
 
@@ -80,6 +81,7 @@ class Emulator:
             t = k * dt
             clock.wait_until(t, poll=lambda: self.receive(clock))
             self.k = min(k, self.t.size - 1)
+            self.t_now = t
             for name in self.intervals:
                 if t + 1e-9 >= self.next_due[name]:
                     self.next_due[name] = t + self.intervals[name]
@@ -175,9 +177,9 @@ class Emulator:
             self.send(self.mav.command_ack_encode(msg.command, result))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # the companion asks: answer on our clock
-                self.send(self.mav.timesync_encode(self.clock_us(now) * 1000, msg.ts1))
+                self.send(self.mav.timesync_encode(self.clock_us(self.t_now) * 1000, msg.ts1))
             else:  # its answer to ours: its clock minus ours
-                ours = self.clock_us(now) * 1000
+                ours = self.clock_us(self.t_now) * 1000
                 if 0 <= ours - msg.ts1 < 20_000_000:
                     self.timesync_offsets_ns.append(msg.tc1 - (msg.ts1 + ours) // 2)
 

@@ -1,8 +1,10 @@
 """The simulated camera: what the landmark detector would report for each frame of the approach.
 
 Detections mode (this module): for every frame at ``frame_rate_hz`` on the simulated clock, the
-true camera pose (truth pose through the mount), the landmark centres projected through the
-camera model with pixel noise, stamped with the capture time on the autopilot's IMU clock and
+true camera pose (truth pose through the mount), the centroids of the landmark discs' images (the
+projected centre plus the perspective centroid offset, which is what a detector measures and what
+the daemon's P3P corrects for: up to half a metre of along-track bias at 200 m if left out) with
+pixel noise, stamped with the capture time on the autopilot's IMU clock and
 delivered ``latency_s`` later over UDP as one JSON object:
 ``{"time_usec": capture time, "uv_px": [[u, v] of R, G, B]}``. Frames where a landmark is out of
 the image are not sent (the detector would reject them). The images mode (rendered frames through
@@ -19,6 +21,7 @@ import numpy as np
 
 from companion import earth
 from companion.photogrammetry.camera import camera_pose_from_body
+from companion.photogrammetry.pose import centroid_bias_px
 
 
 def detections(motion, t_frames, camera, mount, landmark_map, touchdown_lla, rng, sigma_px=0.3):
@@ -33,6 +36,8 @@ def detections(motion, t_frames, camera, mount, landmark_map, touchdown_lla, rng
         r_cw_w, C_wc = camera_pose_from_body(r_bw_w, C_wb, mount)
         uv = camera.project((landmark_map.positions_w - r_cw_w) @ C_wc) + rng.normal(0, sigma_px, (3, 2))
         ok = np.isfinite(uv).all() and camera.in_image(uv, 2.0).all()
+        if ok:
+            uv += np.array([centroid_bias_px(camera, r_cw_w, C_wc, lm) for lm in landmark_map.landmarks])
         out.append((float(t), uv if ok else None))
     return out
 

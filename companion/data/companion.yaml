@@ -36,6 +36,9 @@ output:
   frame: ekf_origin        # NED about the autopilot's EKF origin (GPS_GLOBAL_ORIGIN) | touchdown
   shadow: false            # true: compute and log, send no vision (first flights)
   pos_sd_limit_m: 10.0     # no output while the position sigma is larger
+  pos_sd_floor_m: 0.2      # added in quadrature to the sent position sigma: calibration, mount and
+                           # survey errors and the correlated part of the fixes' errors, which the
+                           # filter cannot see (ArduPilot floors at VISO_POS_M_NSE = 0.2 m anyway)
   min_fixes: 5             # accepted fixes before the first output
   max_rejected_streak: 5   # no output after this many rejected fixes in a row
   coast_limit_s: 5.0       # no output this long after the last accepted fix

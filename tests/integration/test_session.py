@@ -87,12 +87,15 @@ def height_errors(session, rng, skip_s=0.0, **kw):
     on; returns (t s, SINS ellipsoidal height minus truth m) once a second."""
     ap = autopilot_packer()
     s = session.settings
-    out, last = [], -1.0
+    out, last, last_tick = [], -1.0, -1.0
     motion = None
     for t, kind, payload in approach_events(rng, s.camera, s.mount, s.landmark_map, **kw):
         if kind != "mavlink" or t < skip_s:
             continue
         session.on_bytes(payload.pack(ap), LOCAL_NS + int(t * 1e9))
+        if t - last_tick >= 1.0:  # the daemon's once-a-second tick (it measures the IMU rate)
+            last_tick = t
+            session.tick_second(LOCAL_NS + int(t * 1e9))
         if t - last >= 1.0 and session.estimator is not None:
             last = t
             if motion is None:

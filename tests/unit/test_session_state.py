@@ -87,7 +87,8 @@ def test_baro_aiding_stops_when_the_pressure_stops(rng):
 
 def test_with_height_fixes_the_barometer_waits_for_them_to_end(rng):
     session = flown(rng, seconds=3.0)
-    assert session.estimator.sins.h_aid is None and session.counters["fix_accepted"] > 10
+    # aligned once the IMU rate is measured (the first tick_seconds): a few fixes by 3 s
+    assert session.estimator.sins.h_aid is None and session.counters["fix_accepted"] > 3
     offset = session.status()["baro"]["offset_m"]  # referred at the last accepted fix
     ap = autopilot_packer()
     for k in range(1, 241):  # 1.2 s of IMU and barometer, no fixes
