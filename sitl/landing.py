@@ -69,7 +69,7 @@ def service_config(folder, mav_port, det_port, scenario_name):
         f"accel_noise_mps2_rthz: {max(a.noise_psd, 1e-5)!r}, "
         f"accel_bias_mps2: {max(math.hypot(a.bias_sd, a.instability_sd), 1e-3)!r}}}\n"
         "output: {rate_hz: 30, frame: ekf_origin}\n"
-        "service: {state_dir: state, log_interval_s: 5.0}\n")
+        "service: {state_dir: state, log_interval_s: 5.0, status_socket: status.sock}\n")
     return path
 
 
