@@ -27,7 +27,7 @@ import numpy as np
 
 from companion import config
 from sitl import scenario as scenarios
-from sitl.trajectory import PROFILES, landing_approach  # noqa: F401 (the camera command uses both)
+from sitl.trajectory import PROFILES, landing_approach
 
 TOUCHDOWN = (math.radians(55.0), math.radians(37.0), 150.0)
 DEG_PER_H = math.radians(1.0) / 3600.0
