@@ -51,8 +51,8 @@ class ImuLimits:
     """Sample validation limits.
 
     gyro_range, accel_range: per-axis full scale (rad/s, m/s^2); a sample beyond is refused.
-    max_gap: longest interval (s) that is integrated; a longer one is refused and the
-    mechanisation restarts its interval at the refused sample's time, without integrating the gap.
+    max_gap: longest interval (s) that is integrated; a longer one is refused: the mechanisation
+    coasts over it on its last velocity and restarts its interval at the refused sample's time.
     """
 
     gyro_range: float = math.radians(2000.0)
@@ -283,9 +283,18 @@ class Strapdown:
         return Reason.ACCEPTED
 
     def _refuse(self, reason, t, sample):
-        """Count a refused sample; after a gap, restart the interval at the refused sample."""
+        """Count a refused sample. After a gap, coast over it on the last velocity (attitude and
+        velocity held: nothing of the IMU is integrated) and restart the interval at the refused
+        sample; the filter grows the covariance over the gap."""
         self.counts[reason] += 1
         if reason is Reason.IMU_GAP:
+            T = t - self.t
+            R_N, R_E = earth.radii(self.lat)
+            self.lat += self.vn * T / (R_N + self.h)
+            self.lon += self.ve * T / ((R_E + self.h) * math.cos(self.lat))
+            if self.vertical is not VerticalMode.HOLD:
+                self.h -= self.vd * T
+            self.lat, self.lon, self.h = float(self.lat), float(self.lon), float(self.h)
             self.t = t
             self._prev = sample
         return reason

@@ -235,3 +235,17 @@ def test_state_stays_in_python_floats_after_a_correction():
     values = (sd.lat, sd.lon, sd.h, sd.vn, sd.ve, sd.vd, sd.q0, sd.q1, sd.q2, sd.q3,
               *sd.gyro_bias_b, *sd.accel_bias_b)
     assert all(type(v) is float for v in values)
+
+
+def test_a_gap_is_coasted_on_the_last_velocity_not_integrated():
+    motion = Motion.stationary(LAT, LON, H, np.zeros(3))
+    omega, f = (a[0].tolist() for a in motion.imu_rates(np.array([0.0])))
+    nav = nav_at(motion, 0.0)
+    moving = NavState(0.0, nav.lat, nav.lon, nav.h, np.array([10.0, -5.0, 1.0]), nav.q_nb)
+    sd = Strapdown(moving, limits=ImuLimits(max_gap=0.5))
+    sd.push_rates(0.0, *omega, *f)
+    assert sd.push_rates(2.0, *omega, *f) is Reason.IMU_GAP
+    dr = eskf.nav_error(sd.state(), NavState(2.0, LAT, LON, H, np.zeros(3), nav.q_nb))[:3]
+    # 2 s at (10, -5, 1) m/s; the velocity and attitude are held, nothing of the IMU is used
+    np.testing.assert_allclose(dr, [20.0, -10.0, 2.0], atol=1e-3)
+    np.testing.assert_array_equal(sd.state().v_eb_n, [10.0, -5.0, 1.0])
