@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from companion import config  # noqa: E402
 from companion.session import Session  # noqa: E402
+from sitl.landing import free_port as free_udp_port  # noqa: E402
 from tests.integration.test_session import LOCAL_NS, settings  # noqa: E402
 from tests.scripted import (BOOT_US, approach_events, autopilot_packer, play_realtime,  # noqa: E402
                             timesync_reply)
@@ -114,12 +115,6 @@ def in_process(seconds, warmup):
     print(f"  on_bytes(IMU) alone                           {pct(imu_ns)}")
     print(f"  on_detections alone                           {pct(det_ns)}")
     print(f"  tick_output alone                             {pct(out_ns)}")
-
-
-def free_udp_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_s(pid):

@@ -13,7 +13,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion import config
-from tests.integration.test_daemon import free_udp_port
+from sitl.landing import free_port as free_udp_port
 from tests.scripted import approach_events, autopilot_packer, play_realtime, timesync_reply
 
 CONFIG = """

@@ -13,15 +13,10 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion import config
+from sitl.landing import free_port as free_udp_port
 from tests.scripted import BOOT_US, approach_events, autopilot_packer, is_wrong, truth_ned
 
 FLIGHT_S = 14.0
-
-
-def free_udp_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
