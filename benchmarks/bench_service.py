@@ -25,10 +25,8 @@ Prints figures; asserts nothing.
 """
 
 import argparse
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,8 +42,8 @@ from companion import config  # noqa: E402
 from companion.session import Session  # noqa: E402
 from sitl.landing import free_port as free_udp_port  # noqa: E402
 from tests.integration.test_session import LOCAL_NS, settings  # noqa: E402
-from tests.scripted import (BOOT_US, approach_events, autopilot_packer, play_realtime,  # noqa: E402
-                            timesync_reply)
+from tests.scripted import (BOOT_US, LoopbackAutopilot, approach_events, autopilot_packer,  # noqa: E402
+                            loopback_config, play_realtime)
 
 
 def pct(values_ns):
@@ -125,54 +123,28 @@ def cpu_s(pid):
 def through_daemon(seconds):
     tmp = Path(tempfile.mkdtemp(prefix="bench_service"))
     mav_port, det_port = free_udp_port(), free_udp_port()
-    cfg = tmp / "companion.yaml"
-    cfg.write_text(f"""
-mavlink: {{connection: "udpin:127.0.0.1:{mav_port}"}}
-camera: {{detections: "udpin:127.0.0.1:{det_port}"}}
-touchdown: {{lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}}
-imu: {{gyro_noise_dph_rthz: 10.0, gyro_bias_dph: 5.0, accel_noise_mps2_rthz: 5.0e-4, accel_bias_mps2: 0.02}}
-service: {{state_dir: state, status_socket: status.sock}}
-""")
+    cfg = loopback_config(tmp, f"udpin:127.0.0.1:{mav_port}", det_port)
     proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg),
                              "--log-level", "WARNING"], stderr=subprocess.DEVNULL)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.setblocking(False)
-    det = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    link = LoopbackAutopilot(mav_port, det_port)
     s = config.load_service(cfg).settings
     time.sleep(1.5)
-    start = time.monotonic_ns()
-    det_sent, vpe_at = [], []
-
-    def poll():
-        try:
-            data = sock.recv(65536)
-        except BlockingIOError:
-            return False
-        now = time.monotonic_ns()
-        for msg in ground.parse_buffer(data) or []:
-            if msg.get_type() == "VISION_POSITION_ESTIMATE":
-                vpe_at.append(now)
-            reply = timesync_reply(ap, msg, start)
-            if reply is not None:
-                sock.sendto(reply, ("127.0.0.1", mav_port))
-        return True
+    det_sent = []
 
     def send(kind, payload):
-        if kind == "mavlink":
-            sock.sendto(payload.pack(ap), ("127.0.0.1", mav_port))
-        else:
-            det.sendto(json.dumps({"time_usec": payload[0], "uv_px": payload[1].tolist()}).encode(),
-                       ("127.0.0.1", det_port))
+        link.send(kind, payload)
+        if kind != "mavlink":
             det_sent.append(time.monotonic_ns())
 
     cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
     events = approach_events(np.random.default_rng(2), s.camera, s.mount, s.landmark_map, duration_s=seconds)
-    play_realtime(events, start, send=send, poll=poll)
+    link.start_ns = time.monotonic_ns()
+    play_realtime(events, link.start_ns, send=send, poll=link.poll)
     cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
     proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=20)
+    link.close()
+    vpe_at = [ns for ns, m in link.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
     vpe = np.array(vpe_at)
     lat = []
     for t in det_sent:

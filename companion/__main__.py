@@ -27,22 +27,13 @@ import json
 import math
 import sys
 
+from companion.cli import positive_number
 from companion.errors import CompanionError, TransportError
 
 EXIT_OK = 0
 EXIT_REJECTED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
-
-
-def _positive_seconds(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return value
 
 
 def build_parser():
@@ -75,7 +66,7 @@ def build_parser():
     ins.add_argument("--vertical", choices=("free", "hold"), default="free",
                      help="free: integrate the (unstable) vertical channel; hold: keep h and "
                           "vd at their initial values (default: %(default)s)")
-    ins.add_argument("--max-gap", type=_positive_seconds, default=DEFAULT_MAX_GAP, metavar="S",
+    ins.add_argument("--max-gap", type=positive_number, default=DEFAULT_MAX_GAP, metavar="S",
                      help="longest interval integrated, s; after a longer one the solution "
                           "restarts there without integrating the gap (default: %(default)s)")
     ins.set_defaults(handler=_cmd_ins)
@@ -144,7 +135,7 @@ def build_parser():
                     "Stop `companion run` first: both use the same ports.")
     pre.add_argument("--config", default=None, metavar="companion.yaml",
                      help="service configuration (default: the shipped example)")
-    pre.add_argument("--seconds", type=_positive_seconds, default=5.0, metavar="S",
+    pre.add_argument("--seconds", type=positive_number, default=5.0, metavar="S",
                      help="how long to listen (default: %(default)s)")
     pre.add_argument("--json", action="store_true", help="print the report as one JSON object")
     pre.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))

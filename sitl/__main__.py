@@ -21,23 +21,13 @@ Exit status: 0 success, 2 usage error. The only sitl module that prints or calls
 """
 
 import argparse
-import math
 import sys
 
+from companion.cli import positive_number, whole_count
 from companion.errors import CompanionError
 
 EXIT_OK = 0
 EXIT_USAGE = 2
-
-
-def _positive(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
 
 
 def build_parser():
@@ -62,7 +52,7 @@ def build_parser():
                       help="what the camera sends (rendered images over TCP are not available yet)")
     land.add_argument("--imu", choices=("highres", "raw"), default="highres",
                       help="HIGHRES_IMU, or RAW_IMU quantised as ArduPilot fills it")
-    land.add_argument("--speed", type=_positive, default=1.0, help="simulated-clock speed (default: 1)")
+    land.add_argument("--speed", type=positive_number, default=1.0, help="simulated-clock speed (default: 1)")
     land.add_argument("--gnss-lost-s", type=float, default=5.0, help="GNSS lost at this time, s")
     land.add_argument("--seed", type=int, default=1)
     land.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
@@ -72,7 +62,7 @@ def build_parser():
         sub.add_argument("--profile", choices=("paper", "fixed-wing"), default="fixed-wing")
         sub.add_argument("--scenario", default="consumer-mems")
         sub.add_argument("--seed", type=int, default=1)
-        sub.add_argument("--speed", type=_positive, default=1.0)
+        sub.add_argument("--speed", type=positive_number, default=1.0)
         sub.add_argument("--start-at", type=float, default=None, metavar="UNIX_TIME",
                          help="wall-clock start of the simulated clock (default: now + 0.5 s)")
         if name == "autopilot":
@@ -94,7 +84,7 @@ def build_parser():
                     "writes report.json, one PNG per state group and compare.md into --out.")
     r.add_argument("--scenario", default="mems",
                    help="mems, fog, consumer-mems or a scenario YAML file (default: %(default)s)")
-    r.add_argument("--runs", type=_count, default=50, help="Monte Carlo runs (default: %(default)s)")
+    r.add_argument("--runs", type=whole_count, default=50, help="Monte Carlo runs (default: %(default)s)")
     r.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     r.add_argument("--profile", choices=("paper", "fixed-wing"), default="paper",
@@ -105,7 +95,7 @@ def build_parser():
     r.add_argument("--measurements", type=int, choices=(5, 6), default=5,
                    help="the paper's 5 (x, y, heading, pitch, roll) or 6 with height "
                         "(default: %(default)s)")
-    r.add_argument("--workers", type=_count, default=2, help="processes (default: %(default)s)")
+    r.add_argument("--workers", type=whole_count, default=2, help="processes (default: %(default)s)")
     r.set_defaults(handler=_cmd_reproduce)
     d = commands.add_parser(
         "demo", help="fly the paper's landing approach through the estimator",
@@ -115,7 +105,7 @@ def build_parser():
     d.add_argument("--scenario", default="mems",
                    help="a shipped scenario (mems, fog, consumer-mems) or a scenario YAML file "
                         "(default: %(default)s, the paper's scenario 1)")
-    d.add_argument("--runs", type=_count, default=10, help="Monte Carlo runs (default: %(default)s)")
+    d.add_argument("--runs", type=whole_count, default=10, help="Monte Carlo runs (default: %(default)s)")
     d.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
     d.add_argument("--fix", choices=("xyz_att", "xy_att"), default="xyz_att",
                    help="6-row fix with height, or the paper's 5 rows (default: %(default)s)")
@@ -128,24 +118,14 @@ def build_parser():
     p.add_argument("--case", required=True, choices=tuple(ideal_imu.CASES))
     p.add_argument("--out-dir", required=True, metavar="DIR",
                    help="folder for imu.csv and init.yaml (created if missing)")
-    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_number, default=None, metavar="S",
                    help="length, s (default: stationary 3600, schuler 10800)")
-    p.add_argument("--rate-hz", type=_positive, default=ideal_imu.DEFAULT_RATE_HZ, metavar="R",
+    p.add_argument("--rate-hz", type=positive_number, default=ideal_imu.DEFAULT_RATE_HZ, metavar="R",
                    help="sample rate, Hz (default: %(default)s)")
     p.add_argument("--increments", action="store_true",
                    help="write increments (dtheta rad, dv m/s) instead of rates")
     p.set_defaults(handler=_cmd_ideal_imu)
     return parser
-
-
-def _count(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
 
 
 def _cmd_landing(args):

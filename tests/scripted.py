@@ -10,7 +10,9 @@ the ISA pressure of the true MSL height; ``accel_bias_mps2`` adds a constant acc
 ``play_realtime`` paces events in real time for the tests over real sockets, pty or processes.
 """
 
+import json
 import math
+import socket
 import time
 
 import numpy as np
@@ -124,3 +126,71 @@ def play_realtime(events, start_ns, *, send, poll, hooks=()):
         send(kind, payload)
         while hooks and hooks[0][0] <= t:
             hooks.pop(0)[1]()
+
+
+LOOPBACK_CONFIG = """
+mavlink: {{connection: "{connection}"}}
+camera: {{detections: "udpin:127.0.0.1:{det_port}", mount: {{rpy_deg: [0, -2, 0], r_cb_b_m: [0.5, 0, 0.1]}}}}
+touchdown: {{lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}}
+imu: {{gyro_noise_dph_rthz: 10.0, gyro_bias_dph: 5.0, accel_noise_mps2_rthz: 5.0e-4, accel_bias_mps2: 0.02}}
+{extra}
+"""
+
+
+def loopback_config(folder, connection, det_port,
+                    extra="service: {state_dir: state, status_socket: status.sock}"):
+    """A companion.yaml (path) for a daemon against the scripted autopilot: connection (e.g.
+    udpin:127.0.0.1:PORT), detections on udpin:127.0.0.1:det_port; extra: more YAML sections
+    (the service section by default)."""
+    path = folder / "companion.yaml"
+    path.write_text(LOOPBACK_CONFIG.format(connection=connection, det_port=det_port, extra=extra))
+    return path
+
+
+class LoopbackAutopilot:
+    """The scripted autopilot's and camera's end of loopback UDP: ``send`` delivers events,
+    ``poll`` reads what the daemon sends (recorded in ``received`` as (monotonic ns, message))
+    and answers its TIMESYNC requests on the autopilot's clock (BOOT_US at ``start_ns``)."""
+
+    def __init__(self, mav_port, det_port):
+        self.mav = ("127.0.0.1", mav_port)
+        self.det_addr = ("127.0.0.1", det_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.det = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.ap = autopilot_packer()
+        self.ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.received = []
+        self.start_ns = time.monotonic_ns()
+
+    def poll(self):
+        """Read one datagram if there is one; False when there was none."""
+        try:
+            data = self.sock.recv(65536)
+        except BlockingIOError:
+            return False
+        now = time.monotonic_ns()
+        for msg in self.ground.parse_buffer(data) or []:
+            self.received.append((now, msg))
+            reply = timesync_reply(self.ap, msg, self.start_ns)
+            if reply is not None:
+                self.sock.sendto(reply, self.mav)
+        return True
+
+    def send(self, kind, payload):
+        """An approach_events event: a MAVLink message, or (capture time_usec, uv) detections."""
+        if kind == "mavlink":
+            self.sock.sendto(payload.pack(self.ap), self.mav)
+        else:
+            record = {"time_usec": payload[0], "uv_px": payload[1].tolist()}
+            self.det.sendto(json.dumps(record).encode(), self.det_addr)
+
+    def fly(self, events, hooks=()):
+        """Deliver events in real time from now (see play_realtime)."""
+        self.start_ns = time.monotonic_ns()
+        play_realtime(events, self.start_ns, send=self.send, poll=self.poll, hooks=hooks)
+
+    def close(self):
+        self.sock.close()
+        self.det.close()

@@ -3,81 +3,42 @@ UDP (exit 0, the report as JSON, no vision sent, nothing persisted); not ready w
 (exit 1 with the reasons); a bad config is exit 2 naming the key."""
 
 import json
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion import config
 from sitl.landing import free_port as free_udp_port
-from tests.scripted import approach_events, autopilot_packer, play_realtime, timesync_reply
-
-CONFIG = """
-mavlink: {{connection: "{connection}"}}
-camera: {{detections: "udpin:127.0.0.1:{det_port}", mount: {{rpy_deg: [0, -2, 0], r_cb_b_m: [0.5, 0, 0.1]}}}}
-touchdown: {{lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}}
-imu: {{gyro_noise_dph_rthz: 10.0, gyro_bias_dph: 5.0, accel_noise_mps2_rthz: 5.0e-4, accel_bias_mps2: 0.02}}
-service: {{state_dir: state, status_socket: status.sock}}
-"""
-
-
-def write_config(tmp, connection, det_port):
-    cfg = tmp / "companion.yaml"
-    cfg.write_text(CONFIG.format(connection=connection, det_port=det_port))
-    return cfg
-
+from tests.scripted import LoopbackAutopilot, approach_events, loopback_config, play_realtime
 
 @pytest.fixture(scope="module")
 def ready_check(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("check")
     mav_port, det_port = free_udp_port(), free_udp_port()
-    cfg = write_config(tmp, f"udpin:127.0.0.1:{mav_port}", det_port)
+    cfg = loopback_config(tmp, f"udpin:127.0.0.1:{mav_port}", det_port)
     proc = subprocess.Popen([sys.executable, "-m", "companion", "check", "--config", str(cfg),
                              "--seconds", "4", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.setblocking(False)
-    det = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    link = LoopbackAutopilot(mav_port, det_port)
     settings = config.load_service(cfg).settings
-    received = []
     time.sleep(0.8)  # the check's start-up
-    start = time.monotonic_ns()
-
-    def poll():
-        try:
-            data = sock.recv(65536)
-        except BlockingIOError:
-            return False
-        for msg in ground.parse_buffer(data) or []:
-            received.append(msg)
-            reply = timesync_reply(ap, msg, start)
-            if reply is not None:
-                sock.sendto(reply, ("127.0.0.1", mav_port))
-        return True
 
     def send(kind, payload):
-        if proc.poll() is not None:
-            return
-        if kind == "mavlink":
-            sock.sendto(payload.pack(ap), ("127.0.0.1", mav_port))
-        else:
-            det.sendto(json.dumps({"time_usec": payload[0], "uv_px": payload[1].tolist()}).encode(),
-                       ("127.0.0.1", det_port))
+        if proc.poll() is None:
+            link.send(kind, payload)
 
     # GNSS kept for the whole check: the autopilot's solution stays trusted
     events = approach_events(np.random.default_rng(9), settings.camera, settings.mount, settings.landmark_map,
                              duration_s=5.5, gnss_lost_s=100.0, baro_hz=10)
-    play_realtime(events, start, send=send, poll=poll)
+    link.start_ns = time.monotonic_ns()
+    play_realtime(events, link.start_ns, send=send, poll=link.poll)
     out, err = proc.communicate(timeout=20)
-    sock.close()
-    det.close()
-    return {"rc": proc.returncode, "out": out, "err": err, "received": received, "tmp": tmp}
+    link.close()
+    return {"rc": proc.returncode, "out": out, "err": err, "received": [m for _, m in link.received],
+            "tmp": tmp}
 
 
 def test_ready_against_the_scripted_autopilot(ready_check):
@@ -102,7 +63,7 @@ def test_check_sends_no_vision_and_persists_nothing(ready_check):
 
 
 def test_not_ready_when_nothing_talks(tmp_path):
-    cfg = write_config(tmp_path, f"udpin:127.0.0.1:{free_udp_port()}", free_udp_port())
+    cfg = loopback_config(tmp_path, f"udpin:127.0.0.1:{free_udp_port()}", free_udp_port())
     done = subprocess.run([sys.executable, "-m", "companion", "check", "--config", str(cfg),
                            "--seconds", "1"], capture_output=True, text=True, timeout=30)
     assert done.returncode == 1, done.stderr
@@ -112,7 +73,7 @@ def test_not_ready_when_nothing_talks(tmp_path):
 
 
 def test_a_bad_config_is_exit_2_naming_the_key(tmp_path):
-    cfg = write_config(tmp_path, "/dev/ttyS0,123456", free_udp_port())
+    cfg = loopback_config(tmp_path, "/dev/ttyS0,123456", free_udp_port())
     done = subprocess.run([sys.executable, "-m", "companion", "check", "--config", str(cfg)],
                           capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and "mavlink.connection" in done.stderr and str(cfg) in done.stderr

@@ -1,0 +1,26 @@
+"""argparse value types shared by the two command lines, ``companion`` and ``companion-sitl``."""
+
+import argparse
+import math
+
+
+def positive_number(text):
+    """A finite float > 0, or an argparse error saying what is wrong."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def whole_count(text):
+    """An int >= 1, or an argparse error saying what is wrong."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
