@@ -5,18 +5,19 @@ In process (no sockets; GC on, as in the daemon): the scripted approach of ``tes
 ``time.perf_counter_ns`` around each call, after the first ``--warmup`` seconds (alignment and
 convergence). Printed, median and p99 in ms:
 
-* IMU -> output: ``on_bytes`` of one IMU message (mechanisation, covariance every 0.1 s) plus the
-  ``tick_output`` that encodes the VPE + VSE from that state: the compute on the path. The daemon
-  emits outputs on a 30 Hz tick, so the state reaches the wire after a further wait of up to one
-  tick period (uniform, 0-33 ms), which is the output rate's choice, not a cost;
+* IMU -> output: ``on_bytes`` of the IMU messages that drive an output instant (mechanisation,
+  covariance every 0.1 s, and the VPE + VSE encoded from that state: the output is driven by
+  the IMU time, so this is the whole path from the message's arrival to the bytes to send);
 * detection -> first VPE using it: ``on_detections`` (P3P with the SINS prior, then the fix fused
-  at its capture time through the delayed-fusion replay) plus the next ``tick_output``;
+  at its capture time through the delayed-fusion replay) plus the next output-driving
+  ``on_bytes`` (its compute; the wait for that sample, up to one output period, is the output
+  rate's choice, not a cost);
 * the same pieces alone.
 
 Through the daemon (``--daemon``, default on): ``companion run`` on loopback UDP fed in real time
 for ``--seconds``; CPU = (utime + stime of the process, /proc/PID/stat) / wall over the fed part,
 and detection -> first VPE arriving after it at the scripted peer (this one includes the 30 Hz
-tick's wait and two loopback hops; detections before the first VPE are left out, since nothing
+output instant's wait and two loopback hops; detections before the first VPE are left out, since nothing
 is sent before fusing). Run from the repo root::
 
     python benchmarks/bench_service.py [--seconds 30] [--no-daemon]
@@ -56,18 +57,21 @@ def in_process(seconds, warmup):
     ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     rng = np.random.default_rng(1)
     s = session.settings
-    imu_ns, det_ns, out_ns = [], [], []
+    imu_ns, det_ns = [], []
     imu_path, det_path = [], []
-    last_second = last_output = -1.0
+    last_second = -1.0
     pending_det = None
     clock = time.perf_counter_ns
 
     def answer(outputs, now_ns, t):
+        vpe = False
         for data in outputs:
             for out in ground.parse_buffer(data) or []:
+                vpe = vpe or out.get_type() == "VISION_POSITION_ESTIMATE"
                 if out.get_type() == "TIMESYNC" and out.tc1 == 0:
                     remote_ns = BOOT_US * 1000 + int(t * 1e9) + 100_000
                     session.on_bytes(ap.timesync_encode(remote_ns, out.ts1).pack(ap), now_ns + 200_000)
+        return vpe
 
     for t, kind, payload in approach_events(rng, s.camera, s.mount, s.landmark_map, duration_s=seconds):
         now_ns = LOCAL_NS + int(t * 1e9)
@@ -77,17 +81,19 @@ def in_process(seconds, warmup):
             is_imu = payload.get_type() == "HIGHRES_IMU"
             t0 = clock()
             outputs = session.on_bytes(data, now_ns)
-            t1 = clock()
+            dt = clock() - t0
+            vpe = answer(outputs, now_ns, t)
             if is_imu and measuring:
-                imu_ns.append(t1 - t0)
-                # the output driven by this sample: encode it now (not sent; counters aside)
-                t2 = clock()
-                session.tick_output(now_ns)
-                imu_path.append(t1 - t0 + clock() - t2)
-            answer(outputs, now_ns, t)
+                imu_ns.append(dt)
+                if vpe:
+                    imu_path.append(dt)
+                    if pending_det is not None:
+                        det_path.append(pending_det + dt)
+                        pending_det = None
         else:
+            time_usec, uv_px = payload
             t0 = clock()
-            outputs = session.on_detections(*payload, now_ns)
+            outputs = session.on_detections(time_usec, uv_px.tolist(), now_ns)
             dt = clock() - t0
             if measuring:
                 det_ns.append(dt)
@@ -96,23 +102,12 @@ def in_process(seconds, warmup):
         if t - last_second >= 1.0:
             last_second = t
             answer(session.tick_second(now_ns), now_ns, t)
-        if t - last_output >= 1.0 / 30:
-            last_output = t
-            t0 = clock()
-            session.tick_output(now_ns)
-            dt = clock() - t0
-            if measuring:
-                out_ns.append(dt)
-                if pending_det is not None:
-                    det_path.append(pending_det + dt)
-                    pending_det = None
     print(f"in process ({seconds:g} s approach, measured after {warmup:g} s; phase {session.phases.phase}, "
           f"fixes accepted {session.counters.get('fix_accepted', 0)})")
-    print(f"  IMU -> output (on_bytes + tick_output)        {pct(imu_path)}")
-    print(f"  detection -> first VPE (on_detections + tick) {pct(det_path)}")
-    print(f"  on_bytes(IMU) alone                           {pct(imu_ns)}")
+    print(f"  IMU -> output (on_bytes at an output instant) {pct(imu_path)}")
+    print(f"  detection -> first VPE (on_detections + that) {pct(det_path)}")
+    print(f"  on_bytes(IMU), every sample                   {pct(imu_ns)}")
     print(f"  on_detections alone                           {pct(det_ns)}")
-    print(f"  tick_output alone                             {pct(out_ns)}")
 
 
 def cpu_s(pid):
@@ -158,7 +153,7 @@ def through_daemon(seconds):
     print(f"  CPU: {cpu1 - cpu0:.2f} s over {wall1 - wall0:.2f} s wall = "
           f"{100 * (cpu1 - cpu0) / (wall1 - wall0):.1f} % of one core")
     if lat:
-        print(f"  detection sent -> next VPE received (incl. the 30 Hz tick) {pct(lat)}")
+        print(f"  detection sent -> next VPE received (incl. the output instant wait) {pct(lat)}")
 
 
 def main():

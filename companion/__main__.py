@@ -15,6 +15,10 @@ status
 check
     The pre-flight report (:func:`companion.daemon.check`): exit 0 ready, 1 not ready (the
     reasons are printed), 2 for a bad config or a link that cannot be opened.
+replay
+    A recorded session through the same core (:mod:`companion.logs.replay`); ``--check``
+    exits 1 when a navigation output differs, 3 when the recording was cut (replayed up to its
+    last whole record).
 
 Exit status: 0 success; 2 usage, configuration, input- or output-file error (a one-line
 message on stderr, no traceback); 130 interrupted. ``pose`` also exits 1 when the frame gives
@@ -33,6 +37,7 @@ from companion.errors import CompanionError, TransportError
 EXIT_OK = 0
 EXIT_REJECTED = 1
 EXIT_USAGE = 2
+EXIT_TRUNCATED = 3  # a log cut short (a crash): processed up to its last whole record
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
 
 
@@ -140,6 +145,20 @@ def build_parser():
     pre.add_argument("--json", action="store_true", help="print the report as one JSON object")
     pre.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     pre.set_defaults(handler=_cmd_check)
+
+    rp = commands.add_parser(
+        "replay", help="replay a recorded session through the same core (offline, fast)",
+        description="Feed the calls a `companion run` session recorded (recording.dir) through the "
+                    "same core, offline. SESSION is a session folder or a recording folder (its "
+                    "newest session). --check compares every navigation output the daemon sent "
+                    "with the replayed one: exit 0 when none differ, 1 otherwise; 3 when the "
+                    "recording was cut short (replayed up to its last whole record).")
+    rp.add_argument("session", metavar="SESSION")
+    rp.add_argument("--out", default=None, metavar="OUT.tlog",
+                    help="write the replay as a tlog: the recorded inputs and the replayed outputs")
+    rp.add_argument("--check", action="store_true",
+                    help="compare the replayed navigation outputs with the recorded ones")
+    rp.set_defaults(handler=_cmd_replay)
     return parser
 
 
@@ -278,6 +297,51 @@ def _cmd_check(args):
         for line in _check_lines(report):
             print(line)
     return EXIT_OK if ready else EXIT_REJECTED
+
+
+def _cmd_replay(args):
+    import logging
+    import time
+
+    import tqdm
+
+    from companion.logs import recording, replay
+
+    logging.basicConfig(level="WARNING", stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        folder = recording.session_folder(args.session)
+    except FileNotFoundError as exc:
+        print(f"companion replay: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    bar = tqdm.tqdm(unit=" records", desc="replay", file=sys.stderr, disable=None, leave=False)
+    started = time.perf_counter()
+
+    def progress(done):
+        bar.update(done - bar.n)
+
+    result = replay.replay(folder, progress=progress)
+    bar.close()
+    wall_s = time.perf_counter() - started
+    span_s = replay.span_s(result)
+    print(f"companion replay: {folder}: {result.calls} calls, {len(result.outputs)} outputs, "
+          f"{span_s:.1f} s of session in {wall_s:.2f} s ({span_s / max(wall_s, 1e-9):.0f}x real time)")
+    status = EXIT_OK
+    if args.out is not None:
+        replay.write_tlog(args.out, replay.replayed_tlog_packets(result, folder))
+        print(f"companion replay: wrote {args.out}")
+    if args.check:
+        recorded = replay.nav_messages(replay.recorded_packets(folder))
+        compared, differing, notes = replay.compare(recorded, replay.nav_messages(result.outputs))
+        print(f"companion replay --check: {compared} navigation outputs compared, {differing} differ")
+        for note in notes:
+            print(f"  {note}")
+        if differing:
+            status = EXIT_REJECTED
+    if result.truncated is not None:
+        print(f"companion replay: warning: the recording is cut at {result.truncated}: replayed up "
+              "to its last whole record", file=sys.stderr)
+        status = EXIT_TRUNCATED if status == EXIT_OK else status
+    return status
 
 
 def _check_lines(r):

@@ -444,14 +444,15 @@ def load_prior(path):
 DEFAULT_SERVICE = DATA_DIR / "companion.yaml"
 _SERVICE_SECTIONS = {
     "mavlink": ("connection", "system_id", "imu_message", "imu_rate_hz"),
-    "camera": ("detections", "calibration", "landmarks", "mount", "detection_sigma_px"),
+    "camera": ("detections", "source", "latency_s", "calibration", "landmarks", "mount",
+               "detection_sigma_px"),
     "touchdown": ("lat_deg", "lon_deg", "h_m"),
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
     "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
-    "output": ("rate_hz", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m", "min_fixes",
-               "max_rejected_streak",
-               "coast_limit_s"),
+    "output": ("rate_hz", "mode", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m", "min_fixes",
+               "max_rejected_streak", "coast_limit_s", "decision_height_m"),
     "service": ("state_dir", "log_interval_s", "status_socket"),
+    "recording": ("dir", "max_part_mb", "max_total_mb", "frames_every"),
 }
 DEFAULT_STATUS_SOCKET = "/run/companion/status.sock"
 _UNIX_PATH_MAX = 107  # sun_path is 108 bytes on Linux, with its terminating NUL
@@ -463,7 +464,9 @@ class Service:
 
     connection, detections: mavlink_io.Endpoint; state_dir: Path (the persisted reset counter);
     log_interval_s: how often the counters are logged; path: the file it came from;
-    status_socket: Path of the Unix socket ``companion status`` reads.
+    status_socket: Path of the Unix socket ``companion status`` reads; camera_source: the frame
+    source string (None: detections only); camera_latency_s: capture-to-arrival delay of a source
+    that does not stamp its frames; recording: None (off) or a Recording.
     """
 
     settings: object
@@ -473,6 +476,20 @@ class Service:
     log_interval_s: float
     path: Path
     status_socket: Path = Path(DEFAULT_STATUS_SOCKET)
+    camera_source: str | None = None
+    camera_latency_s: float = 0.05
+    recording: object = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Recording:
+    """The ``recording`` section: dir (Path), max_part_mb, max_total_mb, frames_every (0: no
+    frames kept)."""
+
+    dir: Path
+    max_part_mb: float = 64.0
+    max_total_mb: float = 2048.0
+    frames_every: int = 0
 
 
 def _positive(section, key, path, default, prefix, integer=False):
@@ -538,6 +555,7 @@ def load_service(path=DEFAULT_SERVICE):
                 for name, keys in _SERVICE_SECTIONS.items()}
     mav, cam, td = sections["mavlink"], sections["camera"], sections["touchdown"]
     imu, flt, out, svc = sections["imu"], sections["filter"], sections["output"], sections["service"]
+    rec = sections["recording"]
     if "connection" not in mav:
         raise ConfigError(path, "mavlink.connection", "missing")
     for k in ("lat_deg", "lon_deg", "h_m"):
@@ -588,7 +606,9 @@ def load_service(path=DEFAULT_SERVICE):
         min_fixes=_positive(out, "min_fixes", path, 5, "output", integer=True),
         max_rejected_streak=_positive(out, "max_rejected_streak", path, 5, "output", integer=True),
         coast_limit_s=_positive(out, "coast_limit_s", path, 5.0, "output"),
-        system_id=system_id, shadow=shadow, baro_aiding=baro_aiding)
+        system_id=system_id, shadow=shadow, baro_aiding=baro_aiding,
+        output_mode=_choice(out, "mode", path, "fused", "output", ("fused", "camera")),
+        decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"))
     detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
     if detections.kind != "udpin":
         raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")
@@ -602,6 +622,25 @@ def load_service(path=DEFAULT_SERVICE):
     if len(str(status_socket).encode()) > _UNIX_PATH_MAX:
         raise ConfigError(path, "service.status_socket",
                           f"{status_socket} is longer than the {_UNIX_PATH_MAX} bytes of a Unix socket path")
+    source = cam.get("source")
+    if source is not None:
+        from companion import camera_sources
+
+        try:
+            camera_sources.parse_source(source, path.parent)
+        except ValueError as exc:
+            raise ConfigError(path, "camera.source", str(exc)) from None
+    recording = None
+    if rec.get("dir") is not None:
+        if not isinstance(rec["dir"], str):
+            raise ConfigError(path, "recording.dir", f"expected a folder name, got {type_name(rec['dir'])}")
+        recording = Recording((path.parent / rec["dir"]).resolve(),
+                              _positive(rec, "max_part_mb", path, 64.0, "recording"),
+                              _positive(rec, "max_total_mb", path, 2048.0, "recording"),
+                              int(_non_negative(rec, "frames_every", path, 0, "recording")))
     return Service(settings, _endpoint(mav["connection"], path, "mavlink.connection"), detections,
                    (path.parent / state_dir).resolve(),
-                   _positive(svc, "log_interval_s", path, 10.0, "service"), path, status_socket)
+                   _positive(svc, "log_interval_s", path, 10.0, "service"), path, status_socket,
+                   camera_source=source,
+                   camera_latency_s=_non_negative(cam, "latency_s", path, 0.05, "camera"),
+                   recording=recording)

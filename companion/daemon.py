@@ -2,13 +2,25 @@
 asyncio module.
 
 Tasks: the MAVLink link (a UDP datagram endpoint, a TCP stream, or a serial device read with
-``loop.add_reader``), the detections input (UDP, one JSON object per frame), a once-a-second tick
-(heartbeat, TIMESYNC, stream requests, watchdog), the output tick at the configured rate, the
-periodic counters log, and the status server (a Unix socket: each connection gets
-:meth:`Session.status` as one JSON object and is closed). Bytes arrive through asyncio
-transports and go straight into the Session, which is synchronous and fast; nothing blocks the
-loop. SIGTERM and SIGINT stop it in order. The reset counter is persisted in the state folder
-and bumped at every start, so that a restart is a reference-frame change for the autopilot.
+``loop.add_reader``), the detections input (UDP, one JSON object per frame), the camera frame
+source when one is configured (:mod:`companion.camera_sources`), a once-a-second tick
+(heartbeat, TIMESYNC, stream requests, watchdog), the periodic counters log, and the status
+server (a Unix socket: each connection gets :meth:`Session.status` as one JSON object and is
+closed). Bytes arrive through asyncio transports and go straight into the Session, which is
+synchronous and fast; nothing blocks the loop. The vision output is the Session's, driven by the
+IMU messages themselves. SIGTERM and SIGINT stop it in order. The reset counter is persisted in
+the state folder and bumped at every start, so that a restart is a reference-frame change for
+the autopilot.
+
+Camera frames: decoding and detection run in one worker thread; one frame is processed at a
+time and one waits (a newer frame replaces the waiting one: ``frames_dropped_busy``), so a slow
+detector costs frames, never latency or memory. The SINS prediction for the detector's windows
+is taken when the frame is handed over; the result goes into the Session on the loop.
+
+Recording (``recording.dir``; :mod:`companion.logs.recording`): every call into the Session with
+its arrival time, the events it reports, and every MAVLink packet in and out. Every call into
+the Session goes through :meth:`Daemon.guarded`, which records it: that is what makes a replay
+bit-identical.
 
 Serial: the device is opened non-blocking, in raw mode at the configured baud rate; writes that
 the device cannot take now are buffered (up to ``SERIAL_TX_BUFFER`` bytes, the rest dropped and
@@ -20,11 +32,14 @@ counter neither bumped nor saved, no sd_notify, no status socket), listening for
 then :meth:`Session.preflight` on what it saw.
 
 Bad input is counted, never raised: a datagram that is not MAVLink is ``bad_data``; a detections
-datagram that is not the expected JSON is ``detections_malformed``.
+datagram that is not the expected JSON is ``detections_malformed``; a frame stream that breaks
+its framing is dropped (``camera_stream_errors``) and reconnected.
 """
 
 import asyncio
+import concurrent.futures
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -38,12 +53,18 @@ import tty
 
 import numpy as np
 
-from companion import mavlink_io
+import cv2
+
+from companion import camera_sources, mavlink_io
+from companion.logs.recording import Recorder
 from companion.session import Session
 
 log = logging.getLogger(__name__)
 SERIAL_TX_BUFFER = 65536  # bytes: ~0.7 s at 921600 baud; more means the link is not draining
 CHECK_TIMESYNC_HZ = 5.0  # companion check asks for TIMESYNC faster, to converge within seconds
+FOLDER_POLL_S = 0.005  # how often a frames folder source checks the IMU time
+CAPTURE_POLL_S = 0.005  # how often a VideoCapture source's newest frame is taken
+RECONNECT_S = 1.0  # a lost camera stream is retried this often
 
 
 def _now_ns():
@@ -79,16 +100,34 @@ class _DetectionsInput(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr):
         try:
-            record = json.loads(data)
-            time_usec = int(record["time_usec"])
-            uv_px = np.asarray(record["uv_px"], dtype=float)
-            if uv_px.shape != (3, 2) or not np.isfinite(uv_px).all():
-                raise ValueError("uv_px must be 3 finite [u, v] pairs")
+            time_usec, uv_px = parse_detections(data)
         except (ValueError, KeyError, TypeError) as exc:
             self.daemon.count("detections_malformed")
             log.debug("malformed detections datagram: %s", exc)
             return
         self.daemon.guarded(self.daemon.session.on_detections, time_usec, uv_px)
+
+
+def parse_detections(data):
+    """(time_usec, uv_px) of one detections datagram: JSON {"time_usec": int, "uv_px": three
+    [u, v] (finite) or null}. Raises ValueError, KeyError or TypeError."""
+    record = json.loads(data)
+    time_usec = record["time_usec"]
+    if isinstance(time_usec, bool) or not isinstance(time_usec, int):
+        raise ValueError(f"time_usec must be an integer, got {time_usec!r}")
+    uv_px = record["uv_px"]
+    if not isinstance(uv_px, list) or len(uv_px) != 3:
+        raise ValueError("uv_px must be a list of 3 entries")
+    out = []
+    for p in uv_px:
+        if p is None:
+            out.append(None)
+            continue
+        pair = np.asarray(p, dtype=float)
+        if pair.shape != (2,) or not np.isfinite(pair).all():
+            raise ValueError("each uv_px entry must be a finite [u, v] pair or null")
+        out.append([float(pair[0]), float(pair[1])])
+    return time_usec, out
 
 
 class _SerialLink:
@@ -209,26 +248,45 @@ class Daemon:
         self._tcp_writer = None
         self._serial = None
         self._status_inode = None
+        self.recorder = None
+        self._worker = None  # the camera frames' thread
+        self._frame_busy = False
+        self._frame_waiting = None  # (time_usec, prior, load): the next frame to process
+        self._capture = None
 
     def count(self, key):
         self.counters[key] = self.counters.get(key, 0) + 1
 
     def receive(self, data):
         """Bytes from the MAVLink link, whatever the transport."""
+        if self.recorder is not None:
+            self.recorder.packet_in(data, _now_ns())
         self.guarded(self.session.on_bytes, data)
 
     def guarded(self, handler, *args):
-        """handler(*args, now_ns) and send what it returns; a bug of ours is logged and counted
-        (``handler_errors``), never raised into the transport's callback."""
+        """handler(*args, now_ns) — a method of the Session — and send what it returns; the call
+        is recorded; a bug of ours is logged and counted (``handler_errors``), never raised into
+        the transport's callback."""
+        now_ns = _now_ns()
+        if self.recorder is not None:
+            self.recorder.call(handler.__name__, args, now_ns)
         try:
-            outputs = handler(*args, _now_ns())
+            outputs = handler(*args, now_ns)
         except Exception:
             self.count("handler_errors")
             log.exception("%s failed", getattr(handler, "__name__", handler))
-            return
-        self.send(outputs)
+            outputs = []
+        if self.session.events:
+            if self.recorder is not None:
+                self.recorder.events(self.session.events)
+            self.session.events = []
+        self.send(outputs, now_ns)
 
-    def send(self, outputs):
+    def send(self, outputs, now_ns=None):
+        if self.recorder is not None and outputs:
+            now_ns = _now_ns() if now_ns is None else now_ns
+            for data in outputs:
+                self.recorder.packet_out(data, now_ns)
         for data in outputs:
             if self._tcp_writer is not None:
                 self._tcp_writer.write(data)
@@ -241,13 +299,15 @@ class Daemon:
         """The Session's status with the daemon's own counters and uptime."""
         st = self.session.status()
         st["daemon"] = {"uptime_s": (_now_ns() - self.started_ns) * 1e-9, "link": str(self.endpoint.kind),
+                        "camera_source": self.service.camera_source,
+                        "recording": None if self.recorder is None else self.recorder.status(),
                         "counters": dict(sorted(self.counters.items()))}
         return st
 
     # -- lifecycle -----------------------------------------------------------------------------
 
     async def run(self):
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self.stop.set)
         det = self.service.detections
@@ -259,6 +319,15 @@ class Daemon:
             det_transport.close()
             raise
         status_server = None if self.check_mode else await self._serve_status()
+        if self.service.recording is not None and not self.check_mode:
+            rec = self.service.recording
+            self.recorder = Recorder(rec.dir, self.service, self.session.reset_counter,
+                                     max_part_mb=rec.max_part_mb, max_total_mb=rec.max_total_mb,
+                                     frames_every=rec.frames_every)
+        source = None
+        if self.service.camera_source is not None:
+            source = camera_sources.parse_source(self.service.camera_source, self.service.path.parent)
+            self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="frames")
         log.info("companion %s: MAVLink %s, detections udpin:%s:%d, reset_counter %d",
                  "check" if self.check_mode else "running", self.endpoint, det.host, det.port,
                  self.session.reset_counter)
@@ -266,8 +335,9 @@ class Daemon:
         try:
             async with asyncio.TaskGroup() as tasks:
                 tasks.create_task(self._every(1.0, self._tick_second))
-                tasks.create_task(self._every(1.0 / self.service.settings.output_rate_hz, self._tick_output))
                 tasks.create_task(self._every(self.service.log_interval_s, self._log_counters))
+                if source is not None:
+                    tasks.create_task(self._camera(source))
                 if self.check_mode:
                     tasks.create_task(self._every(1.0 / CHECK_TIMESYNC_HZ, self._tick_timesync))
                 if self._tcp_reader is not None:
@@ -287,6 +357,12 @@ class Daemon:
             if status_server is not None:
                 status_server.close()
                 _unlink_socket(self.service.status_socket, self._status_inode)
+            if self._capture is not None:
+                self._capture.close()
+            if self._worker is not None:
+                self._worker.shutdown(wait=True, cancel_futures=True)
+            if self.recorder is not None:
+                self.recorder.close()
             self._log_counters()
             self._notify("STOPPING=1")
         return 0
@@ -377,16 +453,146 @@ class Daemon:
             except OSError as exc:
                 self.count("link_reopen_failed")
                 log.debug("serial link %s: cannot reopen: %s", self._serial.device, exc)
-        self.send(self.session.tick_second(_now_ns()))
+        self.guarded(self.session.tick_second)
         if not self.check_mode and self.session.reset_counter != self._saved_reset_counter:
             self._save_reset_counter(self.session.reset_counter)
         self._notify("WATCHDOG=1")
 
     def _tick_timesync(self):
-        self.send([self.session.timesync_request(_now_ns())])
+        self.guarded(self.session.timesync_request)
 
-    def _tick_output(self):
-        self.send(self.session.tick_output(_now_ns()))
+    # -- camera frames ---------------------------------------------------------------------------
+
+    async def _camera(self, source):
+        """Feed the frame source's frames to the worker, for as long as the daemon runs."""
+        if source.kind == "sitl":
+            await self._camera_stream(source)
+        elif source.kind == "folder":
+            await self._camera_folder(source)
+        else:
+            await self._camera_capture(source)
+
+    async def _camera_stream(self, source):
+        """The simulator's TCP frame stream: connect, parse, reconnect every RECONNECT_S."""
+        while not self.stop.is_set():
+            try:
+                reader, writer = await asyncio.open_connection(source.host, source.port)
+            except OSError as exc:
+                self.count("camera_connect_failed")
+                log.debug("camera stream %s:%d: %s", source.host, source.port, exc)
+                await self._sleep(RECONNECT_S)
+                continue
+            log.info("camera stream %s:%d connected", source.host, source.port)
+            parser = camera_sources.StreamParser()
+            try:
+                while not self.stop.is_set():
+                    data = await reader.read(1 << 20)
+                    if not data:
+                        break
+                    for time_usec, width, height, encoding, payload in parser.feed(data):
+                        self.count("camera_frames")
+                        self._frame(time_usec, functools.partial(camera_sources.decode, width, height,
+                                                                 encoding, payload),
+                                    payload if encoding == camera_sources.JPEG else None)
+            except ValueError as exc:
+                self.count("camera_stream_errors")
+                log.warning("camera stream %s:%d: %s; reconnecting", source.host, source.port, exc)
+            except OSError as exc:
+                self.count("camera_stream_errors")
+                log.warning("camera stream %s:%d lost: %s", source.host, source.port, exc)
+            finally:
+                writer.close()
+            await self._sleep(RECONNECT_S)
+
+    async def _camera_folder(self, source):
+        """A frames folder: each frame when the autopilot's IMU time reaches its time_usec."""
+        try:
+            rows = await asyncio.to_thread(camera_sources.read_frames_csv, source.folder)
+        except (OSError, ValueError) as exc:
+            self.count("camera_source_errors")
+            log.error("camera source %s: %s (no frames will be used)", source.folder, exc)
+            return
+        k = 0
+        while k < len(rows) and not self.stop.is_set():
+            imu_us = self.session.imu_time_usec
+            while k < len(rows) and imu_us is not None and rows[k][0] <= imu_us:
+                time_usec, path = rows[k]
+                self.count("camera_frames")
+                self._frame(time_usec, functools.partial(camera_sources.read_image, path), None)
+                k += 1
+            await self._sleep(FOLDER_POLL_S)
+        log.info("camera source %s: all %d frames used", source.folder, len(rows))
+
+    async def _camera_capture(self, source):
+        """A VideoCapture: the newest frame, stamped at arrival minus the configured latency."""
+        self._capture = camera_sources.CaptureReader(source.target)
+        latency_us = int(self.service.camera_latency_s * 1e6)
+        while not self.stop.is_set():
+            item = self._capture.latest()
+            if item is not None:
+                arrival_ns, image = item
+                self.count("camera_frames")
+                time_usec = self.session.timesync.remote_from_local_us(arrival_ns // 1000 - latency_us)
+                if time_usec is None:
+                    self.count("camera_frames_before_timesync")
+                else:
+                    self._frame(time_usec, lambda image=image: image, None)
+            await self._sleep(CAPTURE_POLL_S)
+
+    def _frame(self, time_usec, load, jpeg):
+        """Hand a frame to the worker: load() gives its BGR image (or None) in the worker;
+        jpeg: its JPEG bytes if it came as JPEG (for the recording)."""
+        prior = self.session.frame_prior(time_usec)
+        if prior is None:
+            self.count("camera_frames_not_aligned")
+            return
+        keep = self.recorder is not None and self.recorder.frame_due()
+        item = (time_usec, prior, load, jpeg, keep)
+        if self._frame_busy:
+            if self._frame_waiting is not None:
+                self.count("frames_dropped_busy")
+            self._frame_waiting = item
+            return
+        self._start_frame(item)
+
+    def _start_frame(self, item):
+        self._frame_busy = True
+        future = self._worker.submit(self._process_frame, *item)
+        future.add_done_callback(lambda f: self._loop.call_soon_threadsafe(self._frame_done, item[0], f))
+
+    def _process_frame(self, time_usec, prior, load, jpeg, keep):
+        """In the worker thread: decode, detect, and keep the frame for the recording."""
+        image = load()
+        s = self.service.settings
+        record = camera_sources.detect_frame(image, prior, s.camera, s.mount, s.landmark_map)
+        if keep and image is not None:
+            if jpeg is None:
+                ok, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                jpeg = encoded.tobytes() if ok else None
+            if jpeg is not None:
+                self.recorder.frame(time_usec, jpeg)
+        return record
+
+    def _frame_done(self, time_usec, future):
+        self._frame_busy = False
+        try:
+            record = future.result()
+        except concurrent.futures.CancelledError:
+            return
+        except Exception:  # a bug of ours in the detector: logged, counted, the next frame goes on
+            self.count("frame_errors")
+            log.exception("frame processing failed")
+        else:
+            self.guarded(self.session.on_frame_detection, time_usec, record)
+        if self._frame_waiting is not None and not self.stop.is_set():
+            item, self._frame_waiting = self._frame_waiting, None
+            self._start_frame(item)
+
+    async def _sleep(self, seconds):
+        try:
+            await asyncio.wait_for(self.stop.wait(), timeout=seconds)
+        except TimeoutError:
+            pass
 
     def _log_counters(self):
         log.info("counters: %s", json.dumps({**self.session.counters, **self.counters}, sort_keys=True))

@@ -4,8 +4,14 @@ Everything the daemon (the asyncio shell) does not do lives here, so that it is 
 and testable without sockets: every input comes with its arrival time ``now_ns`` on our
 monotonic clock, every output is MAVLink bytes for the autopilot. The daemon calls
 :meth:`Session.on_bytes` for each datagram or read, :meth:`Session.on_detections` for each
-camera frame's detections, :meth:`Session.tick_output` at the output rate and
-:meth:`Session.tick_second` once a second.
+camera frame's detections (or :meth:`Session.on_frame_detection` for the detector's result on a
+frame it processed, after :meth:`Session.frame_prior`) and :meth:`Session.tick_second` once a
+second. The vision output is driven by the autopilot's IMU time, not by a clock of ours: the
+first IMU sample at or after each output instant (a grid of ``1 / output_rate_hz`` on the IMU
+clock) sends it. So the same calls give the same bytes, live or replayed from a recording, at any
+simulator speed; and when the IMU stops, so does the output (there is nothing to coast on).
+:attr:`Session.events` collects what happened (fix results, phase changes, resets, output
+starting and stopping) as JSON-ready records for the recording; whoever reads them clears it.
 
 What it does, in order of the message flow:
 
@@ -43,7 +49,11 @@ What it does, in order of the message flow:
   ``BARO_STALE_S`` of IMU time (counted once per episode);
 * outputs: VISION_POSITION_ESTIMATE and VISION_SPEED_ESTIMATE while fusing, only while the output
   is believable: enough accepted fixes, no streak of rejected ones, position sigma within the
-  limit, and the last accepted fix no older than the coasting limit.
+  limit, and the last accepted fix no older than the coasting limit. ``output_mode: fused`` sends
+  the SINS+filter solution at the output rate; ``camera`` sends each fix the filter accepted,
+  alone, stamped at its capture (no VISION_SPEED_ESTIMATE: a fix has no velocity). Starting and
+  stopping is said in STATUSTEXT with the reason; a stop below ``decision_height_m`` (height above
+  the touchdown point) says that the landing goes on without vision.
 
 :meth:`Session.status` is the state and counters as one JSON-ready dict (``companion status``
 reads it from the daemon); :meth:`Session.preflight` judges it for ``companion check``.
@@ -93,7 +103,9 @@ class ServiceSettings:
     pos_sd_floor_m: added (in quadrature) to the sent position sigma for unmodelled errors;
     min_fixes: accepted fixes before the first output; max_rejected_streak; coast_limit_s;
     realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
-    baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel.
+    baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel; output_mode: "fused" or
+    "camera"; decision_height_m: below it (above the touchdown point), a stop of the output is
+    reported as final for this landing.
     """
 
     touchdown_lla: tuple
@@ -115,6 +127,8 @@ class ServiceSettings:
     system_id: int | None = None
     shadow: bool = False
     baro_aiding: bool = True
+    output_mode: str = "fused"
+    decision_height_m: float = 30.0
 
 
 @dataclasses.dataclass
@@ -162,8 +176,16 @@ class Session:
         self._baro_offset_m = None  # ellipsoidal height of the SINS minus the pressure altitude
         self._baro_aiding = False
         self._baro_stale = False
+        self._next_output_t = -math.inf  # IMU time of the next fused output
+        self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
+        self.events = []  # JSON-ready records of what happened, for the recording
 
     # -- inputs ------------------------------------------------------------------------------
+
+    @property
+    def imu_time_usec(self):
+        """The latest IMU sample's time on the autopilot's clock, us (None before one came)."""
+        return self._last_imu_us
 
     def on_bytes(self, data, now_ns):
         """Bytes from the autopilot's link; returns the bytes to send back (a list)."""
@@ -180,8 +202,38 @@ class Session:
         return handler(msg, now_ns) if handler is not None else []
 
     def on_detections(self, time_usec, uv_px, now_ns):
-        """The R, G, B centroids (3, 2) px of a frame captured at time_usec (autopilot IMU clock).
-        Returns bytes to send (STATUSTEXT of a phase change).
+        """The R, G, B centroids of a frame captured at time_usec (autopilot IMU clock): a list
+        of three [u, v] px, each None (or NaN) for a landmark the detector did not find (counted
+        as ``landmark_missing``), with the configured ``detection_sigma_px``. Returns bytes to
+        send (STATUSTEXT of a phase change, the output in ``camera`` mode)."""
+        uv = np.array([(math.nan, math.nan) if p is None else p for p in uv_px], dtype=float)
+        if uv.shape != (3, 2):
+            raise ValueError(f"on_detections: expected 3 [u, v] pairs, got shape {uv.shape}")
+        if not np.isfinite(uv).all():
+            return self._frame(time_usec, None, None, Reason.LANDMARK_MISSING, now_ns)
+        return self._frame(time_usec, uv, np.full((3, 2), self.settings.detection_sigma_px), None, now_ns)
+
+    def frame_prior(self, time_usec):
+        """The SINS's pose prediction for a frame captured at time_usec, for the detector's
+        windows (a photogrammetry Prior; the latest solution, the camera being at most the
+        fusion horizon behind it); None before alignment (the frame cannot be used)."""
+        if self.estimator is None:
+            return None
+        return self._prior()
+
+    def on_frame_detection(self, time_usec, record, now_ns):
+        """The detector's result on a frame captured at time_usec (autopilot IMU clock), as the
+        JSON-ready record the daemon makes of it: {"reason": Reason value, "uv_px": three [u, v]
+        or None, "sigma_px": three [su, sv] or None} (raw image pixels). A rejected frame is
+        counted by its reason. Returns bytes to send."""
+        reason = Reason(record["reason"])
+        if reason is not Reason.ACCEPTED:
+            return self._frame(time_usec, None, None, reason, now_ns)
+        return self._frame(time_usec, np.array(record["uv_px"], dtype=float),
+                           np.array(record["sigma_px"], dtype=float), None, now_ns)
+
+    def _frame(self, time_usec, uv_px, sigma_px, reason, now_ns):
+        """A frame's centroids (3, 2) and their sigmas (3, 2), or the reason it gave none.
 
         A frame stamped ahead of the latest IMU sample (the IMU stream runs late, the camera is on
         time) is held, up to FUTURE_FIXES of them, and fused when the IMU time reaches it."""
@@ -189,33 +241,41 @@ class Session:
         if est is None:
             self._count("fix_no_sins")
             return []
+        if reason is not None:
+            return self._fix_outcome(time_usec * 1e-6, reason, None)
         if time_usec * 1e-6 > est.sins.t + est.config.max_fix_age:
             if len(self._future) == self._future.maxlen:
                 self._count("fix_dropped_future_full")
-            self._future.append((time_usec, np.asarray(uv_px, dtype=float)))
+            self._future.append((time_usec, uv_px, sigma_px))
             self._count("fix_held_for_imu")
             return []
-        return self._fuse_detection(time_usec, uv_px, now_ns)
+        return self._fuse_detection(time_usec, uv_px, sigma_px, now_ns)
 
-    def _fuse_detection(self, time_usec, uv_px, now_ns):
+    def _prior(self):
         est = self.estimator
-        t = time_usec * 1e-6
         nav = est.nav()
         touchdown = np.array(self.settings.touchdown_lla)
         r_bw_w = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), touchdown)
         sd = np.sqrt(np.diag(est.P))
-        prior = Prior(r_bw_w, self._C_wn(nav) @ nav.C_nb, sigma_pos=float(max(sd[0:3].max(), 1.0)),
-                      sigma_att=float(max(sd[6:9].max(), math.radians(0.5))))
-        sigma = np.full((3, 2), self.settings.detection_sigma_px)
-        ps = solve(t, uv_px, sigma, self.settings.camera, self.settings.mount, self.settings.landmark_map,
-                   prior=prior)
+        return Prior(r_bw_w, self._C_wn(nav) @ nav.C_nb, sigma_pos=float(max(sd[0:3].max(), 1.0)),
+                     sigma_att=float(max(sd[6:9].max(), math.radians(0.5))))
+
+    def _fuse_detection(self, time_usec, uv_px, sigma_px, now_ns):
+        est = self.estimator
+        t = time_usec * 1e-6
+        ps = solve(t, uv_px, sigma_px, self.settings.camera, self.settings.mount, self.settings.landmark_map,
+                   prior=self._prior())
         if ps.reason is not Reason.ACCEPTED:
-            return self._fix_outcome(ps.reason, now_ns)
-        result = est.on_pose_fix(ps.to_pose_fix(self.settings.touchdown_lla))
+            return self._fix_outcome(t, ps.reason, None)
+        fix = ps.to_pose_fix(self.settings.touchdown_lla)
+        result = est.on_pose_fix(fix)
         if result.accepted:
             self._last_fix_t = t
             self._rereference_baro()
-        return self._fix_outcome(result.reason, now_ns)
+        out = self._fix_outcome(t, result.reason, result.nis)
+        if result.accepted and self.settings.output_mode == "camera":
+            out += self._send_camera_fix(fix, now_ns)
+        return out
 
     # -- periodic ---------------------------------------------------------------------------
 
@@ -223,21 +283,26 @@ class Session:
         """Heartbeat, our TIMESYNC request, stream requests not yet acknowledged."""
         self._seconds += 1
         self._measure_imu_rate()
-        out = [self.codec.heartbeat(), self.timesync_request(now_ns)]
+        out = [self.codec.heartbeat()] + self.timesync_request(now_ns)
         if self.ap.system_id is not None:
             out += self._stream_requests()
         return out
 
     def timesync_request(self, now_ns):
-        """Our TIMESYNC request (bytes); tick_second sends one, ``companion check`` more."""
-        return self.codec.timesync(0, now_ns)
+        """Our TIMESYNC request ([bytes]); tick_second sends one, ``companion check`` more."""
+        return [self.codec.timesync(0, now_ns)]
 
-    def tick_output(self, now_ns):
-        """VPE + VSE when fusing and believable; [] otherwise."""
+    def _output_instant(self, now_ns):
+        """At an output instant: VPE + VSE in ``fused`` mode when fusing and believable (in
+        ``camera`` mode only the bookkeeping: the fixes go out as they are accepted); the
+        STATUSTEXT when the output starts or stops."""
         why_not = self.output_blocked()
+        out = self._output_transition(why_not)
         if why_not:
             self._count(f"output_blocked_{why_not}")
-            return []
+            return out
+        if self.settings.output_mode == "camera":
+            return out
         nav = self.estimator.nav()
         origin = self._output_origin()
         r_n = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), origin)
@@ -252,15 +317,56 @@ class Session:
         # what the filter cannot know: camera calibration, mount and landmark survey errors, and
         # the correlated part of the fixes' errors (a P3P bias at short range), as a floor
         cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
-        usec = self.timesync.local_from_remote_us(int(nav.t * 1e6))
-        if usec is None:
-            usec = now_ns // 1000  # until TIMESYNC converges: the arrival-time convention
+        usec = self._local_usec(nav.t, now_ns)
+        self._count("tx_vision_position_estimate")
+        self._sent_vision = True
+        if self.settings.shadow:
+            return out
+        return out + [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter),
+                      self.codec.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], self.reset_counter)]
+
+    def _send_camera_fix(self, fix, now_ns):
+        """``camera`` mode: one accepted fix alone, stamped at its capture, its own covariance
+        (plus the floor) — independent of the autopilot's IMU, unlike the fused output."""
+        if self.output_blocked():
+            return []
+        r_n = earth.ned_from_lla(np.array([fix.lat, fix.lon, fix.h]), self._output_origin())
+        cov6 = np.array(fix.cov, dtype=float)
+        cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:
             return []
-        return [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter),
-                self.codec.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], self.reset_counter)]
+        usec = self._local_usec(fix.t, now_ns)
+        rpy = frames.rpy_from_q(np.asarray(fix.q_nb))
+        return [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter)]
+
+    def _local_usec(self, t, now_ns):
+        """IMU time t s as a time on our clock (the one TIMESYNC answers with), us."""
+        usec = self.timesync.local_from_remote_us(int(t * 1e6))
+        return now_ns // 1000 if usec is None else usec  # until TIMESYNC converges: arrival time
+
+    def _output_transition(self, why_not):
+        """STATUSTEXT (and an event) when the output starts or stops."""
+        on = why_not is None
+        if on == self._output_on:
+            return []
+        self._output_on = on
+        est = self.estimator
+        if on:
+            self._event("output", state="started")
+            return self._statustext("companion: vision output started")
+        height = None
+        if est is not None:
+            nav = est.nav()
+            height = -earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]),
+                                         np.array(self.settings.touchdown_lla))[2]
+        self._event("output", state="stopped", why=why_not, height_m=height)
+        text = f"companion: vision output stopped: {why_not}"
+        if height is not None and height < self.settings.decision_height_m and why_not != "not_fusing":
+            text += f" at {height:.0f} m, below decision height: landing continues without vision"
+        log.warning(text)
+        return self._statustext(text)
 
     def output_blocked(self):
         """Why no output may go out now (a short snake_case word), or None."""
@@ -487,6 +593,10 @@ class Session:
                 self._count(f"imu_{reason.value}")
             while self._future and self._future[0][0] * 1e-6 <= t + self.estimator.config.max_fix_age:
                 out += self._fuse_detection(*self._future.popleft(), now_ns)
+            if t >= self._next_output_t and self.estimator is not None:
+                out += self._output_instant(now_ns)
+                rate = self.settings.output_rate_hz
+                self._next_output_t = (math.floor(t * rate) + 1) / rate
         self._imu_used += 1
         return out
 
@@ -562,7 +672,9 @@ class Session:
         self._rejected_streak = 0
         self._last_fix_t = None
         self._future.clear()
+        self._next_output_t = -math.inf
         self._count("aligned")
+        self._event("aligned", source="autopilot_gnss")
         if first:
             return self._statustext("companion: SINS aligned from the autopilot's GNSS solution")
         return []
@@ -576,11 +688,14 @@ class Session:
         if self._sent_vision:
             self.reset_counter = (self.reset_counter + 1) % 256
         self._count("resets")
+        self._event("reset", why=why, reset_counter=self.reset_counter)
         log.warning("filter reset: %s", why)
         return self._statustext(f"companion: filter reset: {why}")
 
-    def _fix_outcome(self, reason, now_ns):
+    def _fix_outcome(self, t, reason, nis):
+        """Count a frame's outcome (its capture time t s, the filter's NIS if it got that far)."""
         self._count(f"fix_{reason.value}")
+        self._event("fix", t_s=t, reason=reason.value, nis=None if nis is None or math.isnan(nis) else nis)
         if reason is Reason.ACCEPTED:
             self._accepted += 1
             self._rejected_streak = 0
@@ -599,6 +714,7 @@ class Session:
         if transition is None:
             return []
         log.info("phase %s -> %s: %s", transition.old, transition.new, transition.why)
+        self._event("phase", old=transition.old.value, new=transition.new.value, why=transition.why)
         return self._statustext(f"companion: {transition.old} -> {transition.new}: {transition.why}")
 
     def _stream_requests(self):
@@ -633,6 +749,10 @@ class Session:
 
     def _statustext(self, text):
         return [self.codec.statustext(6, text)]  # MAV_SEVERITY_INFO
+
+    def _event(self, kind, **fields):
+        t = None if self.estimator is None else self.estimator.sins.t
+        self.events.append({"event": kind, "imu_t_s": t, **fields})
 
     def _count(self, key):
         self.counters[key] = self.counters.get(key, 0) + 1

@@ -72,3 +72,9 @@ class TimeSync:
         if not self.converged:
             return None
         return t_remote_us - self.offset_ns // 1000
+
+    def remote_from_local_us(self, t_local_us):
+        """The remote clock (us) at our time t_local_us; None until converged."""
+        if not self.converged:
+            return None
+        return t_local_us + self.offset_ns // 1000

@@ -24,13 +24,17 @@ def settings(**kw):
                            config.load_landmarks(), FilterConfig(noise, pos_sd=5.0, vel_sd=0.2), **kw)
 
 
-def fly(session, rng, **kw):
-    """Deliver the scripted approach; returns the VPE messages sent and the truth at their times."""
+def fly(session, rng, camera=None, record=None, **kw):
+    """Deliver the scripted approach; returns the VPE messages sent and the truth at their times.
+    camera(t, uv_px list): the detections the session gets (None: not sent); record: a list
+    that gets every output's bytes."""
     ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     s = session.settings
     sent, truth = [], []
 
     def deliver(outputs, now_ns, t):
+        if record is not None:
+            record.extend(outputs)
         for data in outputs:
             for out in ground.parse_buffer(data) or []:
                 if out.get_type() == "TIMESYNC" and out.tc1 == 0:  # our request: the autopilot answers
@@ -40,19 +44,19 @@ def fly(session, rng, **kw):
                     sent.append(out)
                     truth.append(truth_ned(t)[0])
 
-    last_second = last_output = -1.0
+    last_second = -1.0
     for t, kind, payload in approach_events(rng, s.camera, s.mount, s.landmark_map, **kw):
         now_ns = LOCAL_NS + int(t * 1e9)
         if kind == "mavlink":
             deliver(session.on_bytes(payload.pack(ap), now_ns), now_ns, t)
         else:
-            deliver(session.on_detections(*payload, now_ns), now_ns, t)
+            time_usec, uv_px = payload
+            uv_px = uv_px.tolist() if camera is None else camera(t, uv_px.tolist())
+            if uv_px is not None:
+                deliver(session.on_detections(time_usec, uv_px, now_ns), now_ns, t)
         if t - last_second >= 1.0:
             last_second = t
             deliver(session.tick_second(now_ns), now_ns, t)
-        if t - last_output >= 1.0 / 30:
-            last_output = t
-            deliver(session.tick_output(now_ns), now_ns, t)
     return sent, np.array(truth)
 
 
@@ -66,6 +70,61 @@ def test_scripted_approach_sends_believable_vision(rng):
     # usec is on our clock (the TIMESYNC-mapped IMU time), not the autopilot's
     assert abs(sent[-1].usec - (LOCAL_NS // 1000 + 60_000_000)) < 100_000
     assert session.counters.get("fix_accepted", 0) > 400
+
+
+def test_the_output_follows_the_imu_clock_and_the_same_calls_give_the_same_bytes():
+    # the output instants are a 30 Hz grid on the autopilot's IMU time: 30 per second of
+    # fusing whatever our clock does, and two sessions fed the same calls send the same bytes
+    # (what a replay of a recording relies on)
+    outputs = []
+    for _ in range(2):
+        session = Session(settings())
+        outputs.append([])
+        sent, _ = fly(session, np.random.default_rng(3), duration_s=30.0, record=outputs[-1])
+    assert outputs[0] == outputs[1] and len(outputs[0]) > 1000
+    stamps = np.array([m.usec for m in sent]) * 1e-6
+    late = stamps[stamps > stamps[0] + 2.0]  # past the start-up of TIMESYNC
+    rate_hz = (len(late) - 1) / (late[-1] - late[0])
+    assert abs(rate_hz - 30.0) < 0.3, rate_hz  # 200 Hz IMU: instants land within 5 ms of the grid
+
+
+def test_the_output_stopping_is_said_with_its_reason():
+    # the landmarks leave the view at 25 s: the filter coasts for coast_limit_s (5 s), then the
+    # output stops and a STATUSTEXT says why; nothing goes out after that
+    session = Session(settings())
+    texts = []
+    sent, _ = fly(session, np.random.default_rng(5), duration_s=35.0,
+                  camera=lambda t, uv: uv if t < 25.0 else None,
+                  record=texts)
+    statustexts = [m.text for data in texts for m in mavlink.MAVLink(None).parse_buffer(data) or []
+                   if m.get_type() == "STATUSTEXT"]
+    assert "companion: vision output started" in statustexts
+    stopped = [t for t in statustexts if t.startswith("companion: vision output stopped")]
+    assert stopped == ["companion: vision output stopped: coast_limit"], statustexts
+    last_fix_usec = LOCAL_NS // 1000 + 25_000_000
+    assert sent[-1].usec < last_fix_usec + 5_100_000  # the coast limit, plus one IMU-clock instant
+    events = [e for e in session.events if e["event"] == "output"]
+    assert [e["state"] for e in events] == ["started", "stopped"] and events[1]["why"] == "coast_limit"
+
+
+def test_a_missing_landmark_is_counted_and_not_fused(rng):
+    session = Session(settings())
+    fly(session, rng, duration_s=15.0, camera=lambda t, uv: [uv[0], None, uv[2]] if t > 10.0 else uv)
+    assert session.counters["fix_landmark_missing"] >= 45  # 10 Hz for the last 5 s
+    fixes = [e for e in session.events if e["event"] == "fix"]
+    assert all(e["reason"] == "landmark_missing" for e in fixes if e["t_s"] > BOOT_US * 1e-6 + 10.1)
+
+
+def test_camera_mode_sends_each_accepted_fix_alone(rng):
+    session = Session(settings(output_mode="camera"))
+    sent, truth = fly(session, rng, duration_s=30.0)
+    accepted = session.counters["fix_accepted"]
+    # one VPE per accepted fix once the output is believable (min_fixes and the phase first)
+    assert 0.8 * accepted < len(sent) <= accepted
+    assert session.counters.get("tx_vision_position_estimate") == len(sent)
+    # stamped at capture: 10 Hz fixes, 100 ms apart on our clock
+    gaps_s = np.diff([m.usec for m in sent[-20:]]) * 1e-6
+    assert np.allclose(gaps_s, 0.1, atol=2e-3), gaps_s
 
 
 def test_nothing_is_sent_before_the_filter_is_believable(rng):

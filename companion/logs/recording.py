@@ -1,0 +1,312 @@
+"""Recording one ``companion run`` session, for replay and analysis.
+
+A session is a folder ``ROOT/<UTC start>-r<reset_counter>/`` holding:
+
+* ``config/``: the service config as it ran (``companion.yaml``, rewritten to point at the copies
+  of its calibration and landmark files beside it, recording off), so that replay rebuilds the
+  same settings from the session alone;
+* ``core-NNNN.jsonl``: the ordered log of every call into the synchronous Session (which holds
+  the navigation core), one JSON object a line: ``{"c": method, "n": now_ns, "a": [args]}``
+  (bytes as ``{"b64": ...}``), and after each call the events it produced (``{"e": {...}}``:
+  fix results with NIS and reason, phase changes, resets, output starts and stops). The first
+  line is the header: format version, start time (unix and monotonic ns), reset counter,
+  config path. The Session being deterministic, these calls are all replay needs;
+* ``session-NNNN.tlog``: every MAVLink packet in and out, as MAVLink tools read it (a big-endian
+  uint64 unix time in us, then the packet), timed on the monotonic clock mapped to the unix time
+  of the start (so the replayed tlog has the same times);
+* ``frames/`` (optional, every Nth camera frame): JPEG files and ``frames.csv``
+  (``time_usec,file``, the time on the autopilot's IMU clock): a folder the camera input reads
+  back as a frame source.
+
+Parts rotate at ``max_part_mb``; when the recording root exceeds ``max_total_mb`` the oldest
+other sessions are deleted, and if the current one alone exceeds it, recording stops.
+
+Writes never stop the navigation: records go into a bounded queue (``QUEUE_RECORDS``; when it is
+full the record is dropped and counted, and the session is marked incomplete) drained by one
+writer thread; an OSError (a full disk, an unwritable folder) is logged once, counted, and stops
+the recording while the service goes on.
+"""
+
+import base64
+import datetime
+import json
+import logging
+import pathlib
+import queue
+import shutil
+import struct
+import threading
+import time
+
+import yaml
+
+log = logging.getLogger(__name__)
+
+FORMAT = 1
+QUEUE_RECORDS = 20000  # ~ 60 s of 200 Hz IMU plus everything else: a slow card is absorbed
+_STOP = object()
+
+
+def _json_arg(value):
+    if isinstance(value, bytes | bytearray):
+        return {"b64": base64.b64encode(value).decode()}
+    return value
+
+
+def session_config(service, folder):
+    """Write ``folder/config/companion.yaml`` (and copies of the files it names) for replay:
+    the run's config with the calibration and landmark files copied beside it and recording off.
+    Returns the path."""
+    cfg_dir = pathlib.Path(folder) / "config"
+    cfg_dir.mkdir(parents=True, exist_ok=True)
+    data = yaml.safe_load(service.path.read_text()) or {}
+    camera = data.get("camera") or {}
+    for key in ("calibration", "landmarks"):
+        name = camera.get(key)
+        if name is not None:
+            source = (service.path.parent / name).resolve()
+            shutil.copyfile(source, cfg_dir / f"{key}{source.suffix}")
+            camera[key] = f"{key}{source.suffix}"
+    data["camera"] = camera
+    data.pop("recording", None)
+    # replay opens neither; they only have to be valid (a deep session folder must not make the
+    # socket path too long)
+    data["service"] = {**(data.get("service") or {}), "state_dir": "state", "status_socket": "status.sock"}
+    path = cfg_dir / "companion.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+class Recorder:
+    """Records one session under ``root``. ``call``, ``events``, ``packet_in``, ``packet_out`` and
+    ``frame`` are cheap and never raise; the files are written by a thread. Counters:
+    ``records``, ``dropped``, ``errors``; ``failed`` once an OSError stopped it."""
+
+    def __init__(self, root, service, reset_counter, *, max_part_mb=64.0, max_total_mb=2048.0,
+                 frames_every=0, clock_ns=time.monotonic_ns):
+        self.root = pathlib.Path(root)
+        self.max_part_bytes = int(max_part_mb * 1e6)
+        self.max_total_bytes = int(max_total_mb * 1e6)
+        self.frames_every = int(frames_every)
+        self.records = self.dropped = self.errors = 0
+        self.failed = None
+        self.folder = None
+        self._frame_count = 0
+        self._queue = queue.Queue(maxsize=QUEUE_RECORDS)
+        self._mono0 = clock_ns()
+        self._unix0_ns = time.time_ns()
+        stamp = datetime.datetime.fromtimestamp(self._unix0_ns * 1e-9, datetime.UTC)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            folder = self.root / f"{stamp:%Y%m%dT%H%M%SZ}-r{reset_counter:03d}"
+            n = 1
+            while folder.exists():
+                n += 1
+                folder = self.root / f"{stamp:%Y%m%dT%H%M%SZ}-r{reset_counter:03d}-{n}"
+            folder.mkdir()
+            config_path = session_config(service, folder)
+        except (OSError, yaml.YAMLError) as exc:
+            self._fail(f"cannot start the recording in {self.root}: {exc}")
+            return
+        self.folder = folder
+        self._parts = {"core": _Part(folder, "core", ".jsonl"), "tlog": _Part(folder, "session", ".tlog")}
+        header = {"format": FORMAT, "unix_ns": self._unix0_ns, "monotonic_ns": self._mono0,
+                  "reset_counter": reset_counter, "config": str(config_path.relative_to(folder)),
+                  "source_config": str(service.path)}
+        self._put("core", (json.dumps({"h": header}) + "\n").encode())
+        self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)
+        self._thread.start()
+        log.info("recording the session in %s", folder)
+
+    # -- the live side: cheap, never raises --------------------------------------------------------
+
+    def call(self, name, args, now_ns):
+        if self.failed is None:
+            line = json.dumps({"c": name, "n": now_ns, "a": [_json_arg(a) for a in args]})
+            self._put("core", (line + "\n").encode())
+
+    def events(self, events):
+        if self.failed is None:
+            for event in events:
+                self._put("core", (json.dumps({"e": event}) + "\n").encode())
+
+    def packet_in(self, data, now_ns):
+        """Bytes from the link: split into packets (by MAVLink framing, garbage skipped) by the
+        writer thread."""
+        if self.failed is None:
+            self._put("tlog_in", (self._unix_us(now_ns), bytes(data)))
+
+    def packet_out(self, data, now_ns):
+        if self.failed is None:
+            self._put("tlog", struct.pack(">Q", self._unix_us(now_ns)) + data)
+
+    def frame_due(self):
+        """Whether to keep this camera frame (every ``frames_every``-th; call once per frame)."""
+        if self.failed is not None or self.frames_every <= 0:
+            return False
+        self._frame_count += 1
+        return (self._frame_count - 1) % self.frames_every == 0
+
+    def frame(self, time_usec, jpeg_bytes):
+        """A kept camera frame (JPEG bytes) into frames/."""
+        if self.failed is None:
+            self._put("frame", (int(time_usec), bytes(jpeg_bytes)))
+
+    def close(self, timeout_s=5.0):
+        """Flush and close (waits up to timeout_s for the writer)."""
+        if self.folder is None:
+            return
+        try:
+            self._queue.put(_STOP, timeout=timeout_s)
+        except queue.Full:
+            pass
+        self._thread.join(timeout_s)
+
+    def status(self):
+        return {"folder": None if self.folder is None else str(self.folder), "records": self.records,
+                "dropped": self.dropped, "errors": self.errors, "failed": self.failed}
+
+    def _unix_us(self, now_ns):
+        return (self._unix0_ns + now_ns - self._mono0) // 1000
+
+    def _put(self, stream, item):
+        try:
+            self._queue.put_nowait((stream, item))
+        except queue.Full:
+            self.dropped += 1
+
+    def _fail(self, why):
+        if self.failed is None:
+            self.failed = why
+            self.errors += 1
+            log.error("recording stopped (navigation goes on): %s", why)
+
+    # -- the writer thread -------------------------------------------------------------------------
+
+    def _write(self):
+        framer = Framer()
+        frames_csv = None
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                break
+            if self.failed is not None:
+                continue
+            stream, payload = item
+            try:
+                if stream == "tlog_in":
+                    stamp = struct.pack(">Q", payload[0])
+                    for packet in framer.packets(payload[1]):
+                        self._parts["tlog"].write(stamp + packet)
+                elif stream == "frame":
+                    if frames_csv is None:
+                        (self.folder / "frames").mkdir(exist_ok=True)
+                        frames_csv = open(self.folder / "frames" / "frames.csv", "a")  # noqa: SIM115
+                        frames_csv.write("time_usec,file\n")
+                    name = f"{payload[0]}.jpg"
+                    (self.folder / "frames" / name).write_bytes(payload[1])
+                    frames_csv.write(f"{payload[0]},{name}\n")
+                    frames_csv.flush()
+                else:
+                    self._parts[stream].write(payload)
+                self.records += 1
+                self._rotate(stream if stream != "tlog_in" else "tlog")
+            except OSError as exc:
+                self._fail(f"{exc}")
+        for part in self._parts.values():
+            part.close()
+        if frames_csv is not None:
+            frames_csv.close()
+
+    def _rotate(self, stream):
+        part = self._parts[stream]
+        if part.size < self.max_part_bytes:
+            return
+        part.next()
+        self._trim()
+
+    def _trim(self):
+        """Delete the oldest other sessions while the root is over max_total_bytes."""
+        sessions = sorted(p for p in self.root.iterdir() if p.is_dir() and p != self.folder)
+        total = _size(self.folder) + sum(_size(p) for p in sessions)
+        while total > self.max_total_bytes and sessions:
+            oldest = sessions.pop(0)
+            total -= _size(oldest)
+            shutil.rmtree(oldest, ignore_errors=True)
+            log.info("recording: deleted the oldest session %s (over max_total_mb)", oldest.name)
+        if total > self.max_total_bytes:
+            self._fail(f"this session alone exceeds max_total_mb ({self.max_total_bytes / 1e6:g} MB)")
+
+
+class _Part:
+    """A rotating file: folder/<stem>-NNNN<suffix>."""
+
+    def __init__(self, folder, stem, suffix):
+        self.folder, self.stem, self.suffix = folder, stem, suffix
+        self.index = -1
+        self.file = None
+        self.size = 0
+        self.next()
+
+    def next(self):
+        self.close()
+        self.index += 1
+        self.file = open(self.folder / f"{self.stem}-{self.index:04d}{self.suffix}", "wb")  # noqa: SIM115
+        self.size = 0
+
+    def write(self, data):
+        self.file.write(data)
+        self.size += len(data)
+
+    def close(self):
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+
+class Framer:
+    """Splits a byte stream into MAVLink 1/2 packets by their framing (the CRC is the reader's
+    business); bytes before a start marker are skipped, a partial packet waits for the rest."""
+
+    def __init__(self):
+        self._buf = bytearray()
+
+    def packets(self, data):
+        buf = self._buf
+        buf += data
+        out = []
+        while True:
+            starts = [i for i in (buf.find(0xFD), buf.find(0xFE)) if i >= 0]
+            if not starts:
+                buf.clear()
+                return out
+            i = min(starts)
+            del buf[:i]
+            if len(buf) < 3:
+                return out
+            if buf[0] == 0xFD:
+                n = 12 + buf[1] + (13 if buf[2] & 0x01 else 0)
+            else:
+                n = 8 + buf[1]
+            if len(buf) < n:
+                return out
+            out.append(bytes(buf[:n]))
+            del buf[:n]
+
+
+def _size(folder):
+    return sum(f.stat().st_size for f in pathlib.Path(folder).rglob("*") if f.is_file())
+
+
+def session_folder(path):
+    """The session folder of path: itself if it holds core-0000.jsonl, else the newest session
+    folder in it (a recording root). Raises FileNotFoundError."""
+    path = pathlib.Path(path)
+    if (path / "core-0000.jsonl").is_file():
+        return path
+    if path.is_dir():
+        sessions = sorted(p for p in path.iterdir() if (p / "core-0000.jsonl").is_file())
+        if sessions:
+            return sessions[-1]
+    raise FileNotFoundError(f"{path}: not a recorded session (no core-0000.jsonl) nor a folder of them")
+

@@ -1,0 +1,242 @@
+"""``companion replay SESSION [--out OUT.tlog] [--check]``: a recorded session through the same
+core, offline.
+
+The recording (:mod:`companion.logs.recording`) holds every call the daemon made into the
+synchronous Session, with its arrival time; the Session is deterministic (its output is driven by
+the autopilot's IMU time, never by a clock of its own), so feeding the same calls into a fresh
+Session built from the recorded config gives the same bytes. ``--check`` compares the decoded
+fields of every navigation output the daemon sent (``NAV_OUTPUTS``, from the session's tlog)
+with the replayed ones, in order; heartbeats, TIMESYNC and STATUSTEXT are not compared (the
+heartbeat tick and TIMESYNC follow the wall clock of the live run: they are replayed, being
+recorded calls, but a signed message's signature is not reproducible).
+
+A session whose last core line is cut (the log of a crash) is replayed up to its last whole
+record, with a warning naming the file and byte offset (exit status 3 from the command).
+"""
+
+import base64
+import dataclasses
+import json
+import logging
+import math
+import pathlib
+import struct
+
+from companion import config, mavlink_io
+from companion.errors import InputFileError
+from companion.logs import recording
+from companion.session import Session
+
+log = logging.getLogger(__name__)
+
+NAV_OUTPUTS = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", "ATT_POS_MOCAP",
+               "GPS_INPUT", "LANDING_TARGET")
+# the Session methods a recording may call: a corrupt or hostile log calls nothing else
+CALLS = ("on_bytes", "on_detections", "on_frame_detection", "tick_second", "timesync_request")
+
+
+@dataclasses.dataclass
+class Replay:
+    """What a replay produced: outputs [(now_ns, bytes)], events [dict], calls (count), header,
+    truncated (None, or "FILE at byte N" where the recording was cut), handler_errors."""
+
+    header: dict
+    outputs: list
+    events: list
+    calls: int = 0
+    truncated: str | None = None
+    handler_errors: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+
+
+def _part_files(folder, stem, suffix):
+    files = sorted(pathlib.Path(folder).glob(f"{stem}-[0-9][0-9][0-9][0-9]{suffix}"))
+    return files
+
+
+def read_core(folder):
+    """(header, records, truncated) of a session's core-NNNN.jsonl parts. A line that is not
+    whole JSON is the end of the usable log if it is the last one (truncated = where), and an
+    InputFileError (file, byte offset) anywhere else."""
+    files = _part_files(folder, "core", ".jsonl")
+    if not files:
+        raise InputFileError(folder, "not a recorded session (no core-0000.jsonl)")
+    records, header, truncated = [], None, None
+    for k, path in enumerate(files):
+        data = path.read_bytes()
+        offset = 0
+        for line in data.splitlines(keepends=True):
+            try:
+                if not line.endswith(b"\n"):
+                    raise ValueError("the line is cut")
+                record = json.loads(line)
+                if not isinstance(record, dict):
+                    raise ValueError("not a JSON object")
+            except ValueError as exc:
+                last = k == len(files) - 1 and offset + len(line) == len(data)
+                if not last:
+                    raise InputFileError(path, f"byte {offset}: corrupt record ({exc})") from None
+                truncated = f"{path} at byte {offset}"
+                break
+            if header is None:
+                if "h" not in record or not isinstance(record["h"], dict):
+                    raise InputFileError(path, "byte 0: no header record (not a companion recording)")
+                header = record["h"]
+                if header.get("format") != recording.FORMAT:
+                    raise InputFileError(path, f"byte 0: recording format {header.get('format')!r}, "
+                                               f"this companion reads {recording.FORMAT}")
+            else:
+                records.append(record)
+            offset += len(line)
+    if header is None:
+        raise InputFileError(files[0], "byte 0: empty recording")
+    return header, records, truncated
+
+
+def _arg(value):
+    if isinstance(value, dict) and set(value) == {"b64"}:
+        return base64.b64decode(value["b64"])
+    return value
+
+
+def session_service(folder, header):
+    """The config the session ran with (its copy in the session folder)."""
+    return config.load_service(pathlib.Path(folder) / header["config"])
+
+
+def replay(folder, progress=None):
+    """Replay the session in folder; progress: a callable(records done) or None."""
+    folder = recording.session_folder(folder)
+    header, records, truncated = read_core(folder)
+    service = session_service(folder, header)
+    session = Session(service.settings, reset_counter=int(header["reset_counter"]))
+    result = Replay(header, [], [], truncated=truncated)
+    for i, record in enumerate(records):
+        if progress is not None and i % 1000 == 0:
+            progress(i)
+        if "e" in record:
+            continue  # the live run's events: replay makes its own
+        name = record.get("c")
+        if name not in CALLS:
+            raise InputFileError(folder, f"record {i + 1}: unknown call {name!r}")
+        now_ns = int(record["n"])
+        args = [_arg(a) for a in record.get("a", [])]
+        result.calls += 1
+        result.first_ns = now_ns if result.first_ns is None else result.first_ns
+        result.last_ns = now_ns
+        try:
+            outputs = getattr(session, name)(*args, now_ns)
+        except Exception:  # the live daemon logged and counted it the same way (handler_errors)
+            result.handler_errors += 1
+            log.exception("replayed %s failed", name)
+            outputs = []
+        result.outputs += [(now_ns, data) for data in outputs]
+        result.events += session.events
+        session.events = []
+    if progress is not None:
+        progress(len(records))
+    return result
+
+
+def span_s(result):
+    """Seconds of the session the replay covered (on our clock, first to last call)."""
+    return 0.0 if not result.first_ns else (result.last_ns - result.first_ns) * 1e-9
+
+
+def read_tlog(path):
+    """[(unix_us, packet bytes)] of a tlog (each record: >Q time, then one MAVLink 1 or 2 packet).
+    Stops at a cut record, which it reports as InputFileError only if it is not the last."""
+    data = pathlib.Path(path).read_bytes()
+    out, i = [], 0
+    while i < len(data):
+        if len(data) - i < 11:
+            break
+        (unix_us,) = struct.unpack_from(">Q", data, i)
+        magic, length = data[i + 8], data[i + 9]
+        if magic == 0xFD:
+            n = 12 + length + (13 if data[i + 10] & 0x01 else 0)
+        elif magic == 0xFE:
+            n = 8 + length
+        else:
+            raise InputFileError(path, f"byte {i + 8}: not a MAVLink packet (0x{magic:02x})")
+        if i + 8 + n > len(data):
+            break
+        out.append((unix_us, data[i + 8:i + 8 + n]))
+        i += 8 + n
+    return out
+
+
+def write_tlog(path, packets):
+    """packets: [(unix_us, bytes)] in time order."""
+    with open(path, "wb") as f:
+        for unix_us, data in packets:
+            f.write(struct.pack(">Q", unix_us) + data)
+
+
+def nav_messages(packets, component=mavlink_io.COMPONENT_ID):
+    """The decoded navigation outputs (NAV_OUTPUTS) among packets [(t, bytes)] sent by our
+    component, as [(type, fields dict)] in order."""
+    codec = mavlink_io.Codec(255)
+    out = []
+    for _, data in packets:
+        for msg in codec.feed(data):
+            if msg.get_type() in NAV_OUTPUTS and msg.get_srcComponent() == component:
+                fields = msg.to_dict()
+                fields.pop("mavpackettype", None)
+                out.append((msg.get_type(), fields))
+    return out
+
+
+def _same(a, b):
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def compare(recorded, replayed):
+    """(compared, differing, [first differences as text]) of two nav_messages lists."""
+    differing, notes = 0, []
+    for k, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
+        if rec[0] != rep[0] or rec[1].keys() != rep[1].keys() or not all(
+                _same(rec[1][f], rep[1][f]) for f in rec[1]):
+            differing += 1
+            if len(notes) < 5:
+                fields = [f for f in rec[1] if f in rep[1] and not _same(rec[1][f], rep[1][f])]
+                differ = ', '.join(fields) or 'type'
+                notes.append(f"output {k}: {rec[0]} vs {rep[0]}, fields differ: {differ}")
+    extra = abs(len(recorded) - len(replayed))
+    if extra:
+        notes.append(f"{len(recorded)} outputs recorded, {len(replayed)} replayed")
+    return max(len(recorded), len(replayed)), differing + extra, notes
+
+
+def recorded_packets(folder):
+    """Every packet of the session's tlog parts, in order."""
+    packets = []
+    for path in _part_files(folder, "session", ".tlog"):
+        packets += read_tlog(path)
+    return packets
+
+
+def replayed_tlog_packets(result, folder):
+    """The replay as a tlog: the recorded inputs (every on_bytes call, split into packets) and the
+    replayed outputs, on the recording's unix time."""
+    header = result.header
+    unix0_ns, mono0 = int(header["unix_ns"]), int(header["monotonic_ns"])
+
+    def unix_us(now_ns):
+        return (unix0_ns + now_ns - mono0) // 1000
+
+    _, records, _ = read_core(folder)
+    framer = recording.Framer()
+    packets = []
+    for record in records:
+        if record.get("c") == "on_bytes":
+            stamp = unix_us(int(record["n"]))
+            packets += [(stamp, p) for p in framer.packets(_arg(record["a"][0]))]
+    packets += [(unix_us(now_ns), data) for now_ns, data in result.outputs]
+    packets.sort(key=lambda p: p[0])  # stable: a call's inputs before its outputs
+    return packets

@@ -1,0 +1,137 @@
+"""Recording and replay: `companion run` records a session against the scripted autopilot and
+camera over real sockets; `companion replay --check` feeds it through the same core offline and
+finds every navigation output identical; a changed output, a cut log and a corrupt one are
+told apart."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion import config
+from companion.logs import recording, replay
+from sitl.landing import free_port
+from tests.scripted import LoopbackAutopilot, approach_events, loopback_config
+
+FLIGHT_S = 12.0
+
+
+def companion(*args):
+    return subprocess.run([sys.executable, "-m", "companion", *map(str, args)], capture_output=True,
+                          text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("replay")
+    mav_port, det_port = free_port(), free_port()
+    cfg = loopback_config(tmp, f"udpin:127.0.0.1:{mav_port}", det_port,
+                          "output: {rate_hz: 30, frame: ekf_origin}\n"
+                          "service: {state_dir: state, log_interval_s: 1.0, status_socket: status.sock}\n"
+                          "recording: {dir: rec, max_part_mb: 0.2}")
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg)],
+                            stderr=subprocess.PIPE, text=True)
+    link = LoopbackAutopilot(mav_port, det_port)
+    settings = config.load_service(cfg).settings
+    time.sleep(1.0)
+    events = approach_events(np.random.default_rng(11), settings.camera, settings.mount,
+                             settings.landmark_map, duration_s=FLIGHT_S)
+    link.fly(events, hooks=[(6.0, lambda: link.sock.sendto(b"\xfd\x05garbage", link.mav))])
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=20)
+    link.close()
+    assert proc.returncode == 0, stderr[-2000:]
+    sent = [m for _, m in link.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    return {"root": tmp / "rec", "stderr": stderr, "vpe_sent": len(sent)}
+
+
+def test_the_session_is_recorded_in_rotated_parts(session):
+    folder = recording.session_folder(session["root"])
+    cores = sorted(folder.glob("core-*.jsonl"))
+    tlogs = sorted(folder.glob("session-*.tlog"))
+    # 12 s of 200 Hz IMU in base64 JSON is ~0.45 MB (a 200-byte line each): the 0.2 MB parts rotate
+    assert len(cores) >= 2 and tlogs, (cores, tlogs)
+    header = json.loads(cores[0].read_text().splitlines()[0])["h"]
+    assert header["format"] == recording.FORMAT and header["reset_counter"] == 0
+    # the config copy loads on its own (replay needs nothing outside the session folder)
+    assert config.load_service(folder / header["config"]).recording is None
+    # the tlog is a MAVLink telemetry log pymavlink reads: our VPE among the autopilot's IMU
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlogs[0]))
+    kinds = set()
+    while (msg := log.recv_match()) is not None:
+        kinds.add(msg.get_type())
+    assert {"HIGHRES_IMU", "HEARTBEAT", "VISION_POSITION_ESTIMATE", "TIMESYNC"} <= kinds
+    events = [json.loads(line)["e"] for path in cores for line in path.read_text().splitlines()
+              if line.startswith('{"e"')]
+    assert any(e["event"] == "fix" and e["reason"] == "accepted" and e["nis"] is not None for e in events)
+    assert any(e["event"] == "phase" and e["new"] == "fusing" for e in events)
+
+
+def test_replay_check_finds_every_navigation_output_identical(session, tmp_path):
+    out = tmp_path / "replayed.tlog"
+    r = companion("replay", session["root"], "--check", "--out", out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    compared = int(r.stdout.split("--check: ")[1].split()[0])
+    # every VPE the autopilot got (and the VSE beside each) was compared
+    assert compared >= 2 * session["vpe_sent"] > 200, r.stdout
+    assert " 0 differ" in r.stdout
+    packets = replay.read_tlog(out)
+    assert len(replay.nav_messages(packets)) == compared
+
+
+def test_replay_check_fails_when_an_output_differs(session, tmp_path):
+    # the same session with one recorded VPE changed by 1 mm: --check must see it
+    import shutil
+
+    copy = tmp_path / "session"
+    shutil.copytree(recording.session_folder(session["root"]), copy)
+    path = sorted(copy.glob("session-*.tlog"))[0]
+    packets = replay.read_tlog(path)
+    codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=197)
+    codec.robust_parsing = True
+    for k, (stamp, data) in enumerate(packets):
+        msgs = codec.parse_buffer(data) or []
+        if msgs and msgs[0].get_type() == "VISION_POSITION_ESTIMATE":
+            m = msgs[0]
+            m.x += 1e-3
+            packer = mavlink.MAVLink(None, srcSystem=m.get_srcSystem(), srcComponent=197)
+            packets[k] = (stamp, m.pack(packer))
+            break
+    replay.write_tlog(path, packets)
+    r = companion("replay", copy, "--check")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert " 1 differ" in r.stdout and "fields differ: x" in r.stdout
+
+
+def test_a_cut_recording_replays_to_its_last_record_and_a_corrupt_one_is_refused(session, tmp_path):
+    import shutil
+
+    cut = tmp_path / "cut"
+    shutil.copytree(recording.session_folder(session["root"]), cut)
+    last = sorted(cut.glob("core-*.jsonl"))[-1]
+    data = last.read_bytes()
+    last.write_bytes(data[:len(data) - 7])  # a crash mid-line
+    r = companion("replay", cut)
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert "cut at" in r.stderr and last.name in r.stderr and "Traceback" not in r.stderr
+
+    bad = tmp_path / "bad"
+    shutil.copytree(recording.session_folder(session["root"]), bad)
+    first = sorted(bad.glob("core-*.jsonl"))[0]
+    lines = first.read_bytes().splitlines(keepends=True)
+    offset = sum(len(x) for x in lines[:5])
+    lines[5] = b"{corrupt\n"
+    first.write_bytes(b"".join(lines))
+    r = companion("replay", bad)
+    assert r.returncode == 2 and f"byte {offset}" in r.stderr and first.name in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+    r = companion("replay", tmp_path / "nothing-here")
+    assert r.returncode == 2 and "not a recorded session" in r.stderr
