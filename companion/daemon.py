@@ -310,6 +310,7 @@ class Daemon:
         loop = self._loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self.stop.set)
+        loop.add_signal_handler(signal.SIGHUP, self._sighup)
         det = self.service.detections
         det_transport, _ = await loop.create_datagram_endpoint(lambda: _DetectionsInput(self),
                                                                local_addr=(det.host, det.port))
@@ -456,7 +457,18 @@ class Daemon:
         self.guarded(self.session.tick_second)
         if not self.check_mode and self.session.reset_counter != self._saved_reset_counter:
             self._save_reset_counter(self.session.reset_counter)
-        self._notify("WATCHDOG=1")
+        # the watchdog is fed while the loop runs and its input lives: an IMU stream that came
+        # and stopped for WatchdogSec gets the service restarted (waiting for a first one does not)
+        if not self.session.imu_silent(_now_ns()):
+            self._notify("WATCHDOG=1")
+
+    def _sighup(self):
+        """The config is not reloaded while running: a new landmark map or mount in the middle of
+        an approach would move the reference under the autopilot. Say so; a restart applies it."""
+        self.count("sighup_refused")
+        log.warning("SIGHUP: the config is not reloaded while running; restart the service to apply "
+                    "%s", self.service.path)
+        self.send(self.session.statustext("companion: config reload refused; restart to apply"))
 
     def _tick_timesync(self):
         self.guarded(self.session.timesync_request)

@@ -86,6 +86,7 @@ FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
+IMU_STALE_NS = 500_000_000  # no IMU message for this long (our clock): the output has stopped
 ARM_ATTITUDE_LIMIT_DEG = 10.0  # ArduPilot's pre-arm check of vision attitude against the AHRS
 IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the requested rate
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
@@ -163,6 +164,8 @@ class Session:
         self._seconds = 0
         self._future = collections.deque(maxlen=FUTURE_FIXES)  # frames ahead of the IMU stream
         self._last_imu_us = None
+        self._last_imu_ns = None  # our clock at the last valid IMU sample
+        self._imu_stopped = False
         self._last_align_t = -math.inf
         self._accepted = 0
         self._rejected_streak = 0
@@ -181,6 +184,10 @@ class Session:
         self.events = []  # JSON-ready records of what happened, for the recording
 
     # -- inputs ------------------------------------------------------------------------------
+
+    def imu_silent(self, now_ns):
+        """Whether the IMU stream, once it came, has been silent for IMU_STALE_NS (our clock)."""
+        return self._last_imu_ns is not None and now_ns - self._last_imu_ns > IMU_STALE_NS
 
     @property
     def imu_time_usec(self):
@@ -280,10 +287,19 @@ class Session:
     # -- periodic ---------------------------------------------------------------------------
 
     def tick_second(self, now_ns):
-        """Heartbeat, our TIMESYNC request, stream requests not yet acknowledged."""
+        """Heartbeat, our TIMESYNC request, stream requests not yet acknowledged; and the one
+        check our clock makes: the IMU stream stopping (the output, driven by it, has stopped
+        with it: that is said in STATUSTEXT)."""
         self._seconds += 1
         self._measure_imu_rate()
         out = [self.codec.heartbeat()] + self.timesync_request(now_ns)
+        if self.imu_silent(now_ns):
+            if not self._imu_stopped:
+                self._imu_stopped = True
+                self._count("imu_stopped")
+                log.warning("no IMU message for %.1f s", (now_ns - self._last_imu_ns) * 1e-9)
+                out += self.statustext("companion: IMU messages stopped")
+            out += self._output_transition("imu_stopped")
         if self.ap.system_id is not None:
             out += self._stream_requests()
         return out
@@ -355,7 +371,7 @@ class Session:
         est = self.estimator
         if on:
             self._event("output", state="started")
-            return self._statustext("companion: vision output started")
+            return self.statustext("companion: vision output started")
         height = None
         if est is not None:
             nav = est.nav()
@@ -366,7 +382,7 @@ class Session:
         if height is not None and height < self.settings.decision_height_m and why_not != "not_fusing":
             text += f" at {height:.0f} m, below decision height: landing continues without vision"
         log.warning(text)
-        return self._statustext(text)
+        return self.statustext(text)
 
     def output_blocked(self):
         """Why no output may go out now (a short snake_case word), or None."""
@@ -512,7 +528,7 @@ class Session:
         if first:
             if self.settings.system_id is None:
                 self.codec.set_source_system(ap.system_id)
-            out += self._statustext(f"companion: autopilot {ap.autopilot} type {ap.vehicle_type} "
+            out += self.statustext(f"companion: autopilot {ap.autopilot} type {ap.vehicle_type} "
                                     f"on system {ap.system_id}")
             out += self._stream_requests()
         return out + self._update_phase()
@@ -579,6 +595,8 @@ class Session:
         if self._last_imu_us is not None and sample.time_usec < self._last_imu_us - CLOCK_JUMP_US:
             out += self._reset("the autopilot's clock went back (reboot?)")
         self._last_imu_us = sample.time_usec
+        self._last_imu_ns = now_ns
+        self._imu_stopped = False
         t = sample.time_usec * 1e-6
         idle = self.phases.phase.value == "idle"
         due = idle and t - self._last_align_t >= self.settings.realign_s
@@ -676,7 +694,7 @@ class Session:
         self._count("aligned")
         self._event("aligned", source="autopilot_gnss")
         if first:
-            return self._statustext("companion: SINS aligned from the autopilot's GNSS solution")
+            return self.statustext("companion: SINS aligned from the autopilot's GNSS solution")
         return []
 
     def _reset(self, why):
@@ -690,7 +708,7 @@ class Session:
         self._count("resets")
         self._event("reset", why=why, reset_counter=self.reset_counter)
         log.warning("filter reset: %s", why)
-        return self._statustext(f"companion: filter reset: {why}")
+        return self.statustext(f"companion: filter reset: {why}")
 
     def _fix_outcome(self, t, reason, nis):
         """Count a frame's outcome (its capture time t s, the filter's NIS if it got that far)."""
@@ -715,7 +733,7 @@ class Session:
             return []
         log.info("phase %s -> %s: %s", transition.old, transition.new, transition.why)
         self._event("phase", old=transition.old.value, new=transition.new.value, why=transition.why)
-        return self._statustext(f"companion: {transition.old} -> {transition.new}: {transition.why}")
+        return self.statustext(f"companion: {transition.old} -> {transition.new}: {transition.why}")
 
     def _stream_requests(self):
         """SET_MESSAGE_INTERVAL for every stream that has not arrived yet (the IMU: at its rate)."""
@@ -747,7 +765,8 @@ class Session:
         td = self.settings.touchdown_lla
         return earth.C_en(td[0], td[1]).T @ earth.C_en(nav.lat, nav.lon)
 
-    def _statustext(self, text):
+    def statustext(self, text):
+        """A STATUSTEXT (INFO) for the autopilot and its ground station ([bytes])."""
         return [self.codec.statustext(6, text)]  # MAV_SEVERITY_INFO
 
     def _event(self, kind, **fields):

@@ -208,3 +208,19 @@ def test_with_height_fixes_the_barometer_takes_over_when_they_end():
     # height error at the last fix (0.1 m here): 1 m leaves room for another seed
     assert np.abs(errors_aided[:, 1]).max() < 1.0, errors_aided
     assert np.abs(errors_free[-1, 1]) > 2.0, errors_free[-1]
+
+
+def test_the_imu_stopping_stops_the_output_and_is_said(rng):
+    session = Session(settings())
+    sent, _ = fly(session, rng, duration_s=20.0)
+    assert sent and session.status()["output"]["blocked"] is None
+    # the IMU stream ends at 20 s; our once-a-second tick, 1 s later, sees it
+    out = session.tick_second(LOCAL_NS + 21_000_000_000)
+    texts = [m.text for data in out for m in mavlink.MAVLink(None).parse_buffer(data) or []
+             if m.get_type() == "STATUSTEXT"]
+    assert texts == ["companion: IMU messages stopped", "companion: vision output stopped: imu_stopped"]
+    assert session.counters["imu_stopped"] == 1
+    # said once: the next tick adds nothing
+    again = session.tick_second(LOCAL_NS + 22_000_000_000)
+    assert not any(m.get_type() == "STATUSTEXT" for data in again
+                   for m in mavlink.MAVLink(None).parse_buffer(data) or [])
