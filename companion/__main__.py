@@ -3,7 +3,12 @@
 Commands
 --------
 ins
-    Offline mechanisation of an IMU file (:func:`companion.ins.run_ins`).
+    Offline mechanisation of an IMU file (:func:`companion.ins.run_ins`), or free-inertial on an
+    autopilot log's IMU from the autopilot's own solution (:func:`companion.ins.run_log_file`).
+analyze
+    A report on an autopilot log (:func:`companion.logs.analyze.analyze`): DIR/report.md and
+    its PNG figures. ``ins --log`` and ``analyze`` exit 3 when the log was cut short (a crash
+    log: processed up to its last whole record, with a warning naming the byte offset).
 pose
     One photogrammetric fix from one camera frame (:func:`companion.photogrammetry.pose.
     process_frame`), printed as one JSON object on stdout.
@@ -56,12 +61,18 @@ def build_parser():
                     "mechanisation and write the navigation solution, one row per integrated "
                     "sample. Rows that cannot be integrated (NaN/inf, time not increasing, out "
                     "of range, gaps) are skipped and listed on stderr by line number.")
-    ins.add_argument("--imu", required=True, metavar="IMU.csv",
-                     help="header t_s,gx,gy,gz,ax,ay,az; body axes forward-right-down; "
-                          "rad/s and m/s^2 (or rad and m/s with --increments)")
-    ins.add_argument("--init", required=True, metavar="INIT.yaml",
-                     help="lat_deg, lon_deg, h_m (ellipsoidal), v_ned_mps [vn, ve, vd], "
-                          "rpy_deg [roll, pitch, yaw], t_s (required with --increments)")
+    source = ins.add_mutually_exclusive_group(required=True)
+    source.add_argument("--imu", metavar="IMU.csv",
+                        help="header t_s,gx,gy,gz,ax,ay,az; body axes forward-right-down; "
+                             "rad/s and m/s^2 (or rad and m/s with --increments)")
+    source.add_argument("--log", metavar="LOG",
+                        help="an autopilot log instead: ArduPilot DataFlash .bin, PX4 ULog .ulg, "
+                             "MAVLink .tlog, or the ansfl IMU CSV (its ground truth beside it); "
+                             "the SINS starts from the autopilot's own solution at --start and "
+                             "its drift against that solution is printed (docs/logs.md)")
+    ins.add_argument("--init", metavar="INIT.yaml",
+                     help="with --imu: lat_deg, lon_deg, h_m (ellipsoidal), v_ned_mps [vn, ve, "
+                          "vd], rpy_deg [roll, pitch, yaw], t_s (required with --increments)")
     ins.add_argument("--out", required=True, metavar="NAV.csv",
                      help="output: t_s,lat_deg,lon_deg,h_m,vn_mps,ve_mps,vd_mps,roll_deg,"
                           "pitch_deg,yaw_deg (written only if the whole input was read)")
@@ -74,7 +85,35 @@ def build_parser():
     ins.add_argument("--max-gap", type=positive_number, default=DEFAULT_MAX_GAP, metavar="S",
                      help="longest interval integrated, s; after a longer one the solution "
                           "restarts there without integrating the gap (default: %(default)s)")
+    ins.add_argument("--start", type=_log_time, metavar="T_S",
+                     help="with --log (required): seconds from the log's start; the SINS starts "
+                          "at the first IMU sample from there")
+    ins.add_argument("--duration", type=positive_number, metavar="S",
+                     help="with --log: seconds to run (default: to the end of the log)")
+    ins.add_argument("--origin", type=_log_origin, metavar="LAT_DEG,LON_DEG,H_M",
+                     help="with --log: start there instead of at the log's position (a bench "
+                          "log has none); at rest where the log has no velocity")
     ins.set_defaults(handler=_cmd_ins)
+
+    an = commands.add_parser(
+        "analyze", help="report on an autopilot log: IMU rate and gaps, free-inertial drift, modes",
+        description="Read an autopilot log (ArduPilot .bin, PX4 .ulg, MAVLink .tlog, the ansfl "
+                    "IMU CSV) and write DIR/report.md with PNG figures beside it: the IMU's rate "
+                    "and gaps, our free-inertial drift against the autopilot's own solution, "
+                    "and the modes timeline where the log has one. Exit 3 when the log was cut "
+                    "short (read up to its last whole record).")
+    an.add_argument("path", metavar="LOG")
+    an.add_argument("--out", required=True, metavar="DIR", help="the report's folder (created)")
+    an.add_argument("--start", type=_log_time, default=None, metavar="T_S",
+                    help="where the free-inertial run starts, s from the log's start (default: "
+                         "the first IMU sample where the autopilot's solution is complete)")
+    an.add_argument("--duration", type=positive_number, default=60.0, metavar="S",
+                    help="seconds of free-inertial run (default: %(default)s)")
+    an.add_argument("--origin", type=_log_origin, metavar="LAT_DEG,LON_DEG,H_M",
+                    help="start the run there (a bench log has no global position)")
+    an.add_argument("--max-gap", type=positive_number, default=DEFAULT_MAX_GAP, metavar="S",
+                    help="longest IMU interval integrated, s (default: %(default)s)")
+    an.set_defaults(handler=_cmd_analyze)
 
     pose = commands.add_parser(
         "pose", help="one photogrammetric fix from one camera frame (JSON on stdout)",
@@ -165,11 +204,80 @@ def build_parser():
 def _cmd_ins(args):
     from companion import ins
 
+    if args.log is not None:
+        return _cmd_ins_log(args)
+    if args.init is None:
+        raise CompanionError("--imu needs --init INIT.yaml")
+    given = [f"--{k}" for k in ("start", "duration", "origin") if getattr(args, k) is not None]
+    if given:
+        raise CompanionError(f"{', '.join(given)}: only with --log")
     summary = ins.run_ins(args.imu, args.init, args.out, increments=args.increments,
                           vertical=args.vertical, max_gap=args.max_gap)
     for line in ins.summary_lines(summary):
         print(f"companion ins: {line}", file=sys.stderr)
     return EXIT_OK
+
+
+def _cmd_ins_log(args):
+    from companion import ins
+    from companion.logs import readers
+
+    if args.start is None:
+        raise CompanionError("--log needs --start T_S (seconds from the log's start)")
+    given = [o for o, v in (("--init", args.init), ("--increments", args.increments)) if v]
+    if given:
+        raise CompanionError(f"{', '.join(given)}: only with --imu (a log says what it holds)")
+    log = readers.read_log(args.log)
+    run = ins.run_log_file(log, args.out, args.start, duration=args.duration,
+                           vertical=args.vertical, max_gap=args.max_gap, origin=args.origin)
+    for line in ins.log_run_lines(run):
+        print(f"companion ins: {line}", file=sys.stderr)
+    return _truncation_status("ins", log.path, log.truncated)
+
+
+def _cmd_analyze(args):
+    from companion.logs import analyze
+
+    report = analyze.analyze(args.path, args.out, start=args.start, duration=args.duration,
+                             origin=args.origin, max_gap=args.max_gap)
+    for line in report.lines:
+        print(f"companion analyze: {line}", file=sys.stderr)
+    print(f"companion analyze: wrote {report.path}", file=sys.stderr)
+    return _truncation_status("analyze", args.path, report.truncated)
+
+
+def _truncation_status(command, path, truncated):
+    """EXIT_OK, or the warning of a log cut short and EXIT_TRUNCATED."""
+    if truncated is None:
+        return EXIT_OK
+    print(f"companion {command}: warning: {path}: truncated at byte {truncated.offset} of "
+          f"{truncated.size} ({truncated.problem}); read up to the last whole record",
+          file=sys.stderr)
+    return EXIT_TRUNCATED
+
+
+def _log_time(text):
+    """A finite number of seconds (may be negative: some logs start their clock late)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _log_origin(text):
+    """LAT_DEG,LON_DEG,H_M -> (lat_deg, lon_deg, h_m), latitude strictly inside (-90, 90)."""
+    parts = text.split(",")
+    try:
+        lat, lon, h = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT_DEG,LON_DEG,H_M, got {text!r}") from None
+    if not (-90.0 < lat < 90.0 and math.isfinite(lon) and math.isfinite(h)):
+        raise argparse.ArgumentTypeError(f"latitude strictly inside (-90, 90) and finite "
+                                         f"longitude and height, got {text!r}")
+    return lat, lon, h
 
 
 def _pose_json(status, fix=None, error=None):

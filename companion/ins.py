@@ -16,6 +16,15 @@ NAV.csv
     integrated sample, every value written with ``repr`` (shortest round-trip form, so no
     precision is lost: 1e-9 deg of latitude is 0.1 mm).
 
+Autopilot logs (``companion ins --log``)
+---------------------------------------
+:func:`run_log` takes an :class:`~companion.logs.readers.AutopilotLog`, starts the SINS from the
+autopilot's own solution at the first IMU sample at or after the start time (position, velocity
+and attitude interpolated there; ``origin`` replaces the position, and the vehicle is taken at
+rest where the log has no velocity), runs it free-inertial on the logged IMU and returns our
+trajectory with its :class:`Drift` against the autopilot's solution. NAV.csv is the file above,
+its time the log's.
+
 Outcomes
 --------
 A malformed file (wrong header, wrong column count, unparsable number) is a caller problem:
@@ -35,7 +44,7 @@ import secrets
 import numpy as np
 import yaml
 
-from companion import frames
+from companion import earth, frames
 from companion.config import number, type_name, vector
 from companion.errors import ConfigError, InputFileError, OutputFileError
 from companion.reasons import Reason
@@ -522,3 +531,250 @@ def summary_lines(summary):
     out.append(total)
     return out
 
+
+
+# -- autopilot logs -------------------------------------------------------------------------------
+
+DRIFT_STEP = 0.1  # s between drift samples (10 Hz: the slowest solution of the formats read)
+DRIFT_AFTER_S = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Drift:
+    """Our free-inertial solution minus the autopilot's, on a DRIFT_STEP grid from the start.
+
+    t: (n,) s (log time); dr_n: (n, 3) m, NED position difference (curvilinear, at the
+    autopilot's point); dv_n: (n, 3) m/s; drpy: (n, 3) rad, roll/pitch/yaw differences (yaw
+    wrapped). NaN where the autopilot's solution has no sample around.
+    """
+
+    t: np.ndarray
+    dr_n: np.ndarray
+    dv_n: np.ndarray
+    drpy: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class LogRun:
+    """What :func:`run_log` did: the log, the initial NavState, how it was chosen (``init_from``),
+    the InsSummary (skipped samples by 0-based sample index), our trajectory at every integrated
+    sample (t (n,), lla (n, 3) rad/rad/m, v_eb_n (n, 3), q_nb (n, 4)) and the Drift."""
+
+    log: object
+    init: NavState
+    init_from: str
+    summary: InsSummary
+    t: np.ndarray
+    lla: np.ndarray
+    v_eb_n: np.ndarray
+    q_nb: np.ndarray
+    drift: Drift
+
+
+def imu_interval_s(imu):
+    """Median interval (s) between the IMU samples of an ImuStream."""
+    return float(np.median(np.diff(imu.t)))
+
+
+def _initial_state(log, t0, origin):
+    """The NavState at t0 from the autopilot's solution (see the module docstring), and a note."""
+    sol, path = log.solution, log.path
+
+    def span(track):
+        return f"{track.source} covers {track.t[0]:.3f} to {track.t[-1]:.3f} s"
+
+    if sol.attitude is None:
+        raise InputFileError(path, "no attitude of the autopilot in the log: cannot start the SINS")
+    if not sol.attitude.covers(t0):
+        raise InputFileError(path, f"no attitude of the autopilot at t = {t0:.3f} s "
+                                   f"({span(sol.attitude)}); choose another --start")
+    if origin is not None:
+        lat, lon, h = math.radians(origin[0]), math.radians(origin[1]), float(origin[2])
+        where = "--origin"
+    elif sol.position is None:
+        raise InputFileError(path, "no global position in the log (a bench log?): give the "
+                                   "place with --origin LAT_DEG,LON_DEG,H_M")
+    elif not sol.position.covers(t0):
+        raise InputFileError(path, f"no position of the autopilot at t = {t0:.3f} s "
+                                   f"({span(sol.position)}); choose another --start")
+    else:
+        lat, lon, h = (float(x) for x in sol.position.at(t0))
+        where = f"{sol.position.source} ({sol.height} height)"
+    if sol.velocity is not None and sol.velocity.covers(t0):
+        v = sol.velocity.at(t0)
+        where += f", {sol.velocity.source}"
+    elif origin is not None:
+        v = np.zeros(3)
+        where += ", at rest (no velocity in the log there)"
+    else:
+        raise InputFileError(path, f"no velocity of the autopilot at t = {t0:.3f} s"
+                             + (f" ({span(sol.velocity)})" if sol.velocity is not None else ""))
+    return (NavState(t0, lat, lon, h, np.asarray(v, dtype=float), sol.q_nb_at(t0)),
+            f"{where}, {sol.attitude.source}")
+
+
+def run_log(log, start, *, duration=None, vertical=VerticalMode.FREE, max_gap=DEFAULT_MAX_GAP,
+            origin=None, emit=None):
+    """Free-inertial SINS on a log's IMU from the autopilot's solution at ``start`` (s, log time).
+
+    Parameters
+    ----------
+    log : AutopilotLog
+    start : float
+        The SINS starts at the first IMU sample at or after it.
+    duration : float or None
+        Seconds to run (None: to the end of the IMU).
+    vertical : VerticalMode or str
+        ``free`` or ``hold``.
+    max_gap : float
+        Longest interval integrated, s.
+    origin : (lat_deg, lon_deg, h_m) or None
+        The place to start from instead of the log's position (a bench log has none).
+    emit : callable or None
+        Called with the :func:`nav_row` 10-tuple after each integrated sample.
+
+    Returns
+    -------
+    LogRun
+
+    Raises
+    ------
+    InputFileError
+        The IMU is too slow to integrate (its median interval is longer than ``max_gap``), the
+        start is outside it, or the autopilot's solution is missing there.
+    """
+    vertical = VerticalMode(vertical)
+    imu = log.imu
+    t_all = imu.t
+    interval = imu_interval_s(imu)
+    if interval > max_gap:
+        raise InputFileError(log.path, f"the IMU ({imu.source}) comes at {1.0 / interval:.2f} Hz: "
+                                       f"its {interval:.2f} s intervals are longer than the "
+                                       f"{max_gap:g} s the SINS integrates (--max-gap)")
+    k0 = int(np.searchsorted(t_all, start))
+    if not 0.0 <= start - t_all[0] or k0 >= len(t_all) - 1:
+        raise InputFileError(log.path, f"--start {start:g} s is outside the IMU "
+                                       f"({t_all[0]:.3f} to {t_all[-1]:.3f} s)")
+    t_end = math.inf if duration is None else t_all[k0] + duration
+    k1 = int(np.searchsorted(t_all, t_end, side="right"))
+    init, init_from = _initial_state(log, float(t_all[k0]), origin)
+    limits = dataclasses.replace(_DEFAULT_LIMITS, max_gap=float(max_gap))
+    sd = Strapdown(init, increments=imu.increments, vertical=vertical, limits=limits)
+    push = sd.push_increments if imu.increments else sd.push_rates
+    # Python floats: per-sample numpy scalars would cost more than the mechanisation
+    t_list = t_all[k0:k1].tolist()
+    g_list, a_list = imu.gyro_b[k0:k1].tolist(), imu.accel_b[k0:k1].tolist()
+    if not imu.increments:
+        push(t_list[0], *g_list[0], *a_list[0])  # seeds the interval at the initial time
+    out = []
+    skipped = {}
+    accepted = Reason.ACCEPTED
+    for k in range(1, len(t_list)):
+        t = t_list[k]
+        g, a = g_list[k], a_list[k]
+        reason = push(t, g[0], g[1], g[2], a[0], a[1], a[2])
+        if reason is accepted:
+            out.append((t, sd.lat, sd.lon, sd.h, sd.vn, sd.ve, sd.vd, sd.q0, sd.q1, sd.q2, sd.q3))
+            if emit is not None:
+                emit(nav_row(sd))
+        else:
+            skipped.setdefault(reason, []).append(k0 + k)
+    traj = np.array(out, dtype=float).reshape(-1, 11)
+    # the first sample is the start: it seeds the interval (rates) or ends at it (increments)
+    summary = InsSummary(len(t_list), len(out), 1,
+                         {r: tuple(v) for r, v in skipped.items()}, sd.state())
+    t = np.concatenate([[init.t], traj[:, 0]])
+    lla = np.vstack([[init.lat, init.lon, init.h], traj[:, 1:4]])
+    v = np.vstack([init.v_eb_n, traj[:, 4:7]])
+    q = np.vstack([init.q_nb, traj[:, 7:11]])
+    return LogRun(log, init, init_from, summary, t, lla, v, q,
+                  _drift(log.solution, t, lla, v, q, origin is not None))
+
+
+def _drift(sol, t, lla, v, q, moved):
+    """Our trajectory against the autopilot's solution (see :class:`Drift`); ``moved``: we were
+    placed elsewhere (--origin), so positions are not compared."""
+    grid = np.arange(t[0], t[-1] + 1e-9, DRIFT_STEP)
+    n = len(grid)
+    ours = np.column_stack([np.interp(grid, t, c) for c in np.column_stack([lla, v, q]).T])
+    dr = np.full((n, 3), np.nan)
+    dv = np.full((n, 3), np.nan)
+    drpy = np.full((n, 3), np.nan)
+    for i, tg in enumerate(grid):
+        if sol.position is not None and not moved and sol.position.covers(tg):
+            lat, lon, h = sol.position.at(tg)
+            dr[i] = earth.curvilinear_ned_difference(ours[i, 0:3], (lat, lon, h))
+        if sol.velocity is not None and sol.velocity.covers(tg):
+            dv[i] = ours[i, 3:6] - sol.velocity.at(tg)
+        if sol.attitude.covers(tg):
+            mine = frames.rpy_from_q(ours[i, 6:10] / np.linalg.norm(ours[i, 6:10]))
+            theirs = frames.rpy_from_q(sol.q_nb_at(tg))
+            drpy[i] = frames.wrap_pi(np.subtract(mine, theirs))
+    return Drift(grid, dr, dv, drpy)
+
+
+def drift_table(drift):
+    """Rows (after_s, horizontal_m, height_m (ours above theirs), speed_mps (|dv|), roll_deg,
+    pitch_deg, yaw_deg) at DRIFT_AFTER_S within the run and at its end; NaN where not known."""
+    elapsed = drift.t - drift.t[0]
+    # the end: the last sample where every quantity the autopilot has is compared
+    ok = [np.isfinite(x[:, 0]) for x in (drift.dr_n, drift.dv_n, drift.drpy)]
+    known = np.flatnonzero(np.logical_and.reduce([k for k in ok if k.any()] or ok))
+    last = elapsed[known[-1]] if len(known) else elapsed[-1]
+    marks = [s for s in DRIFT_AFTER_S if s < last - 0.5 * DRIFT_STEP] + [last]
+    rows = []
+    for s in marks:
+        i = int(np.argmin(np.abs(elapsed - s)))
+        dr, dv, da = drift.dr_n[i], drift.dv_n[i], np.degrees(drift.drpy[i])
+        rows.append((float(elapsed[i]), float(np.hypot(dr[0], dr[1])), float(-dr[2]),
+                     float(np.linalg.norm(dv)), *(float(x) for x in da)))
+    return rows
+
+
+def run_log_file(log, out_path, start, *, duration=None, vertical=VerticalMode.FREE,
+                 max_gap=DEFAULT_MAX_GAP, origin=None):
+    """:func:`run_log` writing NAV.csv (atomically, as :func:`run_ins`). Returns the LogRun."""
+    vertical = VerticalMode(vertical)
+    if vertical is VerticalMode.AIDED:
+        raise ValueError("vertical must be 'free' or 'hold' offline")
+    if _same_file(out_path, log.path):
+        raise OutputFileError(f"{os.fspath(out_path)}: is the input file {log.path}; "
+                              "choose another output")
+    with _AtomicTextFile(out_path) as out:
+        write = out.file.write
+
+        def emit(values):
+            write(format_nav_row(values))
+
+        try:
+            write(NAV_HEADER + "\n")
+            run = run_log(log, start, duration=duration, vertical=vertical, max_gap=max_gap,
+                          origin=origin, emit=emit)
+        except OSError as exc:
+            raise OutputFileError(f"{out.path}: cannot write: {_os_reason(exc)}") from None
+        out.commit()
+    return dataclasses.replace(run, summary=dataclasses.replace(run.summary,
+                                                                imu_path=log.path,
+                                                                out_path=os.fspath(out_path)))
+
+
+def log_run_lines(run):
+    """The report of a :class:`LogRun` for stderr: lines without newlines."""
+    log, imu, s = run.log, run.log.imu, run.summary
+    kind = "increments" if imu.increments else "rates"
+    lines = [f"{log.path}: {log.format}; IMU {imu.source} ({kind}) at "
+             f"{1.0 / imu_interval_s(imu):.1f} Hz, {len(imu.t)} samples over {imu.t[0]:.3f} to "
+             f"{imu.t[-1]:.3f} s"]
+    lines += [f"note: {n}" for n in log.notes]
+    lines.append(f"started at t = {run.init.t:.3f} s from {run.init_from}")
+    for reason, idx in s.skipped.items():
+        times = ", ".join(f"{log.imu.t[k]:.3f}" for k in idx[:5]) + (" ..." if len(idx) > 5 else "")
+        lines.append(f"skipped {len(idx)} samples ({reason}) at t = {times} s")
+    lines.append(f"{s.rows_integrated} samples integrated over {run.t[-1] - run.t[0]:.3f} s, "
+                 f"{s.rows_skipped} skipped" + (f"; wrote {s.out_path}" if s.out_path else ""))
+    lines.append("free-inertial drift, ours minus the autopilot's:")
+    lines.append("  after_s  horiz_m  height_m  speed_mps  roll_deg  pitch_deg  yaw_deg")
+    for row in drift_table(run.drift):
+        lines.append("  " + "  ".join(f"{x:{w}.{p}f}" for x, (w, p) in zip(
+            row, ((7, 1), (7, 2), (8, 2), (9, 3), (8, 3), (9, 3), (7, 3)), strict=True)))
+    return lines
