@@ -443,14 +443,14 @@ def load_prior(path):
 
 DEFAULT_SERVICE = DATA_DIR / "companion.yaml"
 _SERVICE_SECTIONS = {
-    "mavlink": ("connection", "system_id", "imu_message", "imu_rate_hz"),
+    "mavlink": ("connection", "system_id", "imu_message", "imu_rate_hz", "signing_key"),
     "camera": ("detections", "source", "latency_s", "calibration", "landmarks", "mount",
                "detection_sigma_px"),
     "touchdown": ("lat_deg", "lon_deg", "h_m"),
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
     "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
-    "output": ("rate_hz", "mode", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m", "min_fixes",
-               "max_rejected_streak", "coast_limit_s", "decision_height_m"),
+    "output": ("rate_hz", "mode", "messages", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m",
+               "min_fixes", "max_rejected_streak", "coast_limit_s", "decision_height_m"),
     "service": ("state_dir", "log_interval_s", "status_socket"),
     "recording": ("dir", "max_part_mb", "max_total_mb", "frames_every"),
 }
@@ -590,6 +590,20 @@ def load_service(path=DEFAULT_SERVICE):
     baro_aiding = flt.get("baro_aiding", True)
     if not isinstance(baro_aiding, bool):
         raise ConfigError(path, "filter.baro_aiding", f"expected true or false, got {baro_aiding!r}")
+    from companion.mavlink_io import load_signing_key
+    from companion.session import OUTPUT_MESSAGES
+
+    messages = out.get("messages", ["VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"])
+    if (not isinstance(messages, list) or not messages or len(set(messages)) != len(messages)
+            or any(m not in OUTPUT_MESSAGES for m in messages)):
+        raise ConfigError(path, "output.messages", f"must be a list of distinct names from "
+                                                   f"{', '.join(OUTPUT_MESSAGES)}; got {messages!r}")
+    signing_key = None
+    if mav.get("signing_key") is not None:
+        try:
+            signing_key = load_signing_key(_file(mav, "signing_key", path, "mavlink", None))
+        except ConfigError as exc:
+            raise ConfigError(path, "mavlink.signing_key", str(exc)) from None
     settings = ServiceSettings(
         touchdown,
         load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION)),
@@ -608,7 +622,8 @@ def load_service(path=DEFAULT_SERVICE):
         coast_limit_s=_positive(out, "coast_limit_s", path, 5.0, "output"),
         system_id=system_id, shadow=shadow, baro_aiding=baro_aiding,
         output_mode=_choice(out, "mode", path, "fused", "output", ("fused", "camera")),
-        decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"))
+        decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"),
+        messages=tuple(messages), signing_key=signing_key)
     detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
     if detections.kind != "udpin":
         raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")

@@ -240,7 +240,10 @@ class Daemon:
         settings = dataclasses.replace(service.settings, shadow=True) if check else service.settings
         self._saved_reset_counter = None
         reset_counter = 0 if check else self._bump_reset_counter()
-        self.session = Session(settings, reset_counter=reset_counter)
+        self.unix_offset_ns = time.time_ns() - _now_ns()
+        self.signing_timestamp = self._read_state("signing_timestamp") or 0
+        self.session = Session(settings, reset_counter=reset_counter,
+                               signing_timestamp=self.signing_timestamp, unix_offset_ns=self.unix_offset_ns)
         self.stop = asyncio.Event()
         self.counters = {}
         self.started_ns = _now_ns()
@@ -249,6 +252,7 @@ class Daemon:
         self._serial = None
         self._status_inode = None
         self.recorder = None
+        self._seconds = 0
         self._worker = None  # the camera frames' thread
         self._frame_busy = False
         self._frame_waiting = None  # (time_usec, prior, load): the next frame to process
@@ -324,7 +328,9 @@ class Daemon:
             rec = self.service.recording
             self.recorder = Recorder(rec.dir, self.service, self.session.reset_counter,
                                      max_part_mb=rec.max_part_mb, max_total_mb=rec.max_total_mb,
-                                     frames_every=rec.frames_every)
+                                     frames_every=rec.frames_every,
+                                     session_args={"unix_offset_ns": self.unix_offset_ns,
+                                                   "signing_timestamp": self.signing_timestamp})
         source = None
         if self.service.camera_source is not None:
             source = camera_sources.parse_source(self.service.camera_source, self.service.path.parent)
@@ -457,6 +463,10 @@ class Daemon:
         self.guarded(self.session.tick_second)
         if not self.check_mode and self.session.reset_counter != self._saved_reset_counter:
             self._save_reset_counter(self.session.reset_counter)
+        self._seconds += 1
+        if not self.check_mode and self.session.codec.signing and self._seconds % 10 == 0:
+            # MAVLink 2 signing: a restart must not reuse timestamps (a board may have no RTC)
+            self._write_state("signing_timestamp", self.session.codec.signing_timestamp)
         # the watchdog is fed while the loop runs and its input lives: an IMU stream that came
         # and stopped for WatchdogSec gets the service restarted (waiting for a first one does not)
         if not self.session.imu_silent(_now_ns()):
@@ -612,28 +622,35 @@ class Daemon:
     # -- the persisted reset counter ---------------------------------------------------------
 
     def _bump_reset_counter(self):
-        path = self.service.state_dir / "reset_counter"
-        try:
-            value = int(path.read_text().strip())
-        except (OSError, ValueError):
-            value = -1
-        value = (value + 1) % 256
+        value = self._read_state("reset_counter")
+        value = 0 if value is None else (value + 1) % 256
         self._saved_reset_counter = None
         self._save_reset_counter(value)
         return value
 
     def _save_reset_counter(self, value):
-        path = self.service.state_dir / "reset_counter"
+        self._write_state("reset_counter", value)
+        self._saved_reset_counter = value
+
+    def _read_state(self, name):
+        """A persisted integer in the state folder, or None."""
+        try:
+            return int((self.service.state_dir / name).read_text().strip())
+        except (OSError, ValueError):
+            return None
+
+    def _write_state(self, name, value):
+        """Persist an integer atomically; an error is logged (navigation goes on; the value is then
+        not kept across a restart)."""
+        path = self.service.state_dir / name
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")
             tmp.write_text(f"{value}\n")
             os.replace(tmp, path)
-            self._saved_reset_counter = value
         except OSError as exc:
-            # navigation goes on; the counter is then not persisted across a restart
-            log.error("cannot persist the reset counter in %s: %s", path.parent, exc)
-            self._saved_reset_counter = value
+            self.count("state_write_errors")
+            log.error("cannot persist %s in %s: %s", name, path.parent, exc)
 
 
 class _Stop(Exception):

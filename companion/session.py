@@ -68,7 +68,7 @@ import numpy as np
 
 from companion import earth, frames, mavlink_io
 from companion.estimator import Estimator
-from companion.phases import AutopilotState, PhaseMachine
+from companion.phases import AUTOPILOT_PX4, AutopilotState, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, NavState, VerticalMode
@@ -89,6 +89,9 @@ BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last a
 IMU_STALE_NS = 500_000_000  # no IMU message for this long (our clock): the output has stopped
 ARM_ATTITUDE_LIMIT_DEG = 10.0  # ArduPilot's pre-arm check of vision attitude against the AHRS
 IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the requested rate
+OUTPUT_MESSAGES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", "ATT_POS_MOCAP",
+                   "GPS_INPUT", "LANDING_TARGET")
+GPS_INPUT_SATELLITES = 10  # what GPS_INPUT claims: ArduPilot's EKF wants >= 6 to use a GNSS
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
            "SCALED_PRESSURE", "EKF_STATUS_REPORT")
 
@@ -106,7 +109,8 @@ class ServiceSettings:
     realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
     baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel; output_mode: "fused" or
     "camera"; decision_height_m: below it (above the touchdown point), a stop of the output is
-    reported as final for this landing.
+    reported as final for this landing; messages: what goes out at each output instant
+    (OUTPUT_MESSAGES); signing_key: the 32-byte MAVLink 2 secret (None: no signing).
     """
 
     touchdown_lla: tuple
@@ -130,6 +134,8 @@ class ServiceSettings:
     baro_aiding: bool = True
     output_mode: str = "fused"
     decision_height_m: float = 30.0
+    messages: tuple = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE")
+    signing_key: bytes | None = None
 
 
 @dataclasses.dataclass
@@ -152,9 +158,16 @@ class Session:
     """One link to one autopilot. Attributes: ``estimator`` (None until aligned), ``phases``,
     ``timesync``, ``reset_counter``, ``counters`` (str -> int)."""
 
-    def __init__(self, settings, reset_counter=0):
+    def __init__(self, settings, reset_counter=0, *, signing_timestamp=0, unix_offset_ns=0):
+        """reset_counter: the persisted one; signing_timestamp: the persisted MAVLink 2 signing
+        timestamp (10 us since 2015); unix_offset_ns: unix time minus our monotonic clock (the
+        only use of a calendar: signing timestamps and GPS time come from now_ns + it, so a
+        replay with the recorded offset signs and stamps the same)."""
         self.settings = settings
-        self.codec = mavlink_io.Codec(settings.system_id or 1)
+        self._now_ns = 0  # the arrival time of the call being handled
+        self._unix_offset_ns = int(unix_offset_ns)
+        self.codec = mavlink_io.Codec(settings.system_id or 1, signing_key=settings.signing_key,
+                                      signing_timestamp=signing_timestamp, clock=self._unix_s)
         self.timesync = TimeSync()
         self.phases = PhaseMachine()
         self.estimator = None
@@ -196,11 +209,17 @@ class Session:
 
     def on_bytes(self, data, now_ns):
         """Bytes from the autopilot's link; returns the bytes to send back (a list)."""
+        self._now_ns = now_ns
         out = []
         for msg in self.codec.feed(data):
             out += self.on_message(msg, now_ns)
-        self.counters["bad_data"] = self.codec.bad_data
+        for name, value in self.codec.counters().items():
+            if name != "received" and (value or name == "bad_data"):
+                self.counters[name] = value
         return out
+
+    def _unix_s(self):
+        return (self._now_ns + self._unix_offset_ns) * 1e-9
 
     def on_message(self, msg, now_ns):
         kind = msg.get_type()
@@ -213,6 +232,7 @@ class Session:
         of three [u, v] px, each None (or NaN) for a landmark the detector did not find (counted
         as ``landmark_missing``), with the configured ``detection_sigma_px``. Returns bytes to
         send (STATUSTEXT of a phase change, the output in ``camera`` mode)."""
+        self._now_ns = now_ns
         uv = np.array([(math.nan, math.nan) if p is None else p for p in uv_px], dtype=float)
         if uv.shape != (3, 2):
             raise ValueError(f"on_detections: expected 3 [u, v] pairs, got shape {uv.shape}")
@@ -233,6 +253,7 @@ class Session:
         JSON-ready record the daemon makes of it: {"reason": Reason value, "uv_px": three [u, v]
         or None, "sigma_px": three [su, sv] or None} (raw image pixels). A rejected frame is
         counted by its reason. Returns bytes to send."""
+        self._now_ns = now_ns
         reason = Reason(record["reason"])
         if reason is not Reason.ACCEPTED:
             return self._frame(time_usec, None, None, reason, now_ns)
@@ -290,6 +311,7 @@ class Session:
         """Heartbeat, our TIMESYNC request, stream requests not yet acknowledged; and the one
         check our clock makes: the IMU stream stopping (the output, driven by it, has stopped
         with it: that is said in STATUSTEXT)."""
+        self._now_ns = now_ns
         self._seconds += 1
         self._measure_imu_rate()
         out = [self.codec.heartbeat()] + self.timesync_request(now_ns)
@@ -306,6 +328,7 @@ class Session:
 
     def timesync_request(self, now_ns):
         """Our TIMESYNC request ([bytes]); tick_second sends one, ``companion check`` more."""
+        self._now_ns = now_ns
         return [self.codec.timesync(0, now_ns)]
 
     def _output_instant(self, now_ns):
@@ -338,8 +361,39 @@ class Session:
         self._sent_vision = True
         if self.settings.shadow:
             return out
-        return out + [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter),
-                      self.codec.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], self.reset_counter)]
+        return out + [self._encode(name, usec, nav, r_n, cov6, origin) for name in self.settings.messages]
+
+    def _encode(self, name, usec, nav, r_n, cov6, origin):
+        """One output message of the fused solution (see docs/service.md for who reads which)."""
+        c, P, rc = self.codec, self.estimator.P, self.reset_counter
+        if name == "VISION_POSITION_ESTIMATE":
+            return c.vision_position_estimate(usec, r_n, nav.rpy, cov6, rc)
+        if name == "VISION_SPEED_ESTIMATE":
+            return c.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], rc)
+        C_bn = nav.C_nb.T
+        if name == "ODOMETRY":
+            twist = np.full((6, 6), 0.0)
+            twist[:3, :3] = C_bn @ P[3:6, 3:6] @ C_bn.T
+            twist[3:, 3:] = np.eye(3)  # rates are not sent (NaN): their variance says "unknown", 1 rad^2/s^2
+            return c.odometry(usec, r_n, nav.q_nb, C_bn @ nav.v_eb_n, None, cov6, twist, rc)
+        if name == "ATT_POS_MOCAP":
+            return c.att_pos_mocap(usec, nav.q_nb, r_n, cov6)
+        if name == "GPS_INPUT":
+            h_sd = math.sqrt(np.linalg.eigvalsh(cov6[:2, :2]).max())
+            unix_s = self._unix_s()  # a board without a real-time clock may think it is 1970
+            gps_time_s = None
+            if unix_s > mavlink_io.GPS_EPOCH_UNIX_S:
+                gps_time_s = mavlink_io.gps_time_from_unix(unix_s)
+            return c.gps_input(usec, nav.lat, nav.lon, nav.h - (self.ap.undulation_m or 0.0), nav.v_eb_n,
+                               h_sd, math.sqrt(cov6[2, 2]), math.sqrt(np.linalg.eigvalsh(P[3:6, 3:6]).max()),
+                               gps_time_s=gps_time_s, yaw=nav.rpy[2], satellites_visible=GPS_INPUT_SATELLITES)
+        # LANDING_TARGET: the touchdown point from the IMU point; PX4 takes it in local NED
+        # (absolute), ArduPilot's precision landing relative, in body FRD
+        r_tn = earth.ned_from_lla(np.array(self.settings.touchdown_lla), np.array([nav.lat, nav.lon, nav.h]))
+        r_to = earth.ned_from_lla(np.array(self.settings.touchdown_lla), origin)
+        frame = (mavlink_io.mavlink.MAV_FRAME_LOCAL_NED if self.ap.autopilot == AUTOPILOT_PX4
+                 else mavlink_io.mavlink.MAV_FRAME_BODY_FRD)
+        return c.landing_target(usec, C_bn @ r_tn, r_to, frame=frame)
 
     def _send_camera_fix(self, fix, now_ns):
         """``camera`` mode: one accepted fix alone, stamped at its capture, its own covariance

@@ -55,8 +55,8 @@ def _json_arg(value):
 
 def session_config(service, folder):
     """Write ``folder/config/companion.yaml`` (and copies of the files it names) for replay:
-    the run's config with the calibration and landmark files copied beside it and recording off.
-    Returns the path."""
+    the run's config with the calibration and landmark files copied beside it, recording off, and
+    the signing key file (if any) named by its absolute path. Returns the path."""
     cfg_dir = pathlib.Path(folder) / "config"
     cfg_dir.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(service.path.read_text()) or {}
@@ -68,6 +68,10 @@ def session_config(service, folder):
             shutil.copyfile(source, cfg_dir / f"{key}{source.suffix}")
             camera[key] = f"{key}{source.suffix}"
     data["camera"] = camera
+    mav = data.get("mavlink") or {}
+    if mav.get("signing_key") is not None:
+        # a secret is not copied into a log: the replay reads it where the run did
+        mav["signing_key"] = str((service.path.parent / mav["signing_key"]).resolve())
     data.pop("recording", None)
     # replay opens neither; they only have to be valid (a deep session folder must not make the
     # socket path too long)
@@ -80,10 +84,12 @@ def session_config(service, folder):
 class Recorder:
     """Records one session under ``root``. ``call``, ``events``, ``packet_in``, ``packet_out`` and
     ``frame`` are cheap and never raise; the files are written by a thread. Counters:
-    ``records``, ``dropped``, ``errors``; ``failed`` once an OSError stopped it."""
+    ``records``, ``dropped``, ``errors``; ``failed`` once an OSError stopped it.
+    session_args: the Session's keyword arguments besides the settings and reset counter
+    (unix_offset_ns, signing_timestamp), kept in the header for replay."""
 
     def __init__(self, root, service, reset_counter, *, max_part_mb=64.0, max_total_mb=2048.0,
-                 frames_every=0, clock_ns=time.monotonic_ns):
+                 frames_every=0, session_args=None, clock_ns=time.monotonic_ns):
         self.root = pathlib.Path(root)
         self.max_part_bytes = int(max_part_mb * 1e6)
         self.max_total_bytes = int(max_total_mb * 1e6)
@@ -111,7 +117,8 @@ class Recorder:
         self.folder = folder
         self._parts = {"core": _Part(folder, "core", ".jsonl"), "tlog": _Part(folder, "session", ".tlog")}
         header = {"format": FORMAT, "unix_ns": self._unix0_ns, "monotonic_ns": self._mono0,
-                  "reset_counter": reset_counter, "config": str(config_path.relative_to(folder)),
+                  "reset_counter": reset_counter, "session_args": dict(session_args or {}),
+                  "config": str(config_path.relative_to(folder)),
                   "source_config": str(service.path)}
         self._put("core", (json.dumps({"h": header}) + "\n").encode())
         self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)

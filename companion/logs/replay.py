@@ -110,7 +110,8 @@ def replay(folder, progress=None):
     folder = recording.session_folder(folder)
     header, records, truncated = read_core(folder)
     service = session_service(folder, header)
-    session = Session(service.settings, reset_counter=int(header["reset_counter"]))
+    session = Session(service.settings, reset_counter=int(header["reset_counter"]),
+                      **header.get("session_args", {}))
     result = Replay(header, [], [], truncated=truncated)
     for i, record in enumerate(records):
         if progress is not None and i % 1000 == 0:

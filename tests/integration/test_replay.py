@@ -63,10 +63,11 @@ def test_the_session_is_recorded_in_rotated_parts(session):
     # the tlog is a MAVLink telemetry log pymavlink reads: our VPE among the autopilot's IMU
     from pymavlink import mavutil
 
-    log = mavutil.mavlink_connection(str(tlogs[0]))
     kinds = set()
-    while (msg := log.recv_match()) is not None:
-        kinds.add(msg.get_type())
+    for path in tlogs:
+        log = mavutil.mavlink_connection(str(path))
+        while (msg := log.recv_match()) is not None:
+            kinds.add(msg.get_type())
     assert {"HIGHRES_IMU", "HEARTBEAT", "VISION_POSITION_ESTIMATE", "TIMESYNC"} <= kinds
     events = [json.loads(line)["e"] for path in cores for line in path.read_text().splitlines()
               if line.startswith('{"e"')]

@@ -13,7 +13,9 @@ from companion.eskf import ImuNoise
 from companion.estimator import FilterConfig
 from companion.session import ServiceSettings, Session
 from companion.vision import FixForm
-from tests.scripted import BOOT_US, TOUCHDOWN, approach_events, autopilot_packer, is_wrong, truth_ned
+from companion import earth
+from tests.scripted import (BOOT_US, TOUCHDOWN, UNDULATION, approach_events, autopilot_packer, is_wrong,
+                            truth_ned)
 
 LOCAL_NS = 5_000_000_000  # our monotonic clock at t = 0
 
@@ -224,3 +226,34 @@ def test_the_imu_stopping_stops_the_output_and_is_said(rng):
     again = session.tick_second(LOCAL_NS + 22_000_000_000)
     assert not any(m.get_type() == "STATUSTEXT" for data in again
                    for m in mavlink.MAVLink(None).parse_buffer(data) or [])
+
+
+def test_every_alternative_output_carries_the_same_solution(rng):
+    # all six messages at each output instant; each one's position checked against truth in its
+    # own units and frame (the decoding and layout are mavlink_io's tests)
+    from companion.session import OUTPUT_MESSAGES
+
+    session = Session(settings(messages=OUTPUT_MESSAGES))
+    outputs = []
+    sent, truth = fly(session, rng, duration_s=25.0, record=outputs)
+    msgs = [m for data in outputs for m in mavlink.MAVLink(None).parse_buffer(data) or []]
+    by_type = {}
+    for m in msgs:
+        by_type.setdefault(m.get_type(), []).append(m)
+    assert {k: len(by_type[k]) for k in OUTPUT_MESSAGES} == {k: len(sent) for k in OUTPUT_MESSAGES}
+    vpe, odo, mocap = sent[-1], by_type["ODOMETRY"][-1], by_type["ATT_POS_MOCAP"][-1]
+    assert (odo.x, odo.y, odo.z) == (vpe.x, vpe.y, vpe.z) == (mocap.x, mocap.y, mocap.z)
+    assert odo.frame_id == mavlink.MAV_FRAME_LOCAL_NED
+    assert odo.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_VIO
+    assert odo.pose_covariance[0] == vpe.covariance[0]
+    gps = by_type["GPS_INPUT"][-1]
+    # GPS_INPUT is absolute: the IMU point's lat/lon and MSL height, against truth (2 m covers
+    # the filter's error here, ~0.5 m, with margin; 1e-7 deg is 1.1 cm)
+    true_lla = earth.lla_from_ned(truth[-1], np.array(TOUCHDOWN))
+    north_m = math.radians(gps.lat * 1e-7 - math.degrees(true_lla[0])) * 6.37e6
+    assert abs(north_m) < 2.0 and gps.fix_type == 3 and gps.satellites_visible >= 6
+    assert abs(gps.alt - (true_lla[2] - UNDULATION)) < 2.0  # MSL: the autopilot's undulation applied
+    # LANDING_TARGET: the touchdown point from us (ArduPilot: body FRD), as far as we are from it
+    lt = by_type["LANDING_TARGET"][-1]
+    assert lt.frame == mavlink.MAV_FRAME_BODY_FRD and lt.position_valid == 1
+    assert abs(lt.distance - np.linalg.norm(truth[-1])) < 2.0
