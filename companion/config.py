@@ -507,6 +507,13 @@ def _non_negative(section, key, path, default, prefix):
     return value
 
 
+def _whole(section, key, path, default, prefix):
+    value = number(section.get(key, default), path, f"{prefix}.{key}")
+    if value < 0 or value != int(value):
+        raise ConfigError(path, f"{prefix}.{key}", f"must be a whole number >= 0, got {value!r}")
+    return int(value)
+
+
 def _choice(section, key, path, default, prefix, choices):
     value = section.get(key, default)
     if value not in choices:
@@ -652,7 +659,7 @@ def load_service(path=DEFAULT_SERVICE):
         recording = Recording((path.parent / rec["dir"]).resolve(),
                               _positive(rec, "max_part_mb", path, 64.0, "recording"),
                               _positive(rec, "max_total_mb", path, 2048.0, "recording"),
-                              int(_non_negative(rec, "frames_every", path, 0, "recording")))
+                              _whole(rec, "frames_every", path, 0, "recording"))
     return Service(settings, _endpoint(mav["connection"], path, "mavlink.connection"), detections,
                    (path.parent / state_dir).resolve(),
                    _positive(svc, "log_interval_s", path, 10.0, "service"), path, status_socket,

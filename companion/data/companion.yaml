@@ -7,10 +7,19 @@ mavlink:
   system_id: null          # our MAVLink system id; null: the autopilot's (component is 197, VIO)
   imu_message: auto        # auto (HIGHRES_IMU when it comes, else RAW_IMU) | HIGHRES_IMU | RAW_IMU
   imu_rate_hz: 200         # asked for with MAV_CMD_SET_MESSAGE_INTERVAL
+  signing_key: null        # MAVLink 2 signing key file (64 hex digits, or a passphrase as MAVProxy's
+                           # `signing setup` takes; mode 0600): we sign all we send and drop every
+                           # unsigned or wrongly signed message (docs/security.md); null: no signing
 camera:
   detections: udpin:127.0.0.1:14600   # pixel detections, one JSON object per frame:
                                       # {"time_usec": capture time on the autopilot's IMU clock,
                                       #  "uv_px": [[u, v] of R, [u, v] of G, [u, v] of B]}
+                                      # (an entry null: that landmark was not found)
+  source: null             # camera frames (the detector runs here): sitl:HOST:PORT (the simulator's
+                           # stream), frames:FOLDER (image files + frames.csv time_usec,file on the
+                           # autopilot's IMU clock), or an OpenCV VideoCapture device/file/stream
+                           # (/dev/video0, 0, rtsp://..., video.mp4); null: detections only
+  latency_s: 0.05          # capture to arrival of a VideoCapture frame (the others carry their time)
   calibration: null        # OpenCV calibration file (cv2.FileStorage); null: the shipped default
   landmarks: null          # landmarks.yaml (touchdown-frame NED); null: the shipped default
   mount: {rpy_deg: [0.0, -2.0, 0.0], r_cb_b_m: [0.5, 0.0, 0.1]}
@@ -32,7 +41,11 @@ filter:
                            # measurements 6 once the fixes end, referred to the last fix's height;
                            # with 5 from alignment on, referred to the height there
 output:
-  rate_hz: 30              # VISION_POSITION_ESTIMATE + VISION_SPEED_ESTIMATE while fusing
+  rate_hz: 30              # output instants per second of the autopilot's IMU time, while fusing
+  mode: fused              # fused: the SINS+filter solution at rate_hz | camera: each accepted fix
+                           # alone, stamped at its capture (no VISION_SPEED_ESTIMATE)
+  messages: [VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE]   # at each instant; also ODOMETRY,
+                           # ATT_POS_MOCAP, GPS_INPUT, LANDING_TARGET (docs/service.md: who reads which)
   frame: ekf_origin        # NED about the autopilot's EKF origin (GPS_GLOBAL_ORIGIN) | touchdown
   shadow: false            # true: compute and log, send no vision (first flights)
   pos_sd_limit_m: 10.0     # no output while the position sigma is larger
@@ -42,8 +55,15 @@ output:
   min_fixes: 5             # accepted fixes before the first output
   max_rejected_streak: 5   # no output after this many rejected fixes in a row
   coast_limit_s: 5.0       # no output this long after the last accepted fix
+  decision_height_m: 30.0  # an output stop below this height above the touchdown point is said to
+                           # be final: the landing continues without vision
 service:
   state_dir: /var/lib/companion   # the persisted reset_counter (relative: to this file's folder)
   log_interval_s: 10.0     # counters to the log
   status_socket: /run/companion/status.sock  # Unix socket `companion status` reads (relative: to
                                              # this file's folder; systemd: RuntimeDirectory=companion)
+recording:                 # every session: calls into the core, events, a tlog (companion replay/analyze)
+  dir: /var/log/companion  # null: off (relative: to this file's folder; systemd: LogsDirectory=)
+  max_part_mb: 64          # parts rotate at this size
+  max_total_mb: 2048       # the oldest sessions are deleted beyond this
+  frames_every: 0          # keep every Nth camera frame as JPEG in the session (0: none)

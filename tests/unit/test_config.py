@@ -199,11 +199,45 @@ def test_service_new_keys_defaults_and_relative_paths(tmp_path):
     (f"service: {{status_socket: /{'x' * 120}.sock}}\n", "service.status_socket"),
     ("filter: {baro_aiding: 1}\n", "filter.baro_aiding"),
     ("service: {status_sock: a}\n", "service.status_sock"),
+    ("output: {messages: [VISION_POSITION_ESTIMATE, GPS_RAW_INT]}\n", "output.messages"),
+    ("output: {messages: []}\n", "output.messages"),
+    ("output: {mode: raw}\n", "output.mode"),
+    ("output: {decision_height_m: -1}\n", "output.decision_height_m"),
+    ("camera: {source: 'frames:no-such-folder'}\n", "camera.source"),
+    ("camera: {source: 'sitl:localhost:0'}\n", "camera.source"),
+    ("camera: {latency_s: -0.1}\n", "camera.latency_s"),
+    ("recording: {dir: 3}\n", "recording.dir"),
+    ("recording: {dir: rec, max_part_mb: 0}\n", "recording.max_part_mb"),
+    ("recording: {dir: rec, frames_every: 2.5}\n", "recording.frames_every"),
+    ("recording: {folder: rec}\n", "recording.folder"),
 ])
 def test_service_new_keys_refused_with_the_key(tmp_path, extra, key):
     with pytest.raises(ConfigError) as exc:
         config.load_service(write(tmp_path, "c.yaml", SERVICE + extra))
     assert exc.value.key == key and "c.yaml" in str(exc.value)
+
+
+def test_service_outputs_recording_signing_and_camera_source(tmp_path):
+    key = tmp_path / "k.key"
+    key.write_text("a" * 64 + "\n")
+    key.chmod(0o600)
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "frames.csv").write_text("time_usec,file\n")
+    s = config.load_service(write(tmp_path, "c.yaml", SERVICE.replace(
+        "mavlink: {", "mavlink: {signing_key: k.key, ") + "output: {mode: camera, messages: [ODOMETRY]}\n"
+        "camera: {source: frames:frames}\nrecording: {dir: rec, frames_every: 3}\n"))
+    assert s.settings.signing_key == bytes.fromhex("a" * 64)
+    assert (s.settings.output_mode, s.settings.messages) == ("camera", ("ODOMETRY",))
+    assert s.camera_source == "frames:frames"
+    assert s.recording == config.Recording((tmp_path / "rec").resolve(), 64.0, 2048.0, 3)
+    key.chmod(0o644)  # a secret others can read is refused, naming the config key and the key file
+    with pytest.raises(ConfigError) as exc:
+        config.load_service(tmp_path / "c.yaml")
+    assert exc.value.key == "mavlink.signing_key" and "k.key" in str(exc.value)
+    key.unlink()
+    with pytest.raises(ConfigError, match="cannot be read") as exc:
+        config.load_service(tmp_path / "c.yaml")
+    assert exc.value.key == "mavlink.signing_key"
 
 
 def test_service_serial_baud_must_be_a_standard_speed(tmp_path):
