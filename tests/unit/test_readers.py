@@ -40,9 +40,9 @@ DF_FORMATS = {
     "XKF1": (24, "QBcccfff", "TimeUS,C,Roll,Pitch,Yaw,VN,VE,VD"),
     "MODE": (25, "QMBB", "TimeUS,Mode,ModeNum,Rsn"),
     "ARM": (26, "QBIB", "TimeUS,ArmState,ArmChecks,Method"),
-    "GPS": (27, "QBBB", "TimeUS,I,Status,NSats"),
+    "GPS": (27, "QBBIHB", "TimeUS,I,Status,GMS,GWk,NSats"),  # DFReader reads GMS/GWk
 }
-_DF_STRUCT = {"Q": "Q", "B": "B", "f": "f", "c": "h", "C": "H", "L": "i", "M": "b", "I": "I",
+_DF_STRUCT = {"Q": "Q", "B": "B", "f": "f", "c": "h", "C": "H", "L": "i", "M": "b", "I": "I", "H": "H",
               "Z": "64s"}
 _DF_SCALE = {"c": 100.0, "C": 100.0, "L": 1e7}
 
@@ -104,7 +104,7 @@ def stationary_records(*, duration_s=30.0, rate_hz=200.0, imt=False, t0_us=5_000
             recs.append(df_record("XKF1", t_us, 1, 0.0, 0.0, 0.0, 9.0, 9.0, 9.0))  # core 1
             recs.append(df_record("POS", t_us, STATION["lat_deg"], STATION["lon_deg"],
                                   STATION["h_m"], 0.0, 0.0))
-            recs.append(df_record("GPS", t_us, 0, 3, 12))
+            recs.append(df_record("GPS", t_us, 0, 3, 0, 0, 12))
         if k == int(rate_hz):
             recs.append(df_record("ARM", t_us, 1, 0, 0))
         if k == int(2 * rate_hz):
@@ -127,6 +127,7 @@ def test_dataflash_imu_solution_modes_as_written(stationary_bin):
     path, recs, omega, f = stationary_bin
     log = readers.read_log(path)
     assert log.format == "DataFlash" and log.truncated is None
+    assert log.notes == ()  # DFReader found nothing odd to say
     imu = log.imu
     # instance 0 only, at 200 Hz, t from the first TimeUS; float32 in the file: 1e-7 relative
     assert not imu.increments and imu.source == "IMU[0]"
