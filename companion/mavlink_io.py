@@ -288,8 +288,8 @@ class Codec:
 
     ``bad_data``
         garbage bytes, bad CRCs, wrong lengths, bad flags (one count per bad stretch or frame).
-        After a bad frame the parser resumes one byte after its start, so a valid frame that a
-        false start had swallowed is still decoded.
+        After a bad frame (and a wrongly signed one) the parser resumes at the next start marker
+        inside it, so a valid frame that a false start had swallowed is still decoded.
     ``unknown_dropped``
         frames with a message id this dialect does not know: their CRC cannot be checked (its
         seed is per message), so they are not passed on, and parsing resumes inside them too.
@@ -396,11 +396,15 @@ class Codec:
             self.bad_data += 1
             return None
 
-    def _resume_inside(self, frame):
-        """Put a refused frame's bytes after its first back in front of the parser, so that a
-        real frame a false start had swallowed is found."""
-        parser = self._parser
-        parser.buf[parser.buf_index:parser.buf_index] = bytes(frame[1:])
+    def _resume_inside(self, frame, start=1):
+        """Put a refused frame's bytes back in front of the parser from its first start marker at
+        or after ``start``, so that a real frame a false start had swallowed is found (the bytes
+        before that marker cannot start a frame: they are part of what was counted)."""
+        for i in range(start, len(frame)):
+            if frame[i] in (mavlink.PROTOCOL_MARKER_V2, mavlink.PROTOCOL_MARKER_V1):
+                parser = self._parser
+                parser.buf[parser.buf_index:parser.buf_index] = bytes(frame[i:])
+                return
 
     def _accept(self, msg):
         kind = msg.get_type()
@@ -428,6 +432,9 @@ class Codec:
         digest = hashlib.sha256(self._key + bytes(buf[:-6])).digest()[:6]
         if not hmac.compare_digest(digest, bytes(buf[-6:])):
             self.bad_signature_dropped += 1
+            # a frame cut short borrows the next frame's first bytes; the CRC then passes one
+            # time in 256 when the cut is inside it, the signature never: rescan, as after bad data
+            self._resume_inside(buf)
             return False
         link_id = buf[-_SIGNATURE_LEN]
         timestamp = int.from_bytes(buf[-12:-6], "little")
