@@ -121,7 +121,8 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
     if run is not None:
         end = ins.drift_table(run.drift)[-1]
         lines.append(f"free-inertial from t = {run.init.t:.3f} s: after {end[0]:.1f} s "
-                     f"{end[1]:.2f} m horizontal, {end[2]:.2f} m height, yaw {end[6]:.2f} deg")
+                     f"{_fmt(end[1])} m horizontal, {_fmt(end[2])} m height, yaw {_fmt(end[6])} "
+                     "deg")
     else:
         lines.append(f"no free-inertial run: {why_not}")
     return Report(report, tuple(figures), log.truncated, tuple(lines))
