@@ -22,10 +22,10 @@ ULog       PX4 ``.ulg``, decoded by pyulog. t = timestamp - the header's timesta
            each mean held over the whole interval from the previous record (so a dropped record
            is bridged by its successor's mean; without drops this is the logged integral).
            Solution: ``vehicle_global_position`` lat/lon (deg) and alt_ellipsoid (m,
-           **ellipsoidal**) where logged, else alt (**MSL**); without it,
-           ``vehicle_local_position`` x/y/z about ref_lat/ref_lon/ref_alt (MSL) where
-           xy_global; velocity ``vehicle_local_position`` vx/vy/vz (NED) where v_xy_valid and
-           v_z_valid; attitude ``vehicle_attitude`` q (FRD -> NED, scalar first: our q_nb).
+           **ellipsoidal**) where logged, else alt (**MSL**) - PX4 publishes it whenever its
+           EKF has a global origin, so a log without it has no global position (a bench log);
+           velocity ``vehicle_local_position`` vx/vy/vz (NED) where v_xy_valid and v_z_valid;
+           attitude ``vehicle_attitude`` q (FRD -> NED, scalar first: our q_nb).
            Modes ``vehicle_status`` nav_state/arming_state; GNSS ``vehicle_gps_position``.
 tlog       MAVLink telemetry log (8-byte big-endian receive time in us, then one MAVLink 1 or 2
            packet). Only the autopilot's messages (first HEARTBEAT whose autopilot is not
@@ -68,7 +68,6 @@ import tempfile
 
 import numpy as np
 
-from companion import earth
 from companion.errors import InputFileError
 from companion.strapdown import NavState
 
@@ -209,6 +208,11 @@ def sniff(data):
 
 def _bad(path, offset, problem):
     return InputFileError(path, f"at byte {offset}: {problem}")
+
+
+def _no_field(path, what, exc):
+    return InputFileError(path, f"the {what} have no field {exc}: a layout this reader does "
+                                "not know")
 
 
 def _end(path, data, offset, problem, step):
@@ -362,14 +366,17 @@ def read_dataflash(path, data):
             if kind == "MODE" and mode_names is None:
                 mode_names = mavutil.mode_mapping_bynumber(reader.mav_type) or {}
             rows[kind].append(d)
-    t0 = min((r[0]["TimeUS"] for r in rows.values() if r), default=0)
+    t0 = min((r[0].get("TimeUS", math.inf) for r in rows.values() if r), default=0)
 
     def col(kind, *names):
-        return np.array([[r[n] for n in names] for r in rows[kind]], dtype=float).reshape(
-            len(rows[kind]), len(names))
+        try:
+            return np.array([[r[n] for n in names] for r in rows[kind]], dtype=float).reshape(
+                len(rows[kind]), len(names))
+        except KeyError as exc:
+            raise _no_field(path, f"{kind} records", exc) from None
 
     def times(kind):
-        return (np.array([r["TimeUS"] for r in rows[kind]], dtype=float) - t0) * 1e-6
+        return (col(kind, "TimeUS")[:, 0] - t0) * 1e-6
 
     if len(rows["IMT"]) >= 2:
         t = times("IMT")
@@ -389,10 +396,10 @@ def read_dataflash(path, data):
     att = _track(times("ATT"), _q_from_rpy(np.radians(col("ATT", "Roll", "Pitch", "Yaw"))),
                  "ATT Roll/Pitch/Yaw")
     # the arming state at each MODE record: the last ARM record before it
-    arm_t, arm_state = times("ARM"), [bool(r["ArmState"]) for r in rows["ARM"]]
+    arm_t, arm_state = times("ARM"), col("ARM", "ArmState")[:, 0] != 0
     mode_t = times("MODE")
     armed = [arm_state[i - 1] if (i := bisect.bisect_right(arm_t, t)) else False for t in mode_t]
-    names = [mode_names.get(r["ModeNum"], f"Mode({r['ModeNum']})") for r in rows["MODE"]]
+    names = [mode_names.get(int(n), f"Mode({int(n)})") for n in col("MODE", "ModeNum")[:, 0]]
     gps = _track(times("GPS"), col("GPS", "Status", "NSats"), "GPS Status/NSats") \
         if rows["GPS"] else None
     return AutopilotLog(path, "DataFlash", imu, Solution(pos, "msl", vel, att),
@@ -466,11 +473,14 @@ def read_ulog(path, data):
     fields = {name: {f[2]: f[0] for f in fmt.fields} for name, fmt in ulog.message_formats.items()}
     t0 = ulog.start_timestamp
 
-    def times(topic):
-        return (topics[topic]["timestamp"].astype(float) - t0) * 1e-6
-
     def col(topic, *names):
-        return np.column_stack([topics[topic][n].astype(float) for n in names])
+        try:
+            return np.column_stack([topics[topic][n].astype(float) for n in names])
+        except KeyError as exc:
+            raise _no_field(path, f"topic {topic}", exc) from None
+
+    def times(topic):
+        return (col(topic, "timestamp")[:, 0] - t0) * 1e-6
 
     if "sensor_combined" not in topics:
         raise InputFileError(path, "no IMU in the log (no sensor_combined topic)")
@@ -481,8 +491,8 @@ def read_ulog(path, data):
         t, col("sensor_combined", "gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"),
         col("sensor_combined", "accelerometer_m_s2[0]", "accelerometer_m_s2[1]",
             "accelerometer_m_s2[2]"),
-        topics["sensor_combined"]["gyro_integral_dt"] * scale,
-        topics["sensor_combined"]["accelerometer_integral_dt"] * scale)
+        col("sensor_combined", "gyro_integral_dt")[:, 0] * scale,
+        col("sensor_combined", "accelerometer_integral_dt")[:, 0] * scale)
     imu = _imu_or_fail(path, t, dtheta, dv, True, "sensor_combined", "")
     dropped = int(np.sum(np.diff(t) > 1.5 * np.median(np.diff(t)))) if len(t) > 2 else 0
     if dropped:
@@ -496,26 +506,15 @@ def read_ulog(path, data):
         gp = topics["vehicle_global_position"]
         ellipsoidal = "alt_ellipsoid" in gp
         height = "ellipsoidal" if ellipsoidal else "msl"
-        alt = gp["alt_ellipsoid" if ellipsoidal else "alt"].astype(float)
+        alt = col("vehicle_global_position", "alt_ellipsoid" if ellipsoidal else "alt")
         pos = _track(times("vehicle_global_position"),
                      np.column_stack([np.radians(col("vehicle_global_position", "lat", "lon")),
                                       alt]),
                      f"vehicle_global_position lat/lon/{'alt_ellipsoid' if ellipsoidal else 'alt'}")
     vel = None
     if "vehicle_local_position" in topics:
-        lp = topics["vehicle_local_position"]
         tl = times("vehicle_local_position")
-        flags = {k: lp[k].astype(bool) if k in lp else np.zeros(len(tl), dtype=bool)
-                 for k in ("xy_valid", "z_valid", "xy_global", "z_global", "v_xy_valid", "v_z_valid")}
-        if pos is None:
-            ok = flags["xy_valid"] & flags["z_valid"] & flags["xy_global"] & flags["z_global"]
-            if ok.any():
-                lla = np.array([earth.lla_from_ned(
-                    r, (math.radians(la), math.radians(lo), alt)) for r, la, lo, alt in zip(
-                    col("vehicle_local_position", "x", "y", "z")[ok], lp["ref_lat"][ok],
-                    lp["ref_lon"][ok], lp["ref_alt"][ok], strict=True)])
-                pos = _track(tl[ok], lla, "vehicle_local_position x/y/z about ref_lat/lon/alt")
-        ok = flags["v_xy_valid"] & flags["v_z_valid"]
+        ok = np.all(col("vehicle_local_position", "v_xy_valid", "v_z_valid") != 0, axis=1)
         vel = _track(tl[ok], col("vehicle_local_position", "vx", "vy", "vz")[ok],
                      "vehicle_local_position vx/vy/vz")
     att = _track(times("vehicle_attitude"),
@@ -523,10 +522,10 @@ def read_ulog(path, data):
         if "vehicle_attitude" in topics else None
     modes = ()
     if "vehicle_status" in topics:
-        vs = topics["vehicle_status"]
+        states = col("vehicle_status", "nav_state", "arming_state")
         modes = _mode_changes(times("vehicle_status"),
                               [_PX4_NAV_STATES.get(int(s), f"nav_state {int(s)}")
-                               for s in vs["nav_state"]], vs["arming_state"] == _PX4_ARMED)
+                               for s in states[:, 0]], states[:, 1] == _PX4_ARMED)
     gps = None
     if "vehicle_gps_position" in topics:
         gps = _track(times("vehicle_gps_position"),
@@ -673,11 +672,13 @@ _FLU_TO_FRD = np.array([1.0, -1.0, -1.0])
 
 def ansfl_partner(path):
     """The ground-truth file of an ansfl IMU file: ``*_xsens-imu<n>_120hz.csv`` ->
-    ``*_gt_rtk_10hz.csv``, the dataset's own ``IMU_<n>.csv`` -> ``GTExtended.csv``."""
+    ``*_gt_rtk_10hz.csv``, the dataset's own ``IMU_<n>.csv`` -> ``GTExtended.csv``; None for
+    another name."""
     folder, name = os.path.split(path)
     if re.fullmatch(r"IMU_\d+\.csv", name):
         return os.path.join(folder, "GTExtended.csv")
-    return os.path.join(folder, re.sub(r"_xsens-imu\d+_120hz\.csv$", "_gt_rtk_10hz.csv", name))
+    gt, n = re.subn(r"_xsens-imu\d+_120hz\.csv$", "_gt_rtk_10hz.csv", name)
+    return os.path.join(folder, gt) if n else None
 
 
 def _read_csv(path, data, header):
@@ -720,6 +721,10 @@ def read_ansfl(path, data):
         raise _bad(path, 0, f"not an ansfl IMU file: expected the header '{_ANSFL_IMU_HEADER}'")
     imu_rows, truncated = _read_csv(path, data, _ANSFL_IMU_HEADER)
     gt_path = ansfl_partner(path)
+    if gt_path is None:
+        raise InputFileError(path, "an ansfl IMU file is found with its ground truth by its name: "
+                                   "*_xsens-imu<n>_120hz.csv with *_gt_rtk_10hz.csv, or IMU_<n>.csv "
+                                   "with GTExtended.csv")
     try:
         with open(gt_path, "rb") as f:
             gt_data = f.read()

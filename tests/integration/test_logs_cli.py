@@ -202,6 +202,69 @@ def test_sitl_ulog_starts_on_the_autopilots_solution():
     assert result.summary.rows_integrated == 1250 and result.summary.rows_skipped == 0
 
 
+def test_start_needs_the_autopilots_solution_there():
+    import dataclasses
+
+    log = readers.read_log(SITL_ULOG)
+    sol = log.solution
+
+    def with_solution(**tracks):
+        return dataclasses.replace(log, solution=dataclasses.replace(sol, **tracks))
+
+    cases = [
+        (with_solution(attitude=None), 12.0, "no attitude of the autopilot in the log"),
+        (log, 5.0, "no position of the autopilot at t = 5.0"),  # before the EKF's origin (9.7 s)
+        (with_solution(velocity=None), 12.0, "no velocity of the autopilot at t = 12.0"),
+        (log, -5.0, "--start -5 s is outside the IMU"),
+        (log, 40.0, "--start 40 s is outside the IMU"),
+    ]
+    for bad_log, start, needle in cases:
+        with pytest.raises(ins.InputFileError, match=needle):
+            ins.run_log(bad_log, start, duration=1.0)
+    short = with_solution(attitude=dataclasses.replace(sol.attitude, t=sol.attitude.t[:2],
+                                                       values=sol.attitude.values[:2]))
+    with pytest.raises(ins.InputFileError, match="no attitude of the autopilot at t = 12.0"):
+        ins.run_log(short, 12.0, duration=1.0)
+    # from --origin the position is ours to give: not compared with the autopilot's
+    moved = ins.run_log(log, 12.0, duration=1.0, origin=(10.0, 20.0, 30.0))
+    assert moved.lla[0].tolist() == [math.radians(10.0), math.radians(20.0), 30.0]
+    assert np.isnan(moved.drift.dr_n).all() and np.isfinite(moved.drift.dv_n).all()
+
+
+def test_outputs_that_cannot_be(tmp_path, capsys):
+    log = readers.read_log(SITL_ULOG)
+    with pytest.raises(ins.OutputFileError, match="is the input file"):
+        ins.run_log_file(log, SITL_ULOG, 12.0)
+    with pytest.raises(ValueError, match="free' or 'hold'"):
+        ins.run_log_file(log, tmp_path / "nav.csv", 12.0, vertical="aided")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert companion_main.main(["analyze", str(SITL_ULOG), "--out", str(blocker / "r")]) == 2
+    assert "cannot create" in capsys.readouterr().err
+    assert companion_main.main(["analyze", str(tmp_path / "nothing.bin"), "--out", "r"]) == 2
+    assert "nothing.bin: no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        companion_main.main(["ins", "--log", "x.bin", "--start", "nan", "--out", "n.csv"])
+    assert exc.value.code == 2
+
+
+def test_analyze_without_a_run_or_modes(tmp_path, capsys):
+    """The ansfl pair has no modes: no modes figure; a 1-Hz IMU: the report says why no drift."""
+    out = tmp_path / "ansfl"
+    assert companion_main.main(["analyze", str(ANSFL_IMU), "--out", str(out), "--duration", "2"]) == 0
+    text = (out / "report.md").read_text()
+    assert "The log has no modes." in text and not (out / "modes.png").exists()
+    assert "| 1.0 |" in text and (out / "drift.png").exists()
+    slow = tmp_path / "slow.bin"
+    recs, _, _ = stationary_records(duration_s=0.0)
+    write_dataflash(slow, recs + [df_record("IMU", 5_000_000 + k * 1_000_000, 0, 0, 0, 0, 0, 0,
+                                            -9.8) for k in range(1, 5)])
+    assert companion_main.main(["analyze", str(slow), "--out", str(tmp_path / "slow")]) == 0
+    text = (tmp_path / "slow" / "report.md").read_text()
+    assert "Not computed: the IMU (IMU[0]) comes at 1.00 Hz" in text
+    assert "no free-inertial run" in capsys.readouterr().err
+
+
 # -- our SINS against the real RTK ground truth -------------------------------------------------
 
 # Horizontal free-inertial error budget after t seconds (Groves 2nd ed. sec. 14.2.6, the

@@ -41,6 +41,8 @@ DF_FORMATS = {
     "MODE": (25, "QMBB", "TimeUS,Mode,ModeNum,Rsn"),
     "ARM": (26, "QBIB", "TimeUS,ArmState,ArmChecks,Method"),
     "GPS": (27, "QBBIHB", "TimeUS,I,Status,GMS,GWk,NSats"),  # DFReader reads GMS/GWk
+    "NKF1": (28, "Qcccfff", "TimeUS,Roll,Pitch,Yaw,VN,VE,VD"),  # EKF2, no core field
+    "ATTX": (29, "Qcc", "TimeUS,DesRoll,Roll"),  # a layout without Pitch/Yaw, named ATT below
 }
 _DF_STRUCT = {"Q": "Q", "B": "B", "f": "f", "c": "h", "C": "H", "L": "i", "M": "b", "I": "I", "H": "H",
               "Z": "64s"}
@@ -209,6 +211,42 @@ def test_dataflash_undefined_type_and_wrong_start(tmp_path):
         readers.read_log(path)
 
 
+def test_dataflash_ekf2_velocity_missing_imu_and_unknown_layouts(tmp_path):
+    fmts = df_fmt_records()
+    base = fmts + [df_record("ATT", 1000, 0, 1, 0, 2, 0, 3), df_record("ATT", 2000, 0, 1, 0, 2, 0, 3),
+                   df_record("POS", 1000, 47.0, 8.0, 400.0, 0, 0),
+                   df_record("POS", 2000, 47.0, 8.0, 400.0, 0, 0)]
+    path = tmp_path / "x.bin"
+    write_dataflash(path, base)
+    with pytest.raises(InputFileError, match="no IMU in the log"):
+        readers.read_log(path)
+    imu = [df_record("IMU", 1000 + 5000 * k, 0, 0, 0, 0, 0, 0, -9.8) for k in range(3)]
+    write_dataflash(path, base + imu + [df_record("NKF1", 1000, 1, 2, 3, 4.0, 5.0, 6.0),
+                                        df_record("NKF1", 2000, 1, 2, 3, 4.0, 5.0, 6.0)])
+    vel = readers.read_log(path).solution.velocity
+    assert vel.source == "NKF1 VN/VE/VD" and vel.values[0].tolist() == [4.0, 5.0, 6.0]
+    # an ATT without Pitch and Yaw: a layout we do not read, said so
+    type_id, fmt, cols = DF_FORMATS["ATTX"]
+    att_fmt = b"\xa3\x95\x80" + struct.pack("<BB4s16s64s", DF_FORMATS["ATT"][0], 3 + 12, b"ATT",
+                                            fmt.encode(), cols.encode())
+    odd = [r for r in fmts if r[3:5] != bytes([DF_FORMATS["ATT"][0], 3 + 20])] + [att_fmt]
+    rec = b"\xa3\x95" + bytes([DF_FORMATS["ATT"][0]]) + struct.pack("<Qhh", 1000, 0, 100)
+    write_dataflash(path, odd + imu + [rec, rec])
+    with pytest.raises(InputFileError, match="the ATT records have no field 'Pitch'"):
+        readers.read_log(path)
+    # an FMT record declaring a length shorter than a header
+    bad_fmt = b"\xa3\x95\x80" + struct.pack("<BB4s16s64s", 77, 2, b"BAD", b"", b"")
+    write_dataflash(path, fmts + [bad_fmt] + imu * 3)
+    with pytest.raises(InputFileError, match="an FMT record with length 2"):
+        readers.read_log(path)
+
+
+def test_track_keeps_increasing_finite_samples_only():
+    tr = readers._track([0.0, 1.0, 1.0, 0.5, 2.0, 3.0], [[0], [1], [9], [9], [np.nan], [3]], "x")
+    assert tr.t.tolist() == [0.0, 1.0, 3.0] and tr.values[:, 0].tolist() == [0.0, 1.0, 3.0]
+    assert readers._track([0.0], [[1.0]], "x") is None
+
+
 # -- ULog ---------------------------------------------------------------------------------------
 
 def test_ulog_sitl_increments_are_the_logged_means_times_the_interval():
@@ -278,6 +316,28 @@ def test_ulog_cut_and_corrupt(tmp_path):
         readers.read_log(path)
     path.write_bytes(data[:10])
     with pytest.raises(InputFileError, match="at byte 0: not a ULog"):
+        readers.read_log(path)
+
+
+def test_ulog_unsubscribed_data_no_imu_and_incompatible_flags(tmp_path):
+    data = SITL_ULOG.read_bytes()
+    ofs = 16
+    while data[ofs + 2] != ord("D"):
+        ofs = readers._ulog_step(data, ofs)
+    definitions_end = 16
+    while data[definitions_end + 2] != ord("A"):
+        definitions_end = readers._ulog_step(data, definitions_end)
+    path = tmp_path / "x.ulg"
+    path.write_bytes(data[:ofs + 3] + b"\xff\x7f" + data[ofs + 5:])
+    with pytest.raises(InputFileError, match=rf"at byte {ofs}: data for message id 32767, never "
+                                             "subscribed.*corrupt"):
+        readers.read_log(path)
+    path.write_bytes(data[:definitions_end])  # formats and info, no data
+    with pytest.raises(InputFileError, match="no IMU in the log .no sensor_combined topic"):
+        readers.read_log(path)
+    assert data[18] == ord("B")  # the flag bits: compat[8], incompat[8], appended offsets
+    path.write_bytes(data[:27] + b"\x02" + data[28:])
+    with pytest.raises(InputFileError, match="at byte 16: pyulog cannot read it: Unknown incompat"):
         readers.read_log(path)
 
 
@@ -373,6 +433,31 @@ def test_tlog_cut_and_crc(tmp_path, rng):
         readers.read_log(path)
 
 
+def test_tlog_not_a_tlog_no_imu_and_refused_samples(tmp_path):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    path = tmp_path / "x.tlog"
+    path.write_bytes(b"\x00" * 8 + b"\x42" + bytes(40))
+    with pytest.raises(InputFileError, match="at byte 0: not a tlog: no MAVLink packet start"):
+        readers.read_log(path)
+    ap = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    beat = struct.pack(">Q", 10**15) + ap.heartbeat_encode(2, 3, 1, 5, 4, 3).pack(ap)
+    spoiled = bytearray(beat)
+    spoiled[-3] ^= 0xFF
+    path.write_bytes(bytes(spoiled) + beat)
+    with pytest.raises(InputFileError, match="at byte 0: not a tlog: invalid MAVLink CRC"):
+        readers.read_log(path)
+    path.write_bytes(beat * 3)
+    with pytest.raises(InputFileError, match="no IMU in the log .no HIGHRES_IMU"):
+        readers.read_log(path)
+    imu = [struct.pack(">Q", 10**15 + k) + ap.highres_imu_encode(
+        1000 * k, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F if k != 2 else 0x07).pack(ap)
+        for k in range(5)]
+    path.write_bytes(beat + b"".join(imu))
+    log = readers.read_log(path)
+    assert len(log.imu.t) == 4 and "HIGHRES_IMU: refused 1 incomplete_sample" in log.notes
+
+
 @pytest.mark.skipif(not REAL_TLOG.exists(), reason="../shared is absent (the tlog has no licence "
                                                    "and is not copied into the project)")
 def test_real_ardupilot_tlog():
@@ -432,11 +517,20 @@ def test_ansfl_partner_cut_and_bad_lines(tmp_path):
     with pytest.raises(InputFileError, match="ground-truth file of an ansfl pair: give its IMU"):
         readers.read_log(tmp_path / "x_gt_rtk_10hz.csv")
     assert readers.ansfl_partner(os.path.join("d", "IMU_3.csv")) == os.path.join("d", "GTExtended.csv")
+    other = tmp_path / "imu.csv"
+    other.write_bytes(data)
+    with pytest.raises(InputFileError, match="is found with its ground truth by its name"):
+        readers.read_log(other)
+    imu.write_bytes(data)
+    gt = ANSFL_GT.read_bytes()
+    (tmp_path / "x_gt_rtk_10hz.csv").write_bytes(gt[:-30])  # the last line cut
+    with pytest.raises(InputFileError, match=r"x_gt_rtk_10hz.csv: at byte \d+: line 240 cut"):
+        readers.read_log(imu)
 
 
 # -- common -------------------------------------------------------------------------------------
 
-def test_empty_unknown_and_folder(tmp_path):
+def test_empty_unknown_and_folder(tmp_path, rng):
     for name in ("a.bin", "a.ulg", "a.tlog", "a.csv", "a.dat"):
         (tmp_path / name).write_bytes(b"")
         with pytest.raises(InputFileError, match="at byte 0: empty file"):
@@ -451,6 +545,14 @@ def test_empty_unknown_and_folder(tmp_path):
     # without a known extension the first bytes decide
     (tmp_path / "sitl.log").write_bytes(SITL_ULOG.read_bytes()[:200_000])
     assert readers.read_log(tmp_path / "sitl.log").format == "ULog"
+    recs, _, _ = stationary_records(duration_s=0.1)
+    write_dataflash(tmp_path / "df.log", recs)
+    assert readers.read_log(tmp_path / "df.log").format == "DataFlash"
+    write_tlog(tmp_path / "t.log", rng, n_imu=5)
+    assert readers.read_log(tmp_path / "t.log").format == "tlog"
+    (tmp_path / "a_xsens-imu1_120hz.txt").write_bytes(ANSFL_IMU.read_bytes()[:3000])
+    with pytest.raises(InputFileError, match="is found with its ground truth by its name"):
+        readers.read_log(tmp_path / "a_xsens-imu1_120hz.txt")  # read as ansfl, named otherwise
 
 
 def test_track_and_solution_interpolate():
