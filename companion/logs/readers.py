@@ -215,11 +215,14 @@ def _no_field(path, what, exc):
                                 "not know")
 
 
-def _end(path, data, offset, problem, step):
+def _end(path, data, offset, problem, step, marker, lead):
     """Where reading stopped before the end: a Truncation when no good record follows (a cut
     or a garbage tail), else InputFileError (corruption inside the file). step(data, pos) is
-    the format's next-record offset from a record at pos, or None."""
-    for pos in range(offset + 1, len(data)):
+    the format's next-record offset from a record at pos, or None; a record can only start
+    ``lead`` bytes before a match of the regex ``marker`` (searched in C: a tail of megabytes
+    of padding is passed over quickly)."""
+    for match in marker.finditer(data, offset + 1 + lead):
+        pos = match.start() - lead
         nxt = step(data, pos)
         # three whole records in a row: garbage imitates one now and then, not three
         nxt = step(data, nxt) if nxt is not None and nxt < len(data) else None
@@ -287,6 +290,7 @@ def _imu_or_fail(path, t, gyro, accel, increments, source, what):
 # -- DataFlash ----------------------------------------------------------------------------------
 
 _DF_FMT_HEADER = b"\xa3\x95\x80"
+_DF_MARKER = re.compile(b"\xa3\x95")
 _DF_FMT_LEN = 89
 
 
@@ -328,7 +332,7 @@ def _scan_dataflash(path, data):
         return ofs, None
     if ofs == 0:
         raise _bad(path, 0, f"not a DataFlash log: {problem}")
-    return ofs, _end(path, data, ofs, problem, _df_step(lengths))
+    return ofs, _end(path, data, ofs, problem, _df_step(lengths), _DF_MARKER, 0)
 
 
 def read_dataflash(path, data):
@@ -410,6 +414,7 @@ def read_dataflash(path, data):
 
 _ULOG_MAGIC = b"ULog\x01\x12\x35"
 _ULOG_TYPES = frozenset(b"BFIMPQARDLCSO")
+_ULOG_MARKER = re.compile(b"[BFIMPQARDLCSO]")
 _ULOG_TOPICS = ["sensor_combined", "vehicle_attitude", "vehicle_global_position",
                 "vehicle_local_position", "vehicle_status", "vehicle_gps_position"]
 # PX4 vehicle_status.nav_state values that have kept their meaning since 2016
@@ -452,7 +457,7 @@ def _scan_ulog(path, data):
         ofs += 3 + n
     else:
         return ofs, None
-    return ofs, _end(path, data, ofs, problem, _ulog_step)
+    return ofs, _end(path, data, ofs, problem, _ulog_step, _ULOG_MARKER, 2)
 
 
 def read_ulog(path, data):
@@ -538,6 +543,7 @@ def read_ulog(path, data):
 # -- tlog ---------------------------------------------------------------------------------------
 
 _MAV1, _MAV2 = 0xFE, 0xFD
+_TLOG_MARKER = re.compile(b"[\xfd\xfe]")
 _MAV_AUTOPILOT_INVALID = 8
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 
@@ -582,7 +588,7 @@ def read_tlog(path, data):
                 problem = f"a record cut after {size - ofs} bytes"
             if ofs == 0:
                 raise _bad(path, 0, f"not a tlog: {problem}")
-            truncated = _end(path, data, ofs, problem, _tlog_record_end)
+            truncated = _end(path, data, ofs, problem, _tlog_record_end, _TLOG_MARKER, 8)
             break
         v2 = data[ofs + 8] == _MAV2
         msgid = (int.from_bytes(data[ofs + 15:ofs + 18], "little") if v2 else data[ofs + 13])
@@ -592,7 +598,7 @@ def read_tlog(path, data):
             except mavlink.MAVError as exc:
                 if ofs == 0:
                     raise _bad(path, 0, f"not a tlog: {exc}") from None
-                truncated = _end(path, data, ofs, str(exc), _tlog_record_end)
+                truncated = _end(path, data, ofs, str(exc), _tlog_record_end, _TLOG_MARKER, 8)
                 break
             msgs.append((int.from_bytes(data[ofs:ofs + 8], "big") * 1e-6, msg))
         ofs = end
