@@ -48,14 +48,21 @@ def build_parser():
                       help="approach profile (default: fixed-wing for plane, paper for copter)")
     land.add_argument("--scenario", default="consumer-mems",
                       help="IMU scenario: mems, fog, consumer-mems or a YAML file (default: %(default)s)")
-    land.add_argument("--camera", choices=("detections",), default="detections",
-                      help="what the camera sends (rendered images over TCP are not available yet)")
+    land.add_argument("--camera", choices=("images", "detections"), default="detections",
+                      help="rendered frames over TCP (the daemon's camera.source 'sitl:HOST:PORT'), or "
+                           "the detector's centroids over UDP (default: %(default)s)")
+    land.add_argument("--record", default=None, metavar="DIR",
+                      help="the daemon records its session in DIR (the config's recording.dir); kept")
+    land.add_argument("--router", choices=("mavproxy",), default=None,
+                      help="a MAVLink router between the autopilot and the daemon")
+    _segment_and_faults(land)
     land.add_argument("--imu", choices=("highres", "raw"), default="highres",
                       help="HIGHRES_IMU, or RAW_IMU quantised as ArduPilot fills it")
     land.add_argument("--speed", type=positive_number, default=1.0, help="simulated-clock speed (default: 1)")
     land.add_argument("--gnss-lost-s", type=float, default=5.0, help="GNSS lost at this time, s")
     land.add_argument("--seed", type=int, default=1)
     land.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
+    land.add_argument("--frame-rate-hz", type=positive_number, default=10.0, help="camera frames, Hz")
     land.set_defaults(handler=_cmd_landing)
     for name, what in (("autopilot", "the emulated autopilot"), ("camera", "the emulated camera")):
         sub = commands.add_parser(name, help=f"{what} on its own (landing starts it)")
@@ -65,18 +72,28 @@ def build_parser():
         sub.add_argument("--speed", type=positive_number, default=1.0)
         sub.add_argument("--start-at", type=float, default=None, metavar="UNIX_TIME",
                          help="wall-clock start of the simulated clock (default: now + 0.5 s)")
+        sub.add_argument("--start-file", default=None, metavar="PATH",
+                         help="once ready, create PATH.<command>.ready and start at the Unix time "
+                              "written into PATH (how landing starts its processes together)")
+        _segment_and_faults(sub)
+        sub.add_argument("--report", default=None, metavar="OUT.json")
         if name == "autopilot":
             sub.add_argument("--companion", required=True, metavar="HOST:PORT",
                              help="where companion run listens (its udpin)")
             sub.add_argument("--vehicle", choices=("plane", "copter"), default="plane")
             sub.add_argument("--imu", choices=("highres", "raw"), default="highres")
             sub.add_argument("--gnss-lost-s", type=float, default=5.0)
-            sub.add_argument("--report", default=None, metavar="OUT.json")
             sub.set_defaults(handler=_cmd_autopilot)
         else:
-            sub.add_argument("--detections", required=True, metavar="HOST:PORT",
-                             help="where companion run receives detections")
+            out = sub.add_mutually_exclusive_group(required=True)
+            out.add_argument("--detections", metavar="HOST:PORT",
+                             help="send the detections (JSON over UDP) to where companion run receives them")
+            out.add_argument("--images", metavar="HOST:PORT",
+                             help="listen on HOST:PORT (TCP) and serve rendered frames to whoever connects")
             sub.add_argument("--latency-s", type=float, default=0.05)
+            sub.add_argument("--frame-rate-hz", type=positive_number, default=10.0)
+            sub.add_argument("--encoding", choices=("jpeg", "raw"), default="jpeg")
+            sub.add_argument("--jpeg-quality", type=int, default=90)
             sub.set_defaults(handler=_cmd_camera)
     r = commands.add_parser(
         "reproduce", help="reproduce the paper's scenarios: report.json, figures, compare.md",
@@ -128,42 +145,77 @@ def build_parser():
     return parser
 
 
+def _segment_and_faults(sub):
+    """The options landing, autopilot and camera share: the flown segment and the faults."""
+    from sitl.clock import parse_fault
+
+    def fault(text):
+        try:
+            return parse_fault(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    sub.add_argument("--start-s", type=float, default=0.0, metavar="T",
+                     help="fly from this time of the approach, s (GNSS trusted there, lost "
+                          "--gnss-lost-s later)")
+    sub.add_argument("--duration-s", type=positive_number, default=None, metavar="D",
+                     help="fly D seconds (default: to touchdown)")
+    sub.add_argument("--fault", type=fault, action="append", default=[], metavar="NAME[=ARG]@T[:D]",
+                     help="camera-stop, occlude=R|G|B, spurious=R|G|B, reboot, imu-stop, garbage; "
+                          "from T s of the segment for D s (default: to the end); repeatable")
+
+
 def _cmd_landing(args):
     from sitl import landing
 
-    rc, _ = landing.run(vehicle=args.vehicle, profile=args.profile, scenario=args.scenario,
-                        speed=args.speed, seed=args.seed, imu=args.imu, gnss_lost_s=args.gnss_lost_s,
-                        json_out=args.json)
+    try:
+        landing.segment_end(args.profile or ("fixed-wing" if args.vehicle == "plane" else "paper"),
+                            args.start_s, args.duration_s)
+        rc, _ = landing.run(vehicle=args.vehicle, profile=args.profile, scenario=args.scenario,
+                            speed=args.speed, seed=args.seed, imu=args.imu, gnss_lost_s=args.gnss_lost_s,
+                            json_out=args.json, camera=args.camera, record_dir=args.record,
+                            router=args.router, faults=args.fault, start_s=args.start_s,
+                            duration_s=args.duration_s, frame_rate_hz=args.frame_rate_hz)
+    except (ValueError, CompanionError) as exc:
+        print(f"companion-sitl landing: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     return rc
 
 
 def _clock(args):
     import time
 
-    from sitl.clock import SimClock
+    from sitl.clock import SimClock, start_from_file
 
+    if args.start_file:
+        return SimClock(start_from_file(args.start_file, args.command), args.speed)
     return SimClock(args.start_at if args.start_at is not None else time.time() + 0.5, args.speed)
 
 
 def _cmd_autopilot(args):
     import json
 
+    import numpy as np
+
     from sitl import autopilot, landing
 
     try:
         peer = landing.parse_hostport(args.companion)
-        motion, t_td, truth = landing.flight(args.profile, args.scenario, args.seed)
+        motion, t_td, truth = landing.flight(args.profile, args.scenario, args.seed, start_s=args.start_s,
+                                             duration_s=args.duration_s)
     except (ValueError, CompanionError) as exc:
         print(f"companion-sitl autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     emulator = autopilot.Emulator(truth, t_td, landing.TOUCHDOWN, vehicle=args.vehicle, imu=args.imu,
-                                  gnss_lost_s=args.gnss_lost_s)
+                                  gnss_lost_s=args.gnss_lost_s, start_s=args.start_s, faults=args.fault,
+                                  speed=args.speed,
+                                  rng=np.random.default_rng(np.random.SeedSequence(args.seed).spawn(3)[2]))
     clock = _clock(args)
     with autopilot.open_socket() as sock:
         emulator.fly(clock, sock, peer)
     report = emulator.report(motion)
-    report["late_s"] = clock.late_s
-    if clock.late_s > 0.05 * args.speed:
+    report.update(late_s=clock.late_s, late_at_s=clock.late_at_s, late_count=clock.late_count)
+    if clock.late_s > landing.LATE_WARN_S:
         print(f"companion-sitl autopilot: the machine did not keep up: up to {clock.late_s:.3f} simulated s "
               "behind schedule", file=sys.stderr)
     if args.report:
@@ -173,22 +225,54 @@ def _cmd_autopilot(args):
 
 
 def _cmd_camera(args):
+    import json
+
     import numpy as np
 
     from companion import config
     from sitl import autopilot, camera_stream, landing
+    from sitl.clock import BootClock
 
     try:
-        host_port = landing.parse_hostport(args.detections)
-        motion, t_td = landing.landing_approach(np.array(landing.TOUCHDOWN), landing.PROFILES[args.profile])
-    except (ValueError, KeyError) as exc:
+        host_port = landing.parse_hostport(args.detections or args.images)
+        motion, _ = landing.landing_approach(np.array(landing.TOUCHDOWN), landing.PROFILES[args.profile])
+        t_end = landing.segment_end(args.profile, args.start_s, args.duration_s)
+        server = camera_stream.FrameServer(*host_port) if args.images else None  # listen at once
+    except (ValueError, KeyError, OSError) as exc:
         print(f"companion-sitl camera: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    t_frames = np.arange(1, int(t_end * args.frame_rate_hz) + 1) / args.frame_rate_hz
+    boot = BootClock(autopilot.BOOT_US, args.fault)
+    cam, mount, landmarks = config.load_calibration(), config.load_mount(), config.load_landmarks()
     rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(2)[1])
-    frames = camera_stream.detections(motion, np.arange(1, int(t_td * 10) + 1) / 10.0,
-                                      config.load_calibration(), config.load_mount(), config.load_landmarks(),
-                                      landing.TOUCHDOWN, rng)
-    camera_stream.run(_clock(args), frames, host_port, autopilot.BOOT_US, args.latency_s)
+    if server is None:
+        frames = camera_stream.detections(motion, t_frames, cam, mount, landmarks, landing.TOUCHDOWN, rng,
+                                          start_s=args.start_s, faults=args.fault)
+        clock = _clock(args)
+        report = camera_stream.run(clock, frames, host_port, boot, args.latency_s, args.fault)
+    else:
+        from sitl.camera_model import Renderer
+
+        renderer = Renderer.for_camera(cam)
+        poses = camera_stream.camera_poses(motion, args.start_s + t_frames, mount, landing.TOUCHDOWN)
+        clock = _clock(args)
+        try:
+            report = camera_stream.run_images(
+                clock, t_frames, poses, renderer, landmarks, server, boot, latency_s=args.latency_s,
+                encoding=camera_stream.JPEG if args.encoding == "jpeg" else camera_stream.RAW,
+                quality=args.jpeg_quality, faults=args.fault, rng=rng)
+        finally:
+            server.close()
+        report.update(server.counts)
+        report["dropped"] = server.counts["dropped_no_reader"] + server.counts["dropped_busy"]
+        ms = report.pop("render_ms")
+        report["render_ms_median"] = float(np.median(ms)) if ms else None
+        report["render_ms_p95"] = float(np.percentile(ms, 95)) if ms else None
+    report["frames"] = int(t_frames.size)
+    report.update(late_s=clock.late_s, late_at_s=clock.late_at_s, late_count=clock.late_count)
+    if args.report:
+        with open(args.report, "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=1)
     return EXIT_OK
 
 

@@ -9,83 +9,148 @@ what an ArduPilot SITL sends a companion and checks what comes back:
   the rate asked for with MAV_CMD_SET_MESSAGE_INTERVAL (answered with a COMMAND_ACK;
   HIGHRES_IMU is refused as unsupported when emulating a build without it);
 * ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GPS_RAW_INT (the GNSS
-  fix lost at ``gnss_lost_s``), GPS_GLOBAL_ORIGIN, SCALED_PRESSURE; TIMESYNC requests and replies.
+  fix lost at ``gnss_lost_s``), GPS_GLOBAL_ORIGIN, SCALED_PRESSURE; TIMESYNC requests and replies;
+* the faults of :mod:`sitl.clock` that are the autopilot's: a reboot (boot clock from 0, streams
+  back to their defaults, a new EKF origin), the IMU stopping, garbage on the link.
+
+The flown segment is ``[start_s, start_s + duration]`` of the approach; simulated time 0 is its
+start (the autopilot's clock reads ``BOOT_US`` there).
 
 It records every message it receives and, at the end, compares the vision positions with truth:
 count, rate on the simulated clock, errors of the IMU point in the touchdown frame, wrong
 positions (Mahalanobis distance under the sent covariance above chi2_3(1 - 1e-9) = 44.8), vision
-attitude more than 10 deg from its own (what ArduPilot's pre-arm check refuses), MAVLink 1 frames.
+attitude more than 10 deg from its own (what ArduPilot's pre-arm check refuses), MAVLink 1 frames,
+and every STATUSTEXT with its simulated arrival time.
+
+**The state time of a VPE** (what truth it is compared with): its ``usec`` is on the companion's
+clock (the one it answers TIMESYNC with). Our own TIMESYNC requests give pairs (simulated time,
+companion clock); with the clock speed K known, companion clock = m0 + t / K, and m0 is the
+median over the pairs, so the map is right at any speed. A ``usec`` that maps outside
+``USEC_WINDOW_S`` of the VPE's arrival is counted (``vpe_usec_off``: the companion stamped a time
+that is not its state's, e.g. through a TIMESYNC offset gone stale) and that VPE is compared at
+the time of the last IMU sample sent before it arrived (the state it can at most know).
 Truth side: imports only companion.frames and companion.earth (and pymavlink, to speak).
 """
 
 import math
 import socket
+import statistics
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion import earth, frames
+from sitl.clock import GARBAGE_HZ, BootClock, active
 
 BOOT_US = 10_000_000  # the autopilot's clock at the start of the approach
 UNDULATION_M = 15.0  # ellipsoid above MSL at the site
 GRAVITY_MSS = 9.80665
 WRONG_POSITION = 44.8
+# a VPE's state may be at most this old (s) when it arrives, or this far ahead of its arrival:
+# 100 ms is 20 IMU samples, far beyond the daemon's ~1 ms from sample to wire (docs/service.md)
+USEC_WINDOW_S = (-0.02, 0.1)
+TIMESYNC_MAX_RTT_S = 0.01  # wall seconds, as the daemon's own TimeSync
 VEHICLES = {"plane": (mavlink.MAV_TYPE_FIXED_WING, 10), "copter": (mavlink.MAV_TYPE_QUADROTOR, 9)}
 DEFAULT_INTERVALS_S = {"HEARTBEAT": 1.0, "EXTENDED_SYS_STATE": 1.0, "MISSION_CURRENT": 1.0,
                        "ATTITUDE": 0.1, "ATTITUDE_QUATERNION": 0.1, "GLOBAL_POSITION_INT": 0.1,
                        "LOCAL_POSITION_NED": 0.1, "GPS_RAW_INT": 0.2, "SCALED_PRESSURE": 0.1,
                        "GPS_GLOBAL_ORIGIN": 5.0, "TIMESYNC": 1.0}
+IMU_TRICKLE_S = 0.5  # the IMU before the companion asks (ArduPilot's SRx_RAW_SENS default, 2 Hz)
 
 
 class Emulator:
     """One emulated autopilot. truth: (t (n,), omega_m (n, 3), f_m (n, 3), lla (n, 3),
-    v (n, 3), C (n, 3, 3)) at the IMU base rate; t_td: touchdown time, s."""
+    v (n, 3), C (n, 3, 3)) at the IMU base rate, t in simulated seconds from the segment's start;
+    t_td: touchdown time on the approach, s; start_s: the approach time at simulated 0; faults:
+    :class:`sitl.clock.Fault` (those of the autopilot are acted on); speed: the clock's speed
+    (for the TIMESYNC map); rng: draws the garbage bytes."""
 
     def __init__(self, truth, t_td, touchdown_lla, *, vehicle="plane", imu="highres", gnss_lost_s=10.0,
-                 origin_offset_n_m=-300.0):
+                 origin_offset_n_m=-300.0, start_s=0.0, faults=(), speed=1.0, rng=None):
         self.t, self.omega, self.f, self.lla, self.v, self.C = truth
         self.t_td = t_td
+        self.start_s = float(start_s)
+        self.faults = tuple(faults)
+        self.speed = float(speed)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.boot = BootClock(BOOT_US, self.faults)
         self.touchdown = np.asarray(touchdown_lla, dtype=float)
         self.vehicle_type, self.custom_mode = VEHICLES[vehicle]
         self.imu_message = "HIGHRES_IMU" if imu == "highres" else "RAW_IMU"
         self.gnss_lost_s = gnss_lost_s
         # the EKF origin: where the autopilot armed, a little before the runway
         self.origin = earth.lla_from_ned(np.array([origin_offset_n_m, 0.0, 0.0]), self.touchdown)
+        self.origins = [(-math.inf, self.origin)]  # (simulated time from which it holds, origin)
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         self.rx = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         self.rx.robust_parsing = True
-        self.intervals = dict(DEFAULT_INTERVALS_S)
-        self.intervals[self.imu_message] = 0.5  # a trickle until the companion asks for more
-        self.next_due = {name: 0.0 for name in self.intervals}
+        self._default_streams()
         self.received = []  # (simulated arrival time, message)
-        self.timesync_offsets_ns = []  # companion clock minus ours, from our requests
+        self.rx_while_booting = 0
+        self._timesync_sent = {}  # our request's ts1 -> simulated send time
+        self._timesync_pairs = []  # (simulated mid time, companion clock ns) of our exchanges
+        self._imu_sent = []  # (simulated send time, sample time) of every IMU message
+        self._rebooted = set()
+        self._new_origin = False
+        self._next_garbage = None
+        self.garbage_sent = 0
         self.acks = []
         self.k = 0
         self.t_now = 0.0  # the autopilot's clock is the time of the sample it is at, even when late
         self.sock = None
         self.peer = None
+        self.clock = None
+
+    def _default_streams(self):
+        self.intervals = dict(DEFAULT_INTERVALS_S)
+        self.intervals[self.imu_message] = IMU_TRICKLE_S  # a trickle until the companion asks
+        self.next_due = {name: 0.0 for name in self.intervals}
 
     # -- time on the autopilot's clock -------------------------------------------------------------
 
     def clock_us(self, t):
-        return BOOT_US + int(round(t * 1e6))
+        return self.boot.us(t)
+
+    @property
+    def reaches_touchdown(self):
+        return self.start_s + float(self.t[-1]) >= self.t_td - 1e-6
 
     # -- the loop ---------------------------------------------------------------------------------
 
     def fly(self, clock, sock, peer, linger_s=2.0):
-        """Send the approach on the simulated clock, answering and recording as it goes."""
-        self.sock, self.peer = sock, peer
+        """Send the segment on the simulated clock, answering and recording as it goes; after
+        touchdown, linger_s more on the ground (a segment that ends in the air just ends)."""
+        self.sock, self.peer, self.clock = sock, peer, clock
         dt = float(self.t[1] - self.t[0])
-        n_after = int(linger_s / dt)
+        n_after = int(linger_s / dt) if self.reaches_touchdown else 0
         for k in range(self.t.size + n_after):
             t = k * dt
             clock.wait_until(t, poll=lambda: self.receive(clock))
             self.k = min(k, self.t.size - 1)
             self.t_now = t
+            reboot = self.boot.last_reboot(t)
+            if reboot is not None and reboot not in self._rebooted:
+                self._rebooted.add(reboot)
+                self._default_streams()  # set-message-interval requests do not survive a reboot
+                self._new_origin = True
+            if self.boot.booting(self.faults, t):
+                continue
+            if self._new_origin:  # EKF3 sets its origin at the first GNSS fix after boot
+                self._new_origin = False
+                self.origin = self.lla[self.k].copy()
+                self.origins.append((clock.now(), self.origin))
+            imu_stopped = active(self.faults, "imu-stop", t)
             for name in self.intervals:
                 if t + 1e-9 >= self.next_due[name]:
                     self.next_due[name] = t + self.intervals[name]
+                    if name == self.imu_message and imu_stopped:
+                        continue
                     self.send_named(name, t)
+            if active(self.faults, "garbage", t):
+                if self._next_garbage is None or t + 1e-9 >= self._next_garbage:
+                    self._next_garbage = t + 1.0 / GARBAGE_HZ
+                    self.sock.sendto(self.garbage(), self.peer)
+                    self.garbage_sent += 1
         self.receive(clock)
 
     def send(self, msg):
@@ -94,7 +159,7 @@ class Emulator:
     def send_named(self, name, t):
         k, mav = self.k, self.mav
         lla, v, C = self.lla[k], self.v[k], self.C[k]
-        landed = t > self.t_td
+        landed = self.start_s + t > self.t_td
         boot_ms = self.clock_us(t) // 1000
         if name == "HEARTBEAT":
             self.send(mav.heartbeat_encode(self.vehicle_type, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
@@ -104,9 +169,11 @@ class Emulator:
         elif name == "MISSION_CURRENT":
             self.send(mav.mission_current_encode(3))
         elif name == "HIGHRES_IMU":
+            self._imu_sent.append((self.clock.now(), t))
             self.send(mav.highres_imu_encode(self.clock_us(t), *self.f[k], *self.omega[k], 0, 0, 0,
                                              self._pressure_hpa(lla[2]), 0, 0, 20, 0x3F | 0x200))
         elif name == "RAW_IMU":
+            self._imu_sent.append((self.clock.now(), t))
             acc = [int(np.clip(round(a * 1000 / GRAVITY_MSS), -32768, 32767)) for a in self.f[k]]
             gyr = [int(np.clip(round(w * 1000), -32768, 32767)) for w in self.omega[k]]
             self.send(mav.raw_imu_encode(self.clock_us(t), *acc, *gyr, 0, 0, 0, 0, 2000))
@@ -140,7 +207,35 @@ class Emulator:
         elif name == "SCALED_PRESSURE":
             self.send(mav.scaled_pressure_encode(boot_ms, self._pressure_hpa(lla[2]), 0.0, 2000))
         elif name == "TIMESYNC":
-            self.send(mav.timesync_encode(0, self.clock_us(t) * 1000))
+            ts1 = self.clock_us(t) * 1000
+            self._timesync_sent[ts1] = self.clock.now()
+            if len(self._timesync_sent) > 64:  # unanswered requests: keep the recent ones
+                self._timesync_sent.pop(next(iter(self._timesync_sent)))
+            self.send(mav.timesync_encode(0, ts1))
+
+    def garbage(self):
+        """One datagram of link garbage: random bytes, a frame with a flipped byte (bad CRC), a
+        truncated frame, junk in front of a whole frame, or a MAVLink 1 frame with a bad CRC. The
+        frames are ATTITUDE (which the companion does not navigate on), so that a CRC collision
+        in a flipped frame could not feed it a wrong sample."""
+        rng, k = self.rng, self.k
+        rpy = frames.rpy_from_q(frames.q_from_C(self.C[k]))
+        frame = self.mav.attitude_encode(self.clock_us(self.t_now) // 1000, *rpy, 0, 0, 0).pack(self.mav)
+        kind = int(rng.integers(5))
+        if kind == 0:
+            return rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+        if kind == 1:
+            b = bytearray(frame)
+            i = int(rng.integers(10, len(b) - 2))
+            b[i] ^= 0xFF
+            return bytes(b)
+        if kind == 2:
+            return frame[: int(rng.integers(1, len(frame) - 1))]
+        if kind == 3:
+            junk = rng.integers(0, 256, int(rng.integers(1, 20)), dtype=np.uint8).tobytes()
+            return b"\xfd" + junk + frame
+        payload = rng.integers(0, 256, 28, dtype=np.uint8).tobytes()
+        return bytes([0xFE, len(payload), 7, 1, 1, 30]) + payload + b"\x00\x00"
 
     @staticmethod
     def _pressure_hpa(h):
@@ -156,6 +251,9 @@ class Emulator:
             except BlockingIOError:
                 return
             now = clock.now()
+            if self.boot.booting(self.faults, self.t_now):
+                self.rx_while_booting += 1  # a rebooting autopilot hears nothing
+                continue
             for msg in self.rx.parse_buffer(data) or []:
                 if msg.get_type() == "BAD_DATA":
                     continue
@@ -172,43 +270,93 @@ class Emulator:
                 result = mavlink.MAV_RESULT_UNSUPPORTED
             elif msg.param2 > 0:
                 self.intervals[name] = max(msg.param2 * 1e-6, float(self.t[1] - self.t[0]))
-                self.next_due.setdefault(name, now)
+                self.next_due.setdefault(name, self.t_now)
             self.acks.append((name, result))
             self.send(self.mav.command_ack_encode(msg.command, result))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # the companion asks: answer on our clock
                 self.send(self.mav.timesync_encode(self.clock_us(self.t_now) * 1000, msg.ts1))
-            else:  # its answer to ours: its clock minus ours
-                ours = self.clock_us(self.t_now) * 1000
-                if 0 <= ours - msg.ts1 < 20_000_000:
-                    self.timesync_offsets_ns.append(msg.tc1 - (msg.ts1 + ours) // 2)
+            else:  # its answer to ours: a (simulated time, companion clock) pair
+                sent = self._timesync_sent.pop(msg.ts1, None)
+                if sent is not None and 0.0 <= (now - sent) / self.speed <= TIMESYNC_MAX_RTT_S:
+                    self._timesync_pairs.append((0.5 * (sent + now), msg.tc1))
 
     # -- the verdict ------------------------------------------------------------------------------
+
+    def sources(self):
+        """Messages received by sender, {"SYSID/COMPID": count} (a router shows as its own)."""
+        out = {}
+        for _, m in self.received:
+            key = f"{m.get_srcSystem()}/{m.get_srcComponent()}"
+            out[key] = out.get(key, 0) + 1
+        return dict(sorted(out.items()))
+
+    def companion_clock_map(self):
+        """m0 (ns) of companion clock = m0 + t * 1e9 / speed, or None without an exchange."""
+        if not self._timesync_pairs:
+            return None
+        return statistics.median(tc1 - t_mid * 1e9 / self.speed for t_mid, tc1 in self._timesync_pairs)
+
+    def state_times(self, vpe):
+        """(simulated state time of each VPE (n,), mask of those whose usec was off)."""
+        m0 = self.companion_clock_map()
+        sent = np.array([s for s, _ in self._imu_sent]) if self._imu_sent else np.zeros(0)
+        sample = np.array([t for _, t in self._imu_sent]) if self._imu_sent else np.zeros(0)
+        t_state, off = [], []
+        for arrival, m in vpe:
+            t = None if m0 is None else (m.usec * 1000 - m0) * self.speed * 1e-9
+            if t is None or not USEC_WINDOW_S[0] <= arrival - t <= USEC_WINDOW_S[1]:
+                off.append(True)
+                i = int(np.searchsorted(sent, arrival, side="right")) - 1
+                t = float(sample[i]) if i >= 0 else arrival
+            else:
+                off.append(False)
+            t_state.append(t)
+        return np.array(t_state), np.array(off, dtype=bool)
+
+    def origin_at(self, t):
+        return [o for t0, o in self.origins if t0 <= t][-1]
 
     def report(self, motion):
         """The comparison of what came back with truth (a dict; see the module docstring)."""
         vpe = [(t, m) for t, m in self.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
         vse = [m for _, m in self.received if m.get_type() == "VISION_SPEED_ESTIMATE"]
-        offset_ns = int(np.median(self.timesync_offsets_ns)) if self.timesync_offsets_ns else None
         out = {"vpe_count": len(vpe), "vse_count": len(vse), "vpe_rate_hz": None, "pos_err_rms_m": None,
                "pos_err_touchdown_m": None, "att_err_rms_deg": None, "first_vpe_range_m": None,
                "wrong_positions": 0, "attitude_beyond_10deg": 0, "mavlink1_frames": 0,
-               "statustext": [m.text for _, m in self.received if m.get_type() == "STATUSTEXT"],
-               "acks": [[n, r] for n, r in self.acks]}
-        if len(vpe) < 2 or offset_ns is None:
+               "vpe_usec_off": 0, "vpe_max_gap_s": None,
+               "statustext": [{"t_s": round(t, 4), "severity": m.severity, "text": m.text}
+                              for t, m in self.received if m.get_type() == "STATUSTEXT"],
+               "acks": [[n, r] for n, r in self.acks],
+               "start_s": self.start_s, "end_s": self.start_s + float(self.t[-1]),
+               "faults": [str(f) for f in self.faults], "reboots_s": sorted(self._rebooted),
+               "timesync_pairs": len(self._timesync_pairs), "garbage_sent": self.garbage_sent,
+               "rx_while_booting": self.rx_while_booting,
+               "sources": self.sources(),
+               "vpe_series": {"t_s": [], "t_state_s": [], "err_m": [], "sd_m": [], "d2": [],
+                              "reset_counter": [], "usec_off": []}}
+        if not vpe:
             return out
         arrivals = np.array([t for t, _ in vpe])
-        out["vpe_rate_hz"] = (len(vpe) - 1) / float(arrivals[-1] - arrivals[0])
-        # the state time of each VPE on the simulated clock: its usec is on the companion's clock
-        t_state = np.array([((m.usec * 1000 - offset_ns) * 1e-3 - BOOT_US) * 1e-6 for _, m in vpe])
-        lla, _, _, C = motion.truth(np.clip(t_state, 0.0, self.t_td))
+        if len(vpe) >= 2:
+            out["vpe_rate_hz"] = (len(vpe) - 1) / float(arrivals[-1] - arrivals[0])
+            out["vpe_max_gap_s"] = float(np.diff(arrivals).max())
+        t_state, off = self.state_times(vpe)
+        out["vpe_usec_off"] = int(off.sum())
+        t_end = min(self.t_td, self.start_s + float(self.t[-1])) if not self.reaches_touchdown else self.t_td
+        lla, _, _, C = motion.truth(np.clip(self.start_s + t_state, self.start_s, t_end))
         errors, att_errors = [], []
-        for k, (_, m) in enumerate(vpe):
-            lla_sent = earth.lla_from_ned(np.array([m.x, m.y, m.z]), self.origin)
+        series = out["vpe_series"]
+        for k, (arrival, m) in enumerate(vpe):
+            lla_sent = earth.lla_from_ned(np.array([m.x, m.y, m.z]), self.origin_at(arrival))
             e = earth.ned_from_lla(lla_sent, self.touchdown) - earth.ned_from_lla(lla[k], self.touchdown)
             c = m.covariance
             P = np.array([[c[0], c[1], c[2]], [c[1], c[6], c[7]], [c[2], c[7], c[11]]])
-            if float(e @ np.linalg.solve(P, e)) > WRONG_POSITION:
+            try:
+                d2 = float(e @ np.linalg.solve(P, e))
+            except np.linalg.LinAlgError:
+                d2 = math.inf
+            if not d2 <= WRONG_POSITION:  # a singular or NaN covariance is wrong too
                 out["wrong_positions"] += 1
             C_sent = frames.C_nb_from_euler(m.roll, m.pitch, m.yaw)
             angle = np.linalg.norm(frames.rotvec_from_C(C_sent @ C[k].T))
@@ -218,12 +366,18 @@ class Emulator:
                 out["mavlink1_frames"] += 1
             errors.append(np.linalg.norm(e))
             att_errors.append(math.degrees(angle))
+            sd = math.sqrt(max(np.linalg.eigvalsh(P).max(), 0.0)) if np.isfinite(P).all() else math.nan
+            for key, value in (("t_s", arrival), ("t_state_s", t_state[k]), ("err_m", errors[-1]),
+                               ("sd_m", sd), ("d2", d2), ("reset_counter", int(m.reset_counter)),
+                               ("usec_off", bool(off[k]))):
+                series[key].append(round(float(value), 5) if isinstance(value, float) else value)
         errors = np.array(errors)
         out["pos_err_rms_m"] = float(np.sqrt(np.mean(errors**2)))
         out["att_err_rms_deg"] = float(np.sqrt(np.mean(np.square(att_errors))))
         r_td = earth.ecef_from_lla(self.touchdown)
         out["first_vpe_range_m"] = float(np.linalg.norm(earth.ecef_from_lla(lla[0]) - r_td))
-        before = np.nonzero((t_state <= self.t_td) & (t_state >= self.t_td - 5.0))[0]
+        t_approach = self.start_s + t_state
+        before = np.nonzero((t_approach <= self.t_td) & (t_approach >= self.t_td - 5.0))[0]
         if before.size:
             out["pos_err_touchdown_m"] = float(errors[before[-1]])
         return out

@@ -1,57 +1,296 @@
-"""The simulated camera: what the landmark detector would report for each frame of the approach.
+"""The simulated camera: what it sees on each frame of the flown segment, on the simulated clock.
 
-Detections mode (this module): for every frame at ``frame_rate_hz`` on the simulated clock, the
-true camera pose (truth pose through the mount), the centroids of the landmark discs' images (the
-projected centre plus the perspective centroid offset, which is what a detector measures and what
-the daemon's P3P corrects for: up to half a metre of along-track bias at 200 m if left out) with
-pixel noise, stamped with the capture time on the autopilot's IMU clock and
-delivered ``latency_s`` later over UDP as one JSON object:
-``{"time_usec": capture time, "uv_px": [[u, v] of R, G, B]}``. Frames where a landmark is out of
-the image are not sent (the detector would reject them). The images mode (rendered frames through
-the real detector) is the renderer's, :mod:`sitl.camera_model`.
+Both modes stamp each frame with its capture time on the autopilot's IMU clock (the boot clock
+of :mod:`sitl.clock`, so an autopilot reboot restarts it as the autopilot's) and deliver it
+``latency_s`` after capture. The camera's faults (``camera-stop``, ``occlude=L``,
+``spurious=L``) are applied per frame; ``reboot`` moves the stamps with the autopilot.
 
-This is the experiment side: it projects with companion's camera model, the one the daemon
-inverts; the independent check of that model is the renderer + detector path.
+**Detections mode** (UDP, one JSON object per frame):
+``{"time_usec": capture time, "uv_px": [R, G, B]}``, each entry ``[u, v]`` or ``null`` (not
+detected: out of the image, behind the camera, or occluded). The centroids are those of the
+landmark discs' images (the projected centre plus the perspective centroid offset, which is what
+a detector measures and what the daemon's P3P corrects for: up to half a metre of along-track bias
+at 200 m if left out) with pixel noise. Every frame is sent, with its nulls.
+
+**Images mode** (TCP; :class:`FrameServer`): each frame rendered by
+:class:`sitl.camera_model.Renderer` (the landmark discs, a low sensor noise and blur), encoded
+JPEG (quality 90) or raw, sent as a 24-byte header
+``struct.pack("<4sqIHHB3x", b"CMF1", time_usec, payload_len, width, height, encoding)``
+(encoding 0: raw BGR8 rows, 1: JPEG) followed by the payload. The camera listens; the daemon
+connects (again after a disconnect; a new connection replaces the old one). Nothing here waits
+for the reader: a frame offered while the previous one is still being written replaces it
+(newest wins) and frames while nobody is connected are dropped, both counted. When rendering
+is slower than the frame rate, the frames whose delivery time would pass before they are
+rendered are skipped (counted), so that what is sent is on time.
+
+This is the experiment side: the detections project with companion's camera model, the one the
+daemon inverts; the independent check of that model is the renderer + detector path.
 """
 
 import json
 import socket
+import struct
+import threading
+import time
 
+import cv2
 import numpy as np
 
 from companion import earth
 from companion.photogrammetry.camera import camera_pose_from_body
 from companion.photogrammetry.pose import centroid_bias_px
+from sitl.clock import LANDMARKS, SPURIOUS_OFFSET_M, active
+
+HEADER = struct.Struct("<4sqIHHB3x")
+MAGIC = b"CMF1"
+RAW, JPEG = 0, 1
+SNDBUF_BYTES = 1 << 20  # the kernel holds at most ~1 MB (a few JPEG frames) behind a slow reader
+SEND_TIMEOUT_S = 2.0  # a reader that takes nothing for this long is dropped (it may reconnect)
 
 
-def detections(motion, t_frames, camera, mount, landmark_map, touchdown_lla, rng, sigma_px=0.3):
-    """[(t_s, uv (3, 2) px or None)] for frames at times t_frames (s) along motion."""
-    lla, _, _, C = motion.truth(np.asarray(t_frames, dtype=float))
+def camera_poses(motion, t_approach, mount, touchdown_lla):
+    """[(r_cw_w (3,), C_wc (3, 3))] of the camera at approach times t_approach (s)."""
+    lla, _, _, C = motion.truth(np.asarray(t_approach, dtype=float))
     td = np.asarray(touchdown_lla, dtype=float)
     C_wn0 = earth.C_en(td[0], td[1]).T
     out = []
-    for k, t in enumerate(t_frames):
+    for k in range(len(lla)):
         r_bw_w = earth.ned_from_lla(lla[k], td)
         C_wb = C_wn0 @ earth.C_en(lla[k, 0], lla[k, 1]) @ C[k]
-        r_cw_w, C_wc = camera_pose_from_body(r_bw_w, C_wb, mount)
-        uv = camera.project((landmark_map.positions_w - r_cw_w) @ C_wc) + rng.normal(0, sigma_px, (3, 2))
-        ok = np.isfinite(uv).all() and camera.in_image(uv, 2.0).all()
-        if ok:
-            uv += np.array([centroid_bias_px(camera, r_cw_w, C_wc, lm) for lm in landmark_map.landmarks])
-        out.append((float(t), uv if ok else None))
+        out.append(camera_pose_from_body(r_bw_w, C_wb, mount))
     return out
 
 
-def run(clock, frames, destination, boot_us, latency_s=0.05):
+def spurious_position_w(landmark_map, index):
+    """Where the distractor taken for landmark index lies (3,) m: SPURIOUS_OFFSET_M from it."""
+    return landmark_map.positions_w[index] + np.array([*SPURIOUS_OFFSET_M, 0.0])
+
+
+def detections(motion, t_frames, camera, mount, landmark_map, touchdown_lla, rng, sigma_px=0.3,
+               start_s=0.0, faults=()):
+    """[(t_s, [uv (2,) px or None] * 3)] for frames at simulated times t_frames (s), the
+    approach time being start_s + t."""
+    out = []
+    poses = camera_poses(motion, start_s + np.asarray(t_frames, dtype=float), mount, touchdown_lla)
+    for t, (r_cw_w, C_wc) in zip(t_frames, poses, strict=True):
+        positions = landmark_map.positions_w.copy()
+        for j, name in enumerate(LANDMARKS):
+            if active(faults, "spurious", t, name):
+                positions[j] = spurious_position_w(landmark_map, j)
+        uv = camera.project((positions - r_cw_w) @ C_wc) + rng.normal(0, sigma_px, (3, 2))
+        row = []
+        for j, lm in enumerate(landmark_map.landmarks):
+            seen = np.isfinite(uv[j]).all() and camera.in_image(uv[j:j + 1], 2.0).all()
+            if not seen or active(faults, "occlude", t, LANDMARKS[j]):
+                row.append(None)
+                continue
+            if not active(faults, "spurious", t, LANDMARKS[j]):  # a disc: its centroid's offset
+                uv[j] += centroid_bias_px(camera, r_cw_w, C_wc, lm)
+            row.append(uv[j].copy())
+        out.append((float(t), row))
+    return out
+
+
+def run(clock, frames, destination, boot, latency_s=0.05, faults=()):
     """Send each frame's detections at capture + latency on the simulated clock. Returns the
-    number of frames sent. destination: (host, port); boot_us: the autopilot's IMU clock at t = 0."""
-    sent = 0
+    counts {"sent", "stopped", "with_null"}. destination: (host, port); boot: the autopilot's
+    :class:`sitl.clock.BootClock`."""
+    counts = {"sent": 0, "stopped": 0, "with_null": 0}
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        for t, uv in frames:
-            if uv is None:
+        for t, row in frames:
+            if active(faults, "camera-stop", t):
+                counts["stopped"] += 1
                 continue
             clock.wait_until(t + latency_s)
-            record = {"time_usec": boot_us + int(round(t * 1e6)), "uv_px": uv.tolist()}
+            record = {"time_usec": boot.us(t),
+                      "uv_px": [None if uv is None else [float(uv[0]), float(uv[1])] for uv in row]}
             sock.sendto(json.dumps(record).encode(), destination)
-            sent += 1
-    return sent
+            counts["sent"] += 1
+            counts["with_null"] += any(uv is None for uv in row)
+    return counts
+
+
+# -- images mode ------------------------------------------------------------------------------------
+
+
+def encode_frame(time_usec, image, encoding=JPEG, quality=90):
+    """Header + payload (bytes) of one BGR8 frame (H, W, 3) uint8."""
+    h, w = image.shape[:2]
+    if encoding == JPEG:
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        if not ok:
+            raise ValueError("image: JPEG encoding failed")
+        payload = buf.tobytes()
+    elif encoding == RAW:
+        payload = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+    else:
+        raise ValueError(f"encoding: expected {RAW} (raw) or {JPEG} (JPEG), got {encoding!r}")
+    return HEADER.pack(MAGIC, int(time_usec), len(payload), w, h, encoding) + payload
+
+
+def read_frame(sock_file):
+    """(time_usec, image (H, W, 3) uint8, encoding) of the next frame from a binary file-like
+    stream, or None at the end of the stream. Raises ValueError on a bad header. (The daemon has
+    its own reader; this one is for tests and tools.)"""
+    head = sock_file.read(HEADER.size)
+    if len(head) < HEADER.size:
+        return None
+    magic, time_usec, n, w, h, encoding = HEADER.unpack(head)
+    if magic != MAGIC:
+        raise ValueError(f"bad frame magic {magic!r}")
+    payload = sock_file.read(n)
+    if len(payload) < n:
+        return None
+    if encoding == JPEG:
+        image = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
+    else:
+        image = np.frombuffer(payload, np.uint8).reshape(h, w, 3)
+    return time_usec, image, encoding
+
+
+class FrameServer:
+    """Serves frames on a listening TCP socket to one reader at a time, without ever blocking the
+    caller: :meth:`offer` leaves the frame in a one-slot mailbox that a sender thread writes out;
+    a frame still waiting there when the next comes is dropped (newest wins)."""
+
+    def __init__(self, host, port):
+        self.listener = socket.create_server((host, port), reuse_port=False)
+        self.listener.settimeout(0.2)
+        self.port = self.listener.getsockname()[1]
+        self.counts = {"connections": 0, "sent": 0, "dropped_no_reader": 0, "dropped_busy": 0,
+                       "send_timeouts": 0, "disconnects": 0, "bytes": 0}
+        self._client = None
+        self._slot = None
+        self._cv = threading.Condition()
+        self._stop = False
+        self._threads = [threading.Thread(target=self._accept, daemon=True),
+                         threading.Thread(target=self._send, daemon=True)]
+        for th in self._threads:
+            th.start()
+
+    def offer(self, data):
+        with self._cv:
+            if self._client is None:
+                self.counts["dropped_no_reader"] += 1
+                return
+            if self._slot is not None:
+                self.counts["dropped_busy"] += 1
+            self._slot = data
+            self._cv.notify_all()
+
+    def close(self, drain_s=1.0):
+        """Let the last frame go out (up to drain_s), then stop and close everything."""
+        deadline = time.monotonic() + drain_s
+        with self._cv:
+            while self._slot is not None and self._client is not None and time.monotonic() < deadline:
+                self._cv.wait(0.05)
+            self._stop = True
+            self._cv.notify_all()
+        for th in self._threads:
+            th.join(timeout=SEND_TIMEOUT_S + 1.0)
+        with self._cv:
+            self._drop_client()
+        self.listener.close()
+
+    def _drop_client(self):
+        if self._client is not None:
+            try:
+                self._client.close()
+            except OSError:
+                pass
+            self._client = None
+            self._slot = None
+
+    def _accept(self):
+        while not self._stop:
+            try:
+                conn, _ = self.listener.accept()
+            except (TimeoutError, socket.timeout):
+                continue
+            except OSError:
+                return
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF_BYTES)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(SEND_TIMEOUT_S)
+            with self._cv:
+                self._drop_client()  # a reconnecting reader replaces the old connection
+                self._client = conn
+                self.counts["connections"] += 1
+                self._cv.notify_all()
+
+    def _send(self):
+        while True:
+            with self._cv:
+                while not self._stop and (self._slot is None or self._client is None):
+                    self._cv.wait(0.2)
+                if self._stop:
+                    return
+                data, conn, self._slot = self._slot, self._client, None
+                self._cv.notify_all()
+            try:
+                conn.sendall(data)
+            except (TimeoutError, socket.timeout):
+                with self._cv:
+                    self.counts["send_timeouts"] += 1
+                    if self._client is conn:
+                        self._drop_client()
+                continue
+            except OSError:
+                with self._cv:
+                    self.counts["disconnects"] += 1
+                    if self._client is conn:
+                        self._drop_client()
+                continue
+            with self._cv:
+                self.counts["sent"] += 1
+                self.counts["bytes"] += len(data)
+
+
+def image_patches(landmark_map, t, faults=()):
+    """The painted discs of the landmarks at simulated time t, with the camera's faults: an
+    occluded landmark is not painted, a spurious one is painted at the distractor's place."""
+    from sitl.camera_model import PAINT_BGR, Patch
+
+    colors = {"R": "red", "G": "green", "B": "blue"}
+    patches = []
+    for j, (name, lm) in enumerate(zip(LANDMARKS, landmark_map.landmarks, strict=True)):
+        if active(faults, "occlude", t, name):
+            continue
+        p = spurious_position_w(landmark_map, j) if active(faults, "spurious", t, name) else lm.position_w
+        patches.append(Patch((float(p[0]), float(p[1])), (float(lm.diameter_m),), PAINT_BGR[colors[name]]))
+    return patches
+
+
+def run_images(clock, t_frames, poses, renderer, landmark_map, server, boot, *, latency_s=0.05,
+               encoding=JPEG, quality=90, faults=(), rng=None, effects=None):
+    """Render, stamp and offer each frame at capture + latency on the simulated clock.
+
+    t_frames (n,) simulated capture times s; poses: [(r_cw_w, C_wc)] per frame. Returns counts
+    and the render times: {"rendered", "skipped_slow", "stopped", "render_ms": [...]}.
+    """
+    from sitl.camera_model import Effects
+
+    effects = effects or Effects(noise_sd=1.5, blur_sd_px=0.6)
+    rng = rng if rng is not None else np.random.default_rng(0)
+    out = {"rendered": 0, "skipped_slow": 0, "stopped": 0, "late_offers": 0, "render_ms": []}
+    render_s = None  # running estimate of one render + encode, wall s
+    for t, (r_cw_w, C_wc) in zip(t_frames, poses, strict=True):
+        if active(faults, "camera-stop", t):
+            out["stopped"] += 1
+            continue
+        due = t + latency_s
+        if render_s is not None and clock.now() + render_s * clock.speed > due:
+            out["skipped_slow"] += 1  # it could not be ready on time: the camera skips it
+            continue
+        w0 = time.perf_counter()
+        image = renderer.render(r_cw_w, C_wc, image_patches(landmark_map, t, faults), effects, rng)
+        data = encode_frame(boot.us(t), image, encoding, quality)
+        spent = time.perf_counter() - w0
+        render_s = spent if render_s is None else 0.7 * render_s + 0.3 * spent
+        out["render_ms"].append(round(spent * 1e3, 2))
+        out["rendered"] += 1
+        if clock.now() > due:
+            out["late_offers"] += 1
+        clock.wait_until(due)
+        server.offer(data)
+    return out

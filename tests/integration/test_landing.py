@@ -20,7 +20,7 @@ def test_plane_lands_on_vision(tmp_path, vehicle, imu):
     proc, r = landing(tmp_path, "--vehicle", vehicle, "--imu", imu, "--seed", "3")
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     assert r["daemon_exit_code"] == 0 and r["wrong_positions"] == 0 and r["mavlink1_frames"] == 0
-    # 30 Hz +- 10 % on the simulated clock (speed 1 here, so the daemon's clock agrees)
+    # 30 Hz +- 10 % on the simulated clock (the daemon's output runs on the autopilot's IMU time)
     assert 27.0 <= r["vpe_rate_hz"] <= 33.0, r
     assert r["vse_count"] == r["vpe_count"]
     # vision from the first seconds of the 45 s approach (fixes from 1000 m) to the end
@@ -31,3 +31,15 @@ def test_plane_lands_on_vision(tmp_path, vehicle, imu):
     assert r["pos_err_rms_m"] < 2.0 and r["att_err_rms_deg"] < 0.5
     assert r["attitude_beyond_10deg"] == 0
     assert r["fixes_accepted"] > 300
+    # every VPE's usec is its state's time on the daemon's clock (mapped through TIMESYNC)
+    assert r["vpe_usec_off"] == 0, r["vpe_usec_off"]
+    texts = [s["text"] for s in r["statustext"]]
+    assert any("fusing" in t for t in texts), texts  # what the daemon said reached the autopilot
+
+
+def test_landing_refuses_a_segment_outside_the_approach(tmp_path):
+    proc, r = landing(tmp_path, "--start-s", "60")  # the fixed-wing approach lasts 45 s
+    assert proc.returncode == 2 and r is None
+    assert "start_s must be in [0, 44.5]" in proc.stderr, proc.stderr
+    proc, _ = landing(tmp_path, "--fault", "occlude=X@3")
+    assert proc.returncode == 2 and "needs a landmark" in proc.stderr, proc.stderr
