@@ -14,7 +14,12 @@ one; it goes back to the last checkpoint before the fix, replays the samples up 
 applies it and replays the rest, so a late fix gives the same state, to the bit, as the same fix
 on time. Fixes must arrive in capture order: one older than the last fused fix is ``stale``, as
 is one older than the horizon. After an IMU gap the covariance is grown over the gap, since the
-motion there is unknown.
+motion there is unknown: the SINS coasts over it on its last velocity and attitude, so besides the
+IMU noise the error model gets what that coast misses, an unknown rotation and acceleration of
+the vehicle's own dynamics (``gap_rate_sd``, ``gap_accel_sd``): attitude sigma grows by
+gap_rate_sd * T, velocity by gap_accel_sd * T and position by gap_accel_sd * T^2 / 2, correlated
+as a constant unknown acceleration. Without it, a 0.2 s gap on a turbulent approach (0.5 deg of
+unseen rotation against a 0.1 deg attitude sigma) made the filter gate every later fix.
 """
 
 import bisect
@@ -41,6 +46,8 @@ class FilterConfig:
     propagated. fix_form: measurement rows. gate_probability: chi-square probability of the
     NIS gate. max_fix_age (s): how far a fix's time may be from the IMU time to be applied there.
     fusion_horizon (s): how late a fix may arrive and still be fused at its own time (0: never).
+    gap_rate_sd (rad/s), gap_accel_sd (m/s^2): the vehicle's unknown rotation rate and
+    acceleration over an IMU gap (one sigma; see the module docstring).
     """
 
     imu_noise: eskf.ImuNoise
@@ -53,6 +60,8 @@ class FilterConfig:
     gate_probability: float = 0.999
     max_fix_age: float = 0.01
     fusion_horizon: float = 0.5
+    gap_rate_sd: float = math.radians(10.0)
+    gap_accel_sd: float = 3.0
 
     def __post_init__(self):
         for name in ("pos_sd", "vel_sd", "level_sd", "heading_sd", "covariance_interval"):
@@ -224,7 +233,16 @@ class Estimator:
             self._propagate_over(T, f_ib_n, C_nb)
         s = self.sins
         f_ib_n, C_nb = self._last_means or (-earth.gravity_n(s.lat, s.h), s.state().C_nb)
-        self._propagate_over(s.t - t_last, f_ib_n, C_nb)
+        gap = s.t - t_last
+        self._propagate_over(gap, f_ib_n, C_nb)
+        # what the coast misses: the vehicle's own rotation and acceleration over the gap
+        a_var, w_var = self.config.gap_accel_sd**2, self.config.gap_rate_sd**2
+        P = self.P
+        P[eskf.POS, eskf.POS] += np.eye(3) * a_var * gap**4 / 4.0
+        P[eskf.POS, eskf.VEL] += np.eye(3) * a_var * gap**3 / 2.0
+        P[eskf.VEL, eskf.POS] += np.eye(3) * a_var * gap**3 / 2.0
+        P[eskf.VEL, eskf.VEL] += np.eye(3) * a_var * gap**2
+        P[eskf.ATT, eskf.ATT] += np.eye(3) * w_var * gap**2
         self._t_cov = s.t
 
     def _propagate_over(self, T, f_ib_n, C_nb):

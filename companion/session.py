@@ -82,6 +82,7 @@ MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 0x80
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
 CLOCK_JUMP_US = 1_000_000
+CAMERA_ALIGN_DT_S = (0.5, 2.0)  # two unique fixes this far apart start the SINS from the camera
 FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
@@ -193,6 +194,8 @@ class Session:
         self._baro_aiding = False
         self._baro_stale = False
         self._next_output_t = -math.inf  # IMU time of the next fused output
+        self._align_source = None  # how the SINS was started: "autopilot_gnss" or "camera"
+        self._align_fix = None  # the first unique camera fix of a camera alignment
         self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
         self.events = []  # JSON-ready records of what happened, for the recording
 
@@ -267,6 +270,8 @@ class Session:
         time) is held, up to FUTURE_FIXES of them, and fused when the IMU time reaches it."""
         est = self.estimator
         if est is None:
+            if reason is None and self._camera_alignment_possible():
+                return self._camera_alignment(time_usec, uv_px, sigma_px)
             self._count("fix_no_sins")
             return []
         if reason is not None:
@@ -487,8 +492,8 @@ class Session:
                           "gnss_fix_type": ap.gps_fix, "ekf_flags": ap.ekf_flags,
                           "trusted": self._trusted(), "origin_known": ap.origin is not None},
             "aligned": est is not None,
-            "alignment": {"source": "autopilot_gnss" if est is not None else None,
-                          "count": c.get("aligned", 0),
+            "alignment": {"source": self._align_source if est is not None else None,
+                          "count": c.get("aligned_autopilot_gnss", 0) + c.get("aligned_camera", 0),
                           "t_s": None if self._last_align_t == -math.inf else self._last_align_t},
             "imu": {"message": self._imu_kind, "rate_hz": self.imu_rate_hz, "samples": self._imu_used,
                     "requested_hz": self.settings.imu_rate_hz},
@@ -655,8 +660,7 @@ class Session:
         idle = self.phases.phase.value == "idle"
         due = idle and t - self._last_align_t >= self.settings.realign_s
         # align only on a stream at its rate: a pre-request trickle (2 Hz) would be all gaps
-        imu_ok = self.imu_rate_hz is not None and self.imu_rate_hz >= 0.8 * self.settings.imu_rate_hz
-        if self._trusted() and imu_ok and (self.estimator is None or due):
+        if self._trusted() and self._imu_at_rate() and (self.estimator is None or due):
             out += self._align(t)
         if self.estimator is not None:
             self._update_baro_aid(t)
@@ -717,6 +721,14 @@ class Session:
 
     # -- helpers -------------------------------------------------------------------------------
 
+    def _imu_at_rate(self):
+        return self.imu_rate_hz is not None and self.imu_rate_hz >= IMU_RATE_READY * self.settings.imu_rate_hz
+
+    def _camera_alignment_possible(self):
+        """The camera may start the SINS: the autopilot is there, its IMU at rate, and its own
+        solution not trusted (trusted, it starts the SINS itself)."""
+        return self.ap.system_id is not None and self._imu_at_rate() and not self._trusted()
+
     def _trusted(self):
         ap = self.ap
         ekf_ok = ap.ekf_flags is None or ap.ekf_flags & EKF_GOOD == EKF_GOOD
@@ -727,13 +739,55 @@ class Session:
         ap = self.ap
         _, lat, lon, alt_msl, vn, ve, vd = ap.position
         h = alt_msl + (ap.undulation_m or 0.0)
+        nav = NavState(t, lat, lon, h, np.array([vn, ve, vd]), np.array(ap.q_nb))
+        return self._start(nav, self.settings.filter, "autopilot_gnss", "autopilot GNSS")
+
+    def _camera_alignment(self, time_usec, uv_px, sigma_px):
+        """No SINS, the autopilot's solution not trusted: start from the camera. A fix without a
+        prior must be unique after the physical checks; two of them CAMERA_ALIGN_DT_S apart give
+        the velocity (their difference: sigma of each fix's position, times sqrt 2, over the
+        interval) and the SINS starts at the latest IMU time from the later one, extrapolated
+        over the camera latency, with the fixes' own sigmas as its initial covariance."""
+        s = self.settings
+        t = time_usec * 1e-6
+        ps = solve(t, uv_px, sigma_px, s.camera, s.mount, s.landmark_map, prior=None)
+        self._count(f"camera_alignment_{ps.reason.value}")
+        if ps.reason is not Reason.ACCEPTED:
+            return []
+        prev = self._align_fix
+        if prev is None or not prev.t < t <= prev.t + CAMERA_ALIGN_DT_S[1]:
+            self._align_fix = ps  # the first of a pair (or a fresh start after a long silence)
+            return []
+        if t - prev.t < CAMERA_ALIGN_DT_S[0]:
+            return []  # too close for a velocity: wait for a later one
+        dt = t - prev.t
+        v_w = (ps.r_bw_w - prev.r_bw_w) / dt
+        sd_pos = math.sqrt(max(ps.cov[0, 0], ps.cov[1, 1], ps.cov[2, 2]))
+        sd_vel = math.sqrt(max(np.diag(ps.cov[:3, :3]) + np.diag(prev.cov[:3, :3]))) / dt
+        t_imu = self._last_imu_us * 1e-6
+        td = np.array(s.touchdown_lla)
+        lla = earth.lla_from_ned(ps.r_bw_w + v_w * (t_imu - t), td)
+        C_nw = earth.C_en(lla[0], lla[1]).T @ earth.C_en(td[0], td[1])
+        nav = NavState(t_imu, float(lla[0]), float(lla[1]), float(lla[2]), C_nw @ v_w,
+                       frames.q_from_C(C_nw @ ps.C_wb))
+        config = dataclasses.replace(
+            s.filter, pos_sd=sd_pos + sd_vel * max(t_imu - t, 0.0),
+            vel_sd=max(sd_vel, 0.5),
+            level_sd=max(math.sqrt(max(ps.cov[3, 3], ps.cov[4, 4])), math.radians(0.5)),
+            heading_sd=max(math.sqrt(ps.cov[5, 5]), math.radians(0.5)))
+        return self._start(nav, config, "camera", "camera fixes")
+
+    def _start(self, nav, filter_config, source, source_text):
+        """(Re)start the SINS and the filter from nav (a NavState at IMU time nav.t)."""
+        t, h = nav.t, nav.h
         first = self.estimator is None
         vertical = VerticalMode.AIDED if self.settings.baro_aiding else VerticalMode.FREE
         # an interval longer than 10 nominal samples is a gap, not integrated (the covariance grows
         # over it): a stream still at its pre-request trickle does not feed the SINS
         limits = ImuLimits(max_gap=10.0 / self.settings.imu_rate_hz)
-        self.estimator = Estimator(NavState(t, lat, lon, h, np.array([vn, ve, vd]), np.array(ap.q_nb)),
-                                   self.settings.filter, vertical=vertical, limits=limits)
+        self.estimator = Estimator(nav, filter_config, vertical=vertical, limits=limits)
+        self._align_source = source
+        self._align_fix = None
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S
@@ -745,10 +799,10 @@ class Session:
         self._last_fix_t = None
         self._future.clear()
         self._next_output_t = -math.inf
-        self._count("aligned")
-        self._event("aligned", source="autopilot_gnss")
+        self._count(f"aligned_{source}")
+        self._event("aligned", source=source)
         if first:
-            return self.statustext("companion: SINS aligned from the autopilot's GNSS solution")
+            return self.statustext(f"companion: SINS aligned from {source_text}")
         return []
 
     def _reset(self, why):

@@ -138,9 +138,14 @@ def test_nothing_is_sent_before_the_filter_is_believable(rng):
 
 def test_an_autopilot_reboot_resets_the_filter_and_bumps_the_counter(rng):
     session = Session(settings())
-    sent, _ = fly(session, rng, duration_s=30.0, reboot_at_s=20.0)
+    sent, truth = fly(session, rng, duration_s=30.0, reboot_at_s=20.0)
     assert session.counters["resets"] == 1 and session.reset_counter == 1
-    assert {m.reset_counter for m in sent} == {0}  # the GNSS was lost: no re-alignment, no output after
+    # the GNSS was lost at 5 s: the camera starts the SINS again, and what follows carries the
+    # new counter (the autopilot resets or re-anchors on it); the old counter never comes back
+    counters = [m.reset_counter for m in sent]
+    assert counters[0] == 0 and counters[-1] == 1 and counters == sorted(counters)
+    assert session.counters["aligned_camera"] == 1
+    assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
 
 
 def height_errors(session, rng, skip_s=0.0, **kw):
@@ -257,3 +262,40 @@ def test_every_alternative_output_carries_the_same_solution(rng):
     lt = by_type["LANDING_TARGET"][-1]
     assert lt.frame == mavlink.MAV_FRAME_BODY_FRD and lt.position_valid == 1
     assert abs(lt.distance - np.linalg.norm(truth[-1])) < 2.0
+
+
+def test_without_a_trusted_gnss_the_camera_starts_the_sins(rng):
+    # GNSS never trusted (no 3D fix at all): two unique fixes 0.5-2 s apart start the SINS,
+    # the filter converges on the fixes that follow, and what is sent is never wrong
+    session = Session(settings())
+    outputs = []
+    sent, truth = fly(session, rng, duration_s=30.0, gnss_lost_s=-1.0, record=outputs)
+    st = session.status()
+    assert st["alignment"]["source"] == "camera" and session.counters["aligned_camera"] == 1
+    texts = [m.text for data in outputs for m in mavlink.MAVLink(None).parse_buffer(data) or []
+             if m.get_type() == "STATUSTEXT"]
+    assert "companion: SINS aligned from camera fixes" in texts
+    assert len(sent) > 30 * 15, len(sent)  # fusing within seconds of the first fixes
+    assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
+
+
+def test_the_filter_recovers_after_an_imu_gap(rng, monkeypatch):
+    # 0.3 s of IMU messages lost at 8 s (a USB hiccup, a congested link): the SINS coasts over
+    # the gap and the filter grows P by what the coast misses, so the fixes after it are taken
+    # again; before gap_rate_sd/gap_accel_sd every fix after such a gap was gated
+    original = approach_events
+
+    def with_gap(*args, **kw):
+        for event in original(*args, **kw):
+            if not (event[1] == "mavlink" and event[2].get_type() == "HIGHRES_IMU" and 8.0 <= event[0] < 8.3):
+                yield event
+
+    monkeypatch.setitem(globals(), "approach_events", with_gap)
+    session = Session(settings())
+    sent, truth = fly(session, rng, duration_s=16.0)
+    c = session.counters
+    assert c["imu_imu_gap"] == 1
+    # the 3 frames of the gap and the first after it may be refused (held, stale or gated); the
+    # ~75 after it are taken
+    assert c["fix_accepted"] >= 135 and c.get("fix_gated", 0) <= 4, c
+    assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))

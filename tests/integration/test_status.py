@@ -62,7 +62,7 @@ def test_status_while_flying(flight):
     # the scripted autopilot paces 200 Hz in real time; on its clock the window holds what
     # arrived: loopback may lose a datagram under load, never gain one
     assert 190.0 <= st["imu"]["rate_hz"] <= 200.5, st["imu"]
-    assert st["timesync"]["converged"] and st["fixes"]["accepted"] > 20
+    assert st["timesync"]["converged"] and st["fixes"]["accepted"] > 20, json.dumps(st)
     assert st["output"]["blocked"] is None and st["output"]["sent"] > 0
     # 6-row fixes are coming: the camera holds the height, the barometer waits for them to end
     assert st["baro"]["samples"] > 50 and not st["baro"]["aiding"] and st["baro"]["offset_m"] is not None
