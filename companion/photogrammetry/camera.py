@@ -16,6 +16,7 @@ frame relative to the body, so ``rpy_deg = (0, -5, 0)`` tilts it 5 deg down. Hen
 """
 
 import dataclasses
+import functools
 import math
 
 import cv2
@@ -27,6 +28,8 @@ from companion import frames
 C_FRD_C = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 
 
 @dataclasses.dataclass(frozen=True, slots=True, eq=False)
@@ -71,10 +74,21 @@ class Camera:
         out = np.full((r_c.shape[0], 2), np.nan)
         ok = r_c[:, 2] > 0.0
         if ok.any():
-            uv, _ = cv2.projectPoints(r_c[ok].reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
-                                      self.K, self.dist)
+            uv, _ = cv2.projectPoints(r_c[ok].reshape(-1, 1, 3), _ZERO3, _ZERO3, self.K,
+                                      self.dist)
             out[ok] = uv.reshape(-1, 2)
         return out
+
+    def project_jacobian(self, r_c):
+        """Pixels of points in front of the camera and their Jacobian.
+
+        r_c: (n, 3) camera frame, Z > 0. Returns (uv (n, 2) px, raw image coordinates, and
+        d uv / d r_c (n, 2, 3) px per unit of r_c), distortion included (OpenCV's own
+        derivatives: those of projectPoints with respect to the translation).
+        """
+        pts = np.ascontiguousarray(r_c, dtype=float).reshape(-1, 1, 3)
+        uv, jac = cv2.projectPoints(pts, _ZERO3, _ZERO3, self.K, self.dist)
+        return uv.reshape(-1, 2), jac[:, 3:6].reshape(-1, 2, 3)
 
     def normalised_from_px(self, uv_px):
         """Undistorted normalised coordinates ``[X/Z, Y/Z]`` of raw pixels. (n, 2) px -> (n, 2)."""
@@ -84,8 +98,12 @@ class Camera:
 
     def px_from_normalised(self, xy):
         """Raw (distorted) pixels of normalised coordinates. (n, 2) -> (n, 2) px."""
-        xy = np.atleast_2d(np.asarray(xy, dtype=float))
-        return self.project(np.column_stack([xy, np.ones(len(xy))]))
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        pts = np.empty((len(xy), 1, 3))
+        pts[:, 0, :2] = xy
+        pts[:, 0, 2] = 1.0
+        uv, _ = cv2.projectPoints(pts, _ZERO3, _ZERO3, self.K, self.dist)
+        return uv.reshape(-1, 2)
 
     def in_image(self, uv_px, margin_px=0.0):
         """True where the pixel (n, 2) lies inside the image by at least margin_px. -> (n,) bool."""
@@ -112,9 +130,16 @@ class Mount:
 
     @property
     def C_bc(self):
-        """DCM (3, 3) taking camera-frame vectors to the body frame."""
-        r, p, y = (math.radians(a) for a in self.rpy_deg)
-        return frames.C_nb_from_euler(r, p, y) @ C_FRD_C
+        """DCM (3, 3) taking camera-frame vectors to the body frame (read-only, shared)."""
+        return _C_bc(tuple(float(a) for a in self.rpy_deg))
+
+
+@functools.lru_cache(maxsize=16)
+def _C_bc(rpy_deg):
+    # the per-frame pose chain asks for it a dozen times: build it once per mount
+    C = frames.C_nb_from_euler(*(math.radians(a) for a in rpy_deg)) @ C_FRD_C
+    C.setflags(write=False)
+    return C
 
 
 def camera_pose_from_body(r_bw_w, C_wb, mount):

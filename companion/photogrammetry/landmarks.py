@@ -39,6 +39,7 @@ that colour).
 """
 
 import dataclasses
+import functools
 import itertools
 import math
 
@@ -124,34 +125,71 @@ def disc_ellipse(r_cw_w, C_wc, landmark):
     image ellipse, its second-moment matrix (a uniform ellipse of semi-axes a, b has
     eigenvalues a^2/4, b^2/4), and the projection of the disc's centre; or None when the disc
     does not image to an ellipse (it crosses the camera's plane or lies behind it).
+    One landmark of :func:`disc_ellipses`.
+    """
+    c, M, ctr, ok = disc_ellipses(r_cw_w, C_wc, np.asarray(landmark.position_w, dtype=float)[None],
+                                  np.array([landmark.diameter_m], dtype=float))
+    return (c[0], M[0], ctr[0]) if ok[0] else None
+
+
+def disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m):
+    """The images of n horizontal discs (the per-frame path needs all three at once).
+
+    r_cw_w: (3,) camera position, m, map frame; C_wc: (3, 3) camera-to-map DCM;
+    positions_w: (n, 3) disc centres, m, map frame; diameters_m: (n,) m.
+    Returns (centroid (n, 2), second moments (n, 2, 2), centre (n, 2), ok (n,) bool), in
+    undistorted normalised coordinates; rows where ok is False (the disc crosses the camera's
+    plane or lies behind it) hold NaN.
 
     The disc lies in the plane ``d = const`` through its centre; the plane-to-image homography
-    H maps the circle's conic Q to ``H^-T Q H^-1`` (Hartley & Zisserman sec. 2.2.3), whose
-    centre is the area centroid - not the image of the disc's centre.
+    ``H = C_cw [e_1, e_2, p - r_c]`` (the map's north and east axes and the disc's centre, in the
+    camera frame) maps the circle's conic Q to ``H^-T Q H^-1`` (Hartley & Zisserman
+    sec. 2.2.3), whose centre is the area centroid - not the image of the disc's centre. The
+    inverse is written out: ``H^-1 = [e_1, e_2, p - r_c]^-1 C_wc``.
     """
-    C_cw = C_wc.T
-    p = np.asarray(landmark.position_w, dtype=float)
-    # x_c ~ C_cw ([n, e, d] - r_c) with [n, e] = p[:2] + [x, y] on the disc plane
-    H = np.column_stack([C_cw[:, 0], C_cw[:, 1], C_cw @ (p - r_cw_w)])
-    rad = 0.5 * landmark.diameter_m
-    Q = np.diag([1.0, 1.0, -rad * rad])
-    try:
-        Hi = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        return None
-    Cq = Hi.T @ Q @ Hi
-    A, b, c = Cq[:2, :2], Cq[:2, 2], Cq[2, 2]
-    det = A[0, 0] * A[1, 1] - A[0, 1] ** 2
-    if not det > 0.0 or H[2, 2] <= 0.0:
-        return None
-    if A[0, 0] < 0.0:
-        A, b, c = -A, -b, -c
-    x0 = -np.linalg.solve(A, b)
-    k = float(x0 @ A @ x0 - c)
-    if not k > 0.0:
-        return None
-    M = np.linalg.inv(A / k) / 4.0
-    return x0, M, H[:2, 2] / H[2, 2]
+    P = np.asarray(positions_w, dtype=float)
+    n = len(P)
+    c, M, ctr = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full((n, 2), np.nan)
+    ok = np.zeros(n, bool)
+    # scalar code: three discs a frame, and numpy's per-call cost would be most of the time
+    (c10, c11, c12), (c20, c21, c22), (c30, c31, c32) = C_wc.tolist()
+    rn, re, rd = (float(v) for v in r_cw_w)
+    for i, ((pn, pe, pd), diam) in enumerate(zip(P.tolist(), np.ravel(diameters_m).tolist(),
+                                                 strict=True)):
+        g1, g2, g3 = pn - rn, pe - re, pd - rd   # centre - camera, map axes
+        tz = g1 * c12 + g2 * c22 + g3 * c32   # the centre's camera z, (C_wc^T g)_z
+        if g3 == 0.0 or not tz > 0.0:
+            continue
+        # rows of H^-1 = [e_1, e_2, g]^-1 C_wc: h1 = c1 - (g1/g3) c3, h2 = c2 - (g2/g3) c3,
+        # h3 = c3 / g3 (c_i the rows of C_wc); Cq = h1 h1^T + h2 h2^T - rad^2 h3 h3^T
+        a1, a2 = g1 / g3, g2 / g3
+        h10, h11, h12 = c10 - a1 * c30, c11 - a1 * c31, c12 - a1 * c32
+        h20, h21, h22 = c20 - a2 * c30, c21 - a2 * c31, c22 - a2 * c32
+        kap = 0.25 * diam * diam / (g3 * g3)
+        a00 = h10 * h10 + h20 * h20 - kap * c30 * c30
+        a01 = h10 * h11 + h20 * h21 - kap * c30 * c31
+        a11 = h11 * h11 + h21 * h21 - kap * c31 * c31
+        b0 = h10 * h12 + h20 * h22 - kap * c30 * c32
+        b1 = h11 * h12 + h21 * h22 - kap * c31 * c32
+        det = a00 * a11 - a01 * a01
+        if not det > 0.0:
+            continue
+        # the conic's sign is free: make A positive definite (flip), then the ellipse is real
+        # iff k = x0^T A x0 - c > 0; k is the Schur complement -det(Cq) / det(A), and
+        # det(Cq) = det(Q) / det(H)^2 = -rad^2 / g3^2 exactly (H = C_cw [e_1, e_2, g]), so
+        # k needs no difference of the nearly equal x0^T A x0 and c of a grazing view
+        flip = -1.0 if a00 < 0.0 else 1.0
+        k = flip * kap / det
+        if not k > 0.0:
+            continue
+        s = flip * k / (4.0 * det)   # inv(A / k) / 4 = k adj(A) / (4 det)
+        ok[i] = True
+        c[i] = ((a01 * b1 - a11 * b0) / det, (a01 * b0 - a00 * b1) / det)
+        M[i] = ((s * a11, -s * a01), (-s * a01, s * a00))
+        tx = g1 * c10 + g2 * c20 + g3 * c30
+        ty = g1 * c11 + g2 * c21 + g3 * c31
+        ctr[i] = (tx / tz, ty / tz)
+    return c, M, ctr, ok
 
 
 @dataclasses.dataclass(frozen=True, slots=True, eq=False)
@@ -244,13 +282,32 @@ def check_image(image, camera, config=DetectorConfig()):
     if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3
             or image.shape[2] != 3 or image.shape[:2] != (camera.height_px, camera.width_px)):
         return Reason.BAD_IMAGE
-    sample = image[::16, ::16]
-    v = sample.max(axis=2)
-    if float(np.median(v)) < config.dark_v:
+    # every 16th pixel; OpenCV's per-channel max/min (numpy's reduction over a 3-long axis
+    # costs ~0.1 ms here, a tenth of the tracking budget)
+    b, g, r = cv2.split(np.ascontiguousarray(image[::16, ::16]))
+    v = cv2.max(cv2.max(b, g), r)
+    if _median_u8(v) < config.dark_v:
         return Reason.BAD_IMAGE
-    if float((sample.min(axis=2) >= 250).mean()) > config.bright_frac:
+    saturated = cv2.min(cv2.min(b, g), r) >= 250
+    if np.count_nonzero(saturated) > config.bright_frac * saturated.size:
         return Reason.BAD_IMAGE
     return None
+
+
+def _median_u8(a):
+    """np.median of a uint8 array, from its histogram."""
+    cum = np.cumsum(np.bincount(a.ravel(), minlength=256))
+    n = int(cum[-1])
+    lo = int(np.searchsorted(cum, (n - 1) // 2 + 1))
+    hi = int(np.searchsorted(cum, n // 2 + 1))
+    return 0.5 * (lo + hi)
+
+
+def _median0(a):
+    """np.median(a, axis=0), by a sort (np.median's overhead is ~10 us a call)."""
+    s = np.sort(a, axis=0)
+    n = s.shape[0]
+    return 0.5 * (s[(n - 1) // 2] + s[n // 2])
 
 
 def _in_range(hsv, color):
@@ -278,74 +335,104 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
     the local background onto (paint - background), which is exact for a linear mix
     ``(1 - a) ground + a paint``; a chroma or saturation weight is not (blue paint on a
     brownish ground first *loses* chroma as it covers a pixel). The paint colour is the median
-    of the component's own pixels, the background the median of the window's outer ring.
+    of the component's own pixels, the background a plane fitted to the window's outer ring.
+    Written for few numpy calls (this runs for every candidate of every frame): the window is
+    flattened, the plane is one design matrix, the moments are OpenCV's.
     """
     x, y, w, h = box
     pad = 4
     x0, y0 = max(x - pad, 0), max(y - pad, 0)
     x1, y1 = min(x + w + pad, bgr.shape[1]), min(y + h + pad, bgr.shape[0])
-    sub = bgr[y0:y1, x0:x1].astype(np.float32)
     lab = labels[y0:y1, x0:x1]
-    own = (lab == label) & ((classes[y0:y1, x0:x1] & bit) > 0)
-    ring = np.ones(own.shape, bool)
+    nh, nw = lab.shape
+    sub = bgr[y0:y1, x0:x1].reshape(-1, 3).astype(np.float64)
+    is_bg = lab == 0
+    mine = lab == label
+    own = mine & (np.bitwise_and(classes[y0:y1, x0:x1], bit) != 0)
+    ring = is_bg.copy()
     ring[1:-1, 1:-1] = False
-    ring &= lab == 0
-    if not ring.any():
+    ri = np.flatnonzero(ring)
+    if ri.size == 0:
         return None
+    B = _plane_design(nh, nw)
     # background: a plane per channel fitted to the ring (the ground under a wide blob changes
     # colour along it; a single median would bias the centroid by the trend)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    xc, yc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
-    A = np.column_stack([np.ones(int(ring.sum())), xx[ring] - xc, yy[ring] - yc])
-    coef, *_ = np.linalg.lstsq(A, sub[ring].astype(np.float64), rcond=None)
-    bg_img = coef[0] + (xx - xc)[..., None] * coef[1] + (yy - yc)[..., None] * coef[2]
-    bg = coef[0]
-    paint = np.median(sub[own] - bg_img[own], axis=0) + bg
-    dirn = paint - bg
+    A, ring_bgr = B[ri], sub[ri]
+    solved, coef = cv2.solve(A.T @ A, A.T @ ring_bgr, flags=cv2.DECOMP_LU)
+    if not solved:  # the ring's free pixels on one line: least squares (minimum norm)
+        coef = cv2.solve(A, ring_bgr, flags=cv2.DECOMP_SVD)[1]
+    resid = sub - B @ coef
+    # paint - background: the median of the component's own pixels above the plane
+    dirn = _median0(resid[own.ravel()])
     # project on the chromatic part of (paint - bg) only: ground texture and exposure gradients
     # are mostly changes of brightness, along (1, 1, 1), and would bias the centroid
-    proj = dirn - dirn.mean()
+    proj = dirn - float(dirn.sum()) / 3.0
     nn = float(dirn @ proj)
     if nn < 25.0:  # paint colour within ~5 DN of the ground's: no contrast to measure
         return None
-    cov = (sub - bg_img) @ (proj / nn)
-    gate = cv2.dilate(own.view(np.uint8), _KERNEL_GATE).view(bool)
-    gate &= (lab == 0) | (lab == label)
-    wgt = np.where(gate, cov, 0.0)
-    W = float(wgt.sum())
+    cov = resid @ (proj / nn)
+    gate = cv2.dilate(own.view(np.uint8), _KERNEL_GATE)
+    gate &= (is_bg | mine).view(np.uint8)
+    wgt = cov.reshape(nh, nw) * gate
+    m = cv2.moments(wgt)
+    W = m["m00"]
     if W <= 0.0:
         return None
-    u = float((wgt * xx).sum() / W)
-    v = float((wgt * yy).sum() / W)
-    du, dv = xx - u, yy - v
-    m = np.array([[(wgt * du * du).sum(), (wgt * du * dv).sum()],
-                  [0.0, (wgt * dv * dv).sum()]]) / W
-    m[1, 0] = m[0, 1]
-    # a pixel's own extent adds 1/12 px^2 to each axis of the sampled moments
-    lam = np.clip(np.linalg.eigvalsh(m) - 1.0 / 12.0, 0.0, None)
-    axes = 4.0 * np.sqrt(lam[::-1])
+    u, v = m["m10"] / W, m["m01"] / W
+    m00, m01, m11 = m["mu20"] / W, m["mu11"] / W, m["mu02"] / W
+    # eigenvalues of the 2 x 2 moment matrix; a pixel's own extent adds 1/12 px^2 to each axis
+    half_tr, dif = 0.5 * (m00 + m11), math.hypot(0.5 * (m00 - m11), m01)
+    axes = np.array([4.0 * math.sqrt(max(half_tr + dif - 1.0 / 12.0, 0.0)),
+                     4.0 * math.sqrt(max(half_tr - dif - 1.0 / 12.0, 0.0))])
     # noise of the coverage estimate from the background ring (MAD), at least 1 DN
-    ring_cov = cov[ring]
-    noise = max(1.4826 * float(np.median(np.abs(ring_cov - np.median(ring_cov)))),
+    ring_cov = cov[ri]
+    noise = max(1.4826 * float(_median0(np.abs(ring_cov - _median0(ring_cov)))),
                 1.0 / math.sqrt(nn))
-    # var of a weighted mean with independent weight noise: noise^2 sum(dx^2) / W^2
-    su = noise * math.sqrt(float((du[gate] ** 2).sum())) / W
-    sv = noise * math.sqrt(float((dv[gate] ** 2).sum())) / W
-    sigma = np.sqrt(np.square([su, sv]) + config.sigma_floor_px ** 2 + config.extra_sd_px ** 2)
-    ox, oy = origin
+    # var of a weighted mean with independent weight noise: noise^2 sum_gate(dx^2) / W^2
+    g = cv2.moments(gate)  # gate is 0/1
+    sdu2 = g["m20"] - 2.0 * u * g["m10"] + u * u * g["m00"]
+    sdv2 = g["m02"] - 2.0 * v * g["m01"] + v * v * g["m00"]
+    var_px = config.sigma_floor_px ** 2 + config.extra_sd_px ** 2
+    sigma = np.array([math.sqrt(noise * noise * sdu2 / (W * W) + var_px),
+                      math.sqrt(noise * noise * sdv2 / (W * W) + var_px)])
+    ox0, oy0 = origin
     H, Wf = full_shape
-    border = (ox + x0 <= 0 or oy + y0 <= 0 or ox + x1 >= Wf or oy + y1 >= H)
-    return _Candidate(np.array([u + ox, v + oy]), sigma, W, axes, border)
+    border = (ox0 + x0 <= 0 or oy0 + y0 <= 0 or ox0 + x1 >= Wf or oy0 + y1 >= H)
+    return _Candidate(np.array([u + x0 + ox0, v + y0 + oy0]), sigma, W, axes, border)
 
 
-def _components(bgr, hsv, classes, colors, origin, full_shape, config):
-    """Candidates per colour index and the count of sub-threshold blobs per colour."""
+@functools.lru_cache(maxsize=256)
+def _plane_design(nh, nw):
+    """Design matrix (nh * nw, 3) of a plane over an nh x nw window, coordinates centred on it
+    (read-only; windows of a tracked blob keep their size from frame to frame)."""
+    B = np.empty((nh, nw, 3))
+    B[..., 0] = 1.0
+    B[..., 1] = np.arange(nw) - 0.5 * (nw - 1)
+    B[..., 2] = (np.arange(nh) - 0.5 * (nh - 1))[:, None]
+    B = B.reshape(-1, 3)
+    B.setflags(write=False)
+    return B
+
+
+def _components(bgr, classes, colors, origin, full_shape, config):
+    """Candidates per colour index and the count of sub-threshold blobs per colour.
+
+    Only the bounding box of the classified pixels (plus the dilation and the measurement's
+    padding) is labelled: the classes are sparse, and labelling costs per pixel."""
+    out = [[] for _ in colors]
+    tiny = [0] * len(colors)
+    bx, by, bw, bh = cv2.boundingRect(classes)
+    if bw == 0:
+        return out, tiny
+    m = 1 + 4  # the 3 x 3 dilation and _measure's pad
+    x0, y0 = max(bx - m, 0), max(by - m, 0)
+    x1, y1 = min(bx + bw + m, classes.shape[1]), min(by + bh + m, classes.shape[0])
+    bgr, classes = bgr[y0:y1, x0:x1], classes[y0:y1, x0:x1]
+    origin = (origin[0] + x0, origin[1] + y0)
     # a 1-px sliver of a far disc breaks into pieces along its length: bridge 1-px gaps by
     # labelling the dilated mask, and measure each group on its own (undilated) pixels
     grown = cv2.dilate(classes, _KERNEL3)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
-    out = [[] for _ in colors]
-    tiny = [0] * len(colors)
     if n <= 1:
         return out, tiny
     areas = stats[1:, cv2.CC_STAT_AREA]
@@ -353,11 +440,12 @@ def _components(bgr, hsv, classes, colors, origin, full_shape, config):
     order = np.argsort(-areas)[: 4 * config.max_candidates * len(colors)] + 1
     for label in order:
         x, y, w, h, a = (int(s) for s in stats[label])
-        sub_cls = classes[y:y + h, x:x + w][labels[y:y + h, x:x + w] == label]
-        counts = [int(np.count_nonzero(sub_cls & (1 << k))) for k in range(len(colors))]
-        idx = int(np.argmax(counts))
-        if counts[idx] == 0:
-            continue
+        if len(colors) == 1:
+            idx = 0  # a component of the dilated mask holds at least one classified pixel
+        else:
+            sub_cls = classes[y:y + h, x:x + w][labels[y:y + h, x:x + w] == label]
+            counts = [int(np.count_nonzero(sub_cls & (1 << k))) for k in range(len(colors))]
+            idx = int(np.argmax(counts))
         cand = _measure(bgr, classes, labels, label, 1 << idx, (x, y, w, h), origin,
                         full_shape, config)
         if cand is None:
@@ -370,12 +458,13 @@ def _components(bgr, hsv, classes, colors, origin, full_shape, config):
 
 
 def _classes(bgr, colors):
+    """Packed class bits (H, W) uint8: bit k set where the pixel is inside colors[k]'s box."""
     hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
     classes = None
     for k, color in enumerate(colors):
         bit = cv2.bitwise_and(_in_range(hsv, color), 1 << k)
         classes = bit if classes is None else cv2.bitwise_or(classes, bit)
-    return hsv, classes
+    return classes
 
 
 def _choose_predicted(cands, k, prediction, config):
@@ -477,12 +566,12 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
             if x1 - x0 < 3 or y1 - y0 < 3:
                 continue
             crop = image[y0:y1, x0:x1]
-            hsv, classes = _classes(crop, [colors[k]])
-            c, t = _components(crop, hsv, classes, [colors[k]], (x0, y0), full_shape, config)
+            c, t = _components(crop, _classes(crop, [colors[k]]), [colors[k]], (x0, y0),
+                               full_shape, config)
             cands[k], tiny[k] = c[0], t[0]
     else:
-        hsv, classes = _classes(image, colors)
-        cands, tiny = _components(image, hsv, classes, colors, (0, 0), full_shape, config)
+        cands, tiny = _components(image, _classes(image, colors), colors, (0, 0), full_shape,
+                                  config)
 
     picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
     if prediction is not None:

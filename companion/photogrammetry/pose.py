@@ -31,8 +31,15 @@ Covariance (:class:`CovarianceMode`), order (north, east, down m, roll, pitch, y
 * ``table1``: the paper's Table 1 sigma(D) at the range to the landmarks, diagonal
   (sd = sd_min + k D / 10 m; D = distance from the camera to the landmarks' centroid);
 * ``pixel``: first-order propagation of the detector's centroid sigmas through the whole chain
-  (undistortion, P3P, mount, Euler angles) with a central-difference Jacobian (6 x 6, step
-  0.1 px), so each fix carries its own geometry, cross terms included.
+  (undistortion, P3P, mount, Euler angles), so each fix carries its own geometry, cross terms
+  included. The Jacobian is analytic: P3P with three points is exact, so the solution is the
+  inverse of the projection ``uv = h(pose)`` (6 equations, 6 unknowns) and, by the implicit
+  function theorem, ``d pose / d uv = (d h / d pose)^-1`` at the solution; ``d h / d pose``
+  is the projection's Jacobian (OpenCV's, distortion included) times the pose's, and the body
+  state follows through the mount and the Euler-angle rates (``frames.theta_n_from_rpy_jacobian``).
+  It is the limit of the central difference of twelve re-solved P3Ps (the test compares them).
+  A pose whose projection is singular (landmarks on a line through the camera, or the camera on
+  the danger cylinder) has no finite covariance: ``no_consistent_solution``.
 """
 
 import dataclasses
@@ -45,7 +52,7 @@ import numpy as np
 from companion import earth, frames
 from companion.photogrammetry.camera import body_pose_from_camera, camera_pose_from_body
 from companion.photogrammetry.landmarks import (DetectionResult, DetectorConfig, Prediction,
-                                                 detect, disc_ellipse)
+                                                 detect, disc_ellipses)
 from companion.reasons import Reason
 
 
@@ -150,7 +157,12 @@ class PsFix:
 
 def range_to_landmarks(r_cw_w, landmark_map):
     """Distance (m) from the camera (3,) m to the centroid of the landmarks."""
-    return float(np.linalg.norm(landmark_map.positions_w.mean(0) - r_cw_w))
+    return _range(r_cw_w, landmark_map.positions_w)
+
+
+def _range(r_cw_w, P_w):
+    d = P_w.sum(0) / len(P_w) - r_cw_w
+    return math.sqrt(float(d @ d))
 
 
 # -- prediction ----------------------------------------------------------------------------------
@@ -163,27 +175,25 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
     attitude sigma, times the focal length) plus the blob's half extent.
     """
     r_c, C_wc = camera_pose_from_body(prior.r_bw_w, prior.C_wb, mount)
+    P_w = landmark_map.positions_w
+    diam = np.array([lm.diameter_m for lm in landmark_map.landmarks], dtype=float)
+    c, M, _, ok = disc_ellipses(r_c, C_wc, P_w, diam)
     f = camera.f_px
-    uv, half, area, inside = [], [], [], []
-    for lm in landmark_map.landmarks:
-        ell = disc_ellipse(r_c, C_wc, lm)
-        depth = float(np.linalg.norm(lm.position_w - r_c))
-        if ell is None:
-            uv.append((np.nan, np.nan))
-            half.append((1.0, 1.0))
-            area.append(0.0)
-            inside.append(False)
-            continue
-        c, M, _ = ell
-        p = camera.px_from_normalised(c)[0]
-        ext = 2.0 * np.sqrt(np.diag(M)) * f  # semi-axes along u and v, px
-        s_px = f * math.hypot(prior.sigma_pos / depth, prior.sigma_att)
-        half.append(np.maximum(n_sigma * s_px + ext + 2.0, min_half_px))
-        uv.append(p)
-        area.append(math.pi * 4.0 * math.sqrt(max(np.linalg.det(M), 0.0)) * f * f)
-        inside.append(bool(camera.in_image(p[None, :], margin_px=0.0)[0]))
-    return Prediction(np.array(uv, dtype=float), np.array(half, dtype=float),
-                      np.array(area), np.array(inside))
+    n = len(P_w)
+    uv = np.full((n, 2), np.nan)
+    half = np.ones((n, 2))
+    area = np.zeros(n)
+    inside = np.zeros(n, bool)
+    if ok.any():
+        uv[ok] = camera.px_from_normalised(c[ok])
+        depth = np.sqrt(((P_w[ok] - r_c) ** 2).sum(1))
+        ext = 2.0 * np.sqrt(np.stack([M[ok, 0, 0], M[ok, 1, 1]], 1)) * f  # semi-axes u, v, px
+        s_px = f * np.hypot(prior.sigma_pos / depth, prior.sigma_att)
+        half[ok] = np.maximum(n_sigma * s_px[:, None] + ext + 2.0, min_half_px)
+        det = M[ok, 0, 0] * M[ok, 1, 1] - M[ok, 0, 1] * M[ok, 1, 0]
+        area[ok] = math.pi * 4.0 * np.sqrt(np.maximum(det, 0.0)) * f * f
+        inside[ok] = camera.in_image(uv[ok], margin_px=0.0)
+    return Prediction(uv, half, area, inside)
 
 
 # -- P3P -----------------------------------------------------------------------------------------
@@ -198,9 +208,10 @@ def _p3p(xy, P_w):
         return []
     out = []
     for r, t in zip(rvecs[:n], tvecs[:n], strict=True):
-        C_cw = cv2.Rodrigues(r)[0]
-        if np.isfinite(C_cw).all() and np.isfinite(t).all():
-            out.append((-C_cw.T @ t.ravel(), C_cw.T))
+        C_wc = cv2.Rodrigues(r)[0].T
+        r_c = -(C_wc @ t.reshape(3))
+        if math.isfinite(float(C_wc.sum())) and math.isfinite(float(r_c.sum())):
+            out.append((r_c, C_wc))
     return out
 
 
@@ -217,15 +228,23 @@ def _physical(r_c, C_wc, C_wb, P_w, limits):
     r_c_c = (P_w - r_c) @ C_wc  # rows: C_cw (p - r_c)
     if not (r_c_c[:, 2] > 0.0).all():
         return False
-    nrm = np.cross(P_w[1] - P_w[0], P_w[2] - P_w[0])
+    nrm = _cross(P_w[1] - P_w[0], P_w[2] - P_w[0])
     if nrm[2] > 0.0:
         nrm = -nrm  # point up (negative down)
-    height = float(nrm @ (r_c - P_w[0])) / float(np.linalg.norm(nrm))
+    height = float(nrm @ (r_c - P_w[0])) / math.sqrt(float(nrm @ nrm))
     if not height > limits.min_height_m:
         return False
-    roll, pitch, _ = frames.rpy_from_q(frames.q_from_C(C_wb))
+    roll = math.atan2(C_wb[2, 1], C_wb[2, 2])  # ZYX (frames.rpy_from_q), from the DCM
+    pitch = -math.asin(min(1.0, max(-1.0, C_wb[2, 0])))
     return abs(math.degrees(roll)) <= limits.max_roll_deg and \
         abs(math.degrees(pitch)) <= limits.max_pitch_deg
+
+
+def _cross(a, b):
+    """a x b of two (3,) vectors (np.cross costs ~20 us a call)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _same(a, b, range_m, limits):
@@ -234,46 +253,93 @@ def _same(a, b, range_m, limits):
             and math.degrees(_angle(a[1], b[1])) <= limits.same_att_deg)
 
 
-def _sunflower(n=61):
-    k = np.arange(n) + 0.5
-    r = np.sqrt(k / n)
-    th = math.pi * (3.0 - math.sqrt(5.0)) * k
-    pts = np.column_stack([r * np.cos(th), r * np.sin(th)])
-    # exact first and second moments of the unit disc (mean 0, covariance I/4), so that
-    # without distortion the weighted mean is the conic's centre to round-off
-    pts -= pts.mean(0)
-    cov = pts.T @ pts / n
-    return pts @ np.linalg.inv(np.linalg.cholesky(cov)).T * 0.5
-
-
-_DISC = _sunflower()
+# Radon's 7-point rule for the unit disc (exact for polynomials to degree 5): the centre with
+# weight 1/4 and six points at radius sqrt(2/3) with 1/8 each. Over the approach it matches a
+# 4000-point sampling of the distorted ellipse to 4e-6 px (2e-5 px with k1 = -0.3), where the
+# 61-point sampling it replaced was 3e-4 px off, at a ninth of the projections.
+_DISC = np.vstack([[0.0, 0.0], math.sqrt(2.0 / 3.0) * np.column_stack(
+    [np.cos(np.arange(6) * math.pi / 3.0), np.sin(np.arange(6) * math.pi / 3.0)])])
+_DISC_W = np.array([0.25] + [0.125] * 6)
 
 
 def centroid_bias_px(camera, r_cw_w, C_wc, landmark):
     """Raw-pixel centroid of a disc's image minus the image of its centre, (2,) px (zeros if the
-    disc does not image to an ellipse)."""
-    ell = disc_ellipse(r_cw_w, C_wc, landmark)
-    if ell is None:
-        return np.zeros(2)
-    c, M, ctr = ell
-    L = np.linalg.cholesky(4.0 * M)
-    pts = c + _DISC @ L.T
+    disc does not image to an ellipse). One landmark of :func:`centroid_biases_px`."""
+    return centroid_biases_px(camera, r_cw_w, C_wc, np.asarray(landmark.position_w)[None],
+                              np.array([landmark.diameter_m], dtype=float))[0]
+
+
+def centroid_biases_px(camera, r_cw_w, C_wc, positions_w, diameters_m):
+    """Centroid bias (n, 2) px of n discs (positions_w (n, 3) m, diameters_m (n,) m): the
+    area-weighted centroid of each image ellipse, integrated over the ellipse (a 7-point
+    quadrature) after distortion, weighted by the distortion's area change (its Jacobian
+    determinant, by a 1e-6 finite difference), minus the
+    distorted image of the disc's centre; zeros where a disc does not image to an ellipse. One
+    projection call for all discs (this runs for every fix)."""
+    c, M, ctr, ok = disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m)
+    bias = np.zeros((len(c), 2))
+    if not ok.any():
+        return bias
+    c, M, ctr = c[ok], M[ok], ctr[ok]
+    # the ellipse is c + L (unit disc) with L L^T = 4 M: its Cholesky factor, written out
+    l00 = np.sqrt(4.0 * M[:, 0, 0])
+    l10 = 4.0 * M[:, 1, 0] / l00
+    l11 = np.sqrt(np.maximum(4.0 * M[:, 1, 1] - l10 * l10, 0.0))
+    pts = np.empty((len(c), len(_DISC), 2))
+    pts[..., 0] = c[:, None, 0] + _DISC[None, :, 0] * l00[:, None]
+    pts[..., 1] = c[:, None, 1] + _DISC[None, :, 0] * l10[:, None] + _DISC[None, :, 1] * l11[:, None]
     eps = 1e-6
-    p0 = camera.px_from_normalised(np.vstack([pts, pts + [eps, 0.0], pts + [0.0, eps], ctr]))
-    n = len(pts)
-    d_u, d_v = (p0[n:2 * n] - p0[:n]) / eps, (p0[2 * n:3 * n] - p0[:n]) / eps
-    w = np.abs(d_u[:, 0] * d_v[:, 1] - d_u[:, 1] * d_v[:, 0])
-    cen = (w[:, None] * p0[:n]).sum(0) / w.sum()
-    return cen - p0[-1]
+    m = len(c) * len(_DISC)
+    flat = pts.reshape(-1, 2)
+    p0 = camera.px_from_normalised(np.vstack([flat, flat + [eps, 0.0], flat + [0.0, eps], ctr]))
+    d_u, d_v = (p0[m:2 * m] - p0[:m]) / eps, (p0[2 * m:3 * m] - p0[:m]) / eps
+    w = np.abs(d_u[:, 0] * d_v[:, 1] - d_u[:, 1] * d_v[:, 0]).reshape(len(c), -1) * _DISC_W
+    uv = p0[:m].reshape(len(c), -1, 2)
+    cen = (w[..., None] * uv).sum(1) / w.sum(1)[:, None]
+    bias[ok] = cen - p0[3 * m:]
+    return bias
 
 
-def _body(sol, mount):
-    r_b, C_wb = body_pose_from_camera(sol[0], sol[1], mount)
-    return r_b, C_wb
+_MAX_CONDITION = 1e12
 
 
-def _state(r_b, C_wb):
-    return np.concatenate([r_b, frames.rpy_from_q(frames.q_from_C(C_wb))])
+def pixel_jacobian(camera, mount, r_cw_w, C_wc, P_w):
+    """d state / d uv (6, 6) of the body state (north, east, down m, roll, pitch, yaw rad) with
+    respect to the raw centroids (u_R, v_R, u_G, v_G, u_B, v_B) px, at the camera pose
+    (r_cw_w (3,) m, C_wc (3, 3)) that images the points P_w (3, 3) m exactly; None if the
+    projection is singular there (see the module docstring).
+
+    With ``C_wc -> (I + [dtheta x]) C_wc`` and ``r_c -> r_c + dr``, a point's camera coordinates
+    change by ``-C_cw dr + C_cw [(p - r_c) x] dtheta``; the body shares dtheta and moves by
+    ``dr + [(C_wb r_cb_b) x] dtheta``; roll, pitch, yaw change by ``J_E^-1 dtheta``.
+    """
+    d_w = P_w - r_cw_w
+    C_cw = C_wc.T
+    _, G = camera.project_jacobian(d_w @ C_wc)           # (3, 2, 3) px per m, camera frame
+    GC = G @ C_cw                                         # (3, 2, 3) px per m, map frame
+    S = np.zeros((3, 3, 3))                               # [d x] per point
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -d_w[:, 2], d_w[:, 1], -d_w[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = d_w[:, 2], -d_w[:, 1], d_w[:, 0]
+    A = np.concatenate([-GC, GC @ S], axis=2).reshape(6, 6)
+    try:
+        A_inv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return None
+    # numerically singular: a 1-norm condition beyond 1e12 (the approach spans 1e3-3e5; on the
+    # danger cylinder itself it is ~1e18) leaves no digits in the covariance
+    if float(np.abs(A).sum(0).max()) * float(np.abs(A_inv).sum(0).max()) > _MAX_CONDITION:
+        return None
+    C_wb = C_wc @ mount.C_bc.T
+    sp = min(1.0, max(-1.0, -float(C_wb[2, 0])))
+    cp = math.sqrt(1.0 - sp * sp)
+    yaw = math.atan2(C_wb[1, 0], C_wb[0, 0])
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    T = np.zeros((6, 6))
+    T[:3, :3] = _EYE3
+    T[:3, 3:] = frames.skew(C_wb @ mount.r_cb_b)
+    # the inverse of frames.theta_n_from_rpy_jacobian(pitch, yaw), written out
+    T[3:, 3:] = [[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [sp * cy / cp, sp * sy / cp, 1.0]]
+    return T @ A_inv
 
 
 def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
@@ -311,7 +377,7 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
     sols = _p3p(camera.normalised_from_px(uv_px), P_w)
     phys = []
     for s in sols:
-        r_b, C_wb = _body(s, mount)
+        r_b, C_wb = body_pose_from_camera(s[0], s[1], mount)
         if _physical(s[0], s[1], C_wb, P_w, limits):
             phys.append((s, r_b, C_wb))
     n_phys = len(phys)
@@ -324,12 +390,11 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
     if prior is not None:
         kept = []
         for s, r_b, C_wb in phys:
-            rng = range_to_landmarks(s[0], landmark_map)
-            sd = table1_sd(rng)
+            sd = table1_sd(_range(s[0], P_w))
             s_r2 = prior.sigma_pos ** 2 + sd[0] ** 2
             s_a2 = prior.sigma_att ** 2 + max(sd[2:]) ** 2
-            d2 = (float(np.sum((r_b - prior.r_bw_w) ** 2)) / s_r2
-                  + _angle(C_wb, prior.C_wb) ** 2 / s_a2)
+            dr = r_b - prior.r_bw_w
+            d2 = float(dr @ dr) / s_r2 + _angle(C_wb, prior.C_wb) ** 2 / s_a2
             if d2 <= limits.gate_chi2:
                 kept.append((d2, s, r_b, C_wb))
         kept.sort(key=lambda k: k[0])
@@ -339,48 +404,30 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
     if not cands:
         return rejected(Reason.NO_CONSISTENT_SOLUTION)
     best = cands[0]
-    rng = range_to_landmarks(best[0][0], landmark_map)
+    rng = _range(best[0][0], P_w)
     if any(not _same(best[0], c[0], rng, limits) for c in cands[1:]):
         return rejected(Reason.AMBIGUOUS_SOLUTION)
 
-    def resolve(uv, near):
-        """The solution for centroids uv nearest to the pose near (r_c, C_wc), or None."""
-        s2 = _p3p(camera.normalised_from_px(uv), P_w)
-        if not s2:
-            return None
-        return min(s2, key=lambda s: np.linalg.norm(s[0] - near[0]) + rng * _angle(s[1], near[1]))
-
     sol = best[0]
-    uv = uv_px
     if correct_centroids:
-        bias = np.array([centroid_bias_px(camera, sol[0], sol[1], lm)
-                         for lm in landmark_map.landmarks])
-        uv = uv_px - bias
-        again = resolve(uv, sol)
-        if again is not None:
-            sol = again
-    r_b, C_wb = _body(sol, mount)
-    rng = range_to_landmarks(sol[0], landmark_map)
+        diam = np.array([lm.diameter_m for lm in landmark_map.landmarks], dtype=float)
+        uv = uv_px - centroid_biases_px(camera, sol[0], sol[1], P_w, diam)
+        again = _p3p(camera.normalised_from_px(uv), P_w)
+        if again:
+            # the solution nearest the first: the correction moves it by far less than the
+            # distance to P3P's other branches
+            near = sol
+            sol = min(again, key=lambda s: float(np.linalg.norm(s[0] - near[0]))
+                      + rng * _angle(s[1], near[1]))
+    r_b, C_wb = body_pose_from_camera(sol[0], sol[1], mount)
+    rng = _range(sol[0], P_w)
     if covariance is CovarianceMode.TABLE1:
         cov = table1_cov(rng)
     else:
-        J = np.zeros((6, 6))
-        h = 0.1  # px: well inside the linear range (pixel sigmas are 0.05-0.5 px)
-        flat = uv.reshape(-1)
-        for j in range(6):
-            cols = []
-            for sign in (1.0, -1.0):
-                pert = flat.copy()
-                pert[j] += sign * h
-                s = resolve(pert.reshape(3, 2), sol)
-                if s is None:
-                    return rejected(Reason.NO_CONSISTENT_SOLUTION)
-                cols.append(_state(*_body(s, mount)))
-            d = cols[0] - cols[1]
-            d[3:] = frames.wrap_pi(d[3:])
-            J[:, j] = d / (2.0 * h)
-        S = np.diag(sigma_px.reshape(-1) ** 2)
-        cov = J @ S @ J.T
+        J = pixel_jacobian(camera, mount, sol[0], sol[1], P_w)
+        if J is None:
+            return rejected(Reason.NO_CONSISTENT_SOLUTION)
+        cov = (J * sigma_px.reshape(-1) ** 2) @ J.T
     cov = 0.5 * (cov + cov.T)
     return PsFix(t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, n_phys, used)
 

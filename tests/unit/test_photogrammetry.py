@@ -248,3 +248,69 @@ def test_to_pose_fix():
     assert np.trace(pf.cov) == pytest.approx(np.trace(fix.cov))
     with pytest.raises(ValueError, match="rejected"):
         pose.PsFix(0.0, Reason.LANDMARK_MISSING).to_pose_fix(lla0)
+
+
+@pytest.mark.parametrize("x_m", [1000.0, 150.0])
+def test_pixel_jacobian_matches_central_differences_of_p3p(x_m):
+    """The analytic (implicit-function) Jacobian against re-solving P3P for centroids moved by
+    +-0.01 px: agreement to 1e-4 relative of the largest column entry (the central difference's
+    error is ~h^2 of the third derivative, far below that at 0.01 px)."""
+    r_b, C_wb = approach_pose(x_m)
+    uv = centres_px(r_b, C_wb)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    J = pose.pixel_jacobian(CAM, MOUNT, r_c, C_wc, MAP.positions_w)
+    h = 0.01
+    num = np.zeros((6, 6))
+    for j in range(6):
+        states = []
+        for sign in (1.0, -1.0):
+            pert = uv.reshape(-1).copy()
+            pert[j] += sign * h
+            fix = pose.solve(0.0, pert.reshape(3, 2), np.full((3, 2), 0.1), CAM, MOUNT, MAP,
+                             covariance=pose.CovarianceMode.TABLE1, correct_centroids=False)
+            states.append(np.concatenate([fix.r_bw_w, fix.rpy]))
+        d = states[0] - states[1]
+        d[3:] = frames.wrap_pi(d[3:])
+        num[:, j] = d / (2.0 * h)
+    scale = np.abs(num).max(axis=1, keepdims=True)
+    assert np.abs(J - num).max() > 0.0  # two independent computations, not one
+    assert np.all(np.abs(J - num) <= 1e-4 * scale), (J - num) / scale
+
+
+def test_singular_projection_has_no_jacobian():
+    """Two landmarks at one point: the pose is not determined by the pixels (rows repeat)."""
+    r_b, C_wb = approach_pose(500.0)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    P = MAP.positions_w.copy()
+    P[1] = P[0]
+    assert pose.pixel_jacobian(CAM, MOUNT, r_c, C_wc, P) is None
+
+
+def test_centroid_bias_with_distortion_matches_a_raster_of_the_disc():
+    """The bias against the disc's image rasterised independently: raw pixels on a 1/16 px grid,
+    each undistorted (cv2.undistortPointsIter), cast to the ground and tested against the disc.
+    Strong distortion (k1 = -0.3) and the disc near the image edge, so that the distortion's
+    area change matters: the distorted conic centre alone is 0.47 px off. The raster's own
+    error halves with its step (0.013 px at 1/16, 0.005 px at 1/32): bound 0.03 px."""
+    cam = Camera.from_fov(1280, 720, 40.0, dist=(-0.3, 0.1, 0.002, -0.002, 0.0))
+    r_b, C_wb = approach_pose(150.0, rpy_deg=(0.0, -3.5, 12.0))
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    lm = MAP.landmarks[0]
+    th = np.linspace(0.0, 2.0 * np.pi, 200)
+    rim = lm.position_w + 0.5 * lm.diameter_m * np.column_stack([np.cos(th), np.sin(th), 0 * th])
+    rim_px = cam.project((rim - r_c) @ C_wc)
+    step = 1.0 / 16.0
+    lo, hi = np.floor(rim_px.min(0)) - 1.0, np.ceil(rim_px.max(0)) + 1.0
+    U, V = np.meshgrid(np.arange(lo[0], hi[0], step) + step / 2, np.arange(lo[1], hi[1], step) + step / 2)
+    uv = np.column_stack([U.ravel(), V.ravel()])
+    ray_w = np.column_stack([cam.normalised_from_px(uv), np.ones(len(uv))]) @ C_wc.T
+    lam = -r_c[2] / ray_w[:, 2]
+    dn = r_c[0] + lam * ray_w[:, 0] - lm.position_w[0]
+    de = r_c[1] + lam * ray_w[:, 1] - lm.position_w[1]
+    inside = (lam > 0.0) & (dn * dn + de * de <= (0.5 * lm.diameter_m) ** 2)
+    raster = uv[inside].mean(0) - cam.project((lm.position_w - r_c) @ C_wc)[0]
+    bias = pose.centroid_bias_px(cam, r_c, C_wc, lm)
+    assert np.abs(bias - raster).max() < 0.03
+    c, _, ctr = disc_ellipse(r_c, C_wc, lm)
+    naive = cam.px_from_normalised(c)[0] - cam.px_from_normalised(ctr)[0]
+    assert np.abs(naive - raster).max() > 0.3  # the area weighting is what the test checks
