@@ -87,6 +87,7 @@ FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
+HIGHRES_ABS_PRESSURE = 0x200  # HIGHRES_IMU.fields_updated bit 9: abs_pressure is filled
 IMU_STALE_NS = 500_000_000  # no IMU message for this long (our clock): the output has stopped
 ARM_ATTITUDE_LIMIT_DEG = 10.0  # ArduPilot's pre-arm check of vision attitude against the AHRS
 IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the requested rate
@@ -636,7 +637,11 @@ class Session:
         return self._imu(msg, now_ns)
 
     def _on_highres_imu(self, msg, now_ns):
-        return self._imu(msg, now_ns)
+        out = self._imu(msg, now_ns)
+        # its static pressure is the barometer where SCALED_PRESSURE is not streamed
+        if msg.fields_updated & HIGHRES_ABS_PRESSURE and not self.counters.get("rx_scaled_pressure"):
+            self._baro_sample(msg.abs_pressure, msg.time_usec * 1e-6)
+        return out
 
     def _imu(self, msg, now_ns):
         kind, wanted = msg.get_type(), self.settings.imu_message
@@ -677,21 +682,24 @@ class Session:
         return out
 
     def _on_scaled_pressure(self, msg, now_ns):
-        pressure_hpa = msg.press_abs
+        self._baro_sample(msg.press_abs, msg.time_boot_ms * 1e-3)
+        return []
+
+    def _baro_sample(self, pressure_hpa, t):
+        """A static pressure (hPa) at autopilot time t (s): checked, then the aiding height."""
         if not math.isfinite(pressure_hpa):
             self._count("baro_non_finite")
-            return []
+            return
         if not BARO_RANGE_HPA[0] <= pressure_hpa <= BARO_RANGE_HPA[1]:
             self._count("baro_out_of_range")
-            return []
+            return
         self._count("baro_samples")
-        self._baro = (msg.time_boot_ms * 1e-3, mavlink_io.pressure_altitude_m(pressure_hpa))
+        self._baro = (t, mavlink_io.pressure_altitude_m(pressure_hpa))
         est = self.estimator
         if est is not None and self.settings.baro_aiding:
             if self._baro_offset_m is None:
                 self._baro_offset_m = est.sins.h - self._baro[1]
             self._update_baro_aid(est.sins.t)
-        return []
 
     def _rereference_baro(self):
         """After an accepted fix that measures height: refer the pressure altitude to the

@@ -299,3 +299,27 @@ def test_the_filter_recovers_after_an_imu_gap(rng, monkeypatch):
     # ~75 after it are taken
     assert c["fix_accepted"] >= 135 and c.get("fix_gated", 0) <= 4, c
     assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
+
+
+def test_highres_imu_pressure_is_the_barometer_without_scaled_pressure(monkeypatch):
+    # an autopilot that streams no SCALED_PRESSURE but fills HIGHRES_IMU.abs_pressure (bit 9 of
+    # fields_updated): the same aiding as the SCALED_PRESSURE test above, from that field
+    from tests.scripted import isa_pressure_hpa
+
+    original = approach_events
+
+    def with_pressure(*args, **kw):
+        for t, kind, payload in original(*args, **kw):
+            if kind == "mavlink" and payload.get_type() == "HIGHRES_IMU":
+                h_msl = TOUCHDOWN[2] - truth_ned(t)[0][2] - UNDULATION
+                payload.abs_pressure = isa_pressure_hpa(h_msl)
+                payload.fields_updated |= 0x200
+            yield t, kind, payload
+
+    monkeypatch.setitem(globals(), "approach_events", with_pressure)
+    aided = Session(settings_xy())
+    errors = height_errors(aided, np.random.default_rng(7), duration_s=30.0, accel_bias_mps2=(0.0, 0.0, 0.03))
+    assert "rx_scaled_pressure" not in aided.counters and aided.counters["baro_samples"] > 5000
+    late = errors[errors[:, 0] > 10.0, 1]
+    # the loop's steady state to the bias, 0.75 m (see above); this pressure is noiseless
+    assert np.abs(late).max() < 1.5, late
