@@ -466,7 +466,8 @@ class Daemon:
         self._seconds += 1
         if not self.check_mode and self.session.codec.signing and self._seconds % 10 == 0:
             # MAVLink 2 signing: a restart must not reuse timestamps (a board may have no RTC)
-            self._write_state("signing_timestamp", self.session.codec.signing_timestamp)
+            # 10 s ahead of what was sent: a kill before the next write still restarts past it
+            self._write_state("signing_timestamp", self.session.codec.signing_timestamp + 1_000_000)
         # the watchdog is fed while the loop runs and its input lives: an IMU stream that came
         # and stopped for WatchdogSec gets the service restarted (waiting for a first one does not)
         if not self.session.imu_silent(_now_ns()):

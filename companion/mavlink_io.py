@@ -69,6 +69,7 @@ COMPONENT_ID = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY  # 197
 _HIGHRES_ACCEL_GYRO = 0x3F  # fields_updated bits 0-5: x/y/z acc, x/y/z gyro
 IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 
+STATUSTEXT_LEN = 50  # characters a STATUSTEXT carries
 SIGNING_KEY_LEN = 32  # bytes of the MAVLink 2 secret key
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01T00:00:00Z, the signing timestamp's origin
 SIGNING_TIMESTAMP_MAX = (1 << 48) - 1  # 48 bits of 10 us
@@ -344,6 +345,7 @@ class Codec:
             signing.link_id = int(link_id)
             signing.sign_outgoing = True
             signing.timestamp = max(int(signing_timestamp), signing_timestamp_from_unix(clock()))
+        self._statustext_id = 0
         self.bad_data = 0
         self.received = 0
         self.unknown_dropped = 0
@@ -473,15 +475,25 @@ class Codec:
         self._mav.srcSystem = int(system_id)
 
     def statustext(self, severity, text):
-        """STATUSTEXT bytes (MAV_SEVERITY severity); text cut to the 50 characters it carries."""
-        text = text[:50].encode("ascii", "replace")
-        return self._pack(self._mav.statustext_encode(int(severity), text))
+        """STATUSTEXT bytes (MAV_SEVERITY severity) for a text of up to 50 characters, as a list;
+        a longer one goes in 50-character chunks with the MAVLink 2 ``id`` / ``chunk_seq``
+        extensions, which ground stations (MAVProxy, Mission Planner, QGroundControl) join."""
+        data = text.encode("ascii", "replace")
+        if len(data) <= STATUSTEXT_LEN:
+            return [self._pack(self._mav.statustext_encode(int(severity), data))]
+        self._statustext_id = self._statustext_id % 65535 + 1  # 0 means "not chunked"
+        chunks = [data[k:k + STATUSTEXT_LEN] for k in range(0, len(data), STATUSTEXT_LEN)]
+        return [self._pack(self._mav.statustext_encode(int(severity), chunk, self._statustext_id, seq))
+                for seq, chunk in enumerate(chunks[:256])]
+
+    def command_long(self, target_system, command, *params):
+        """COMMAND_LONG ``command`` with up to 7 float params to the autopilot (component 1)."""
+        values = [float(p) for p in params] + [0.0] * (7 - len(params))
+        return self._pack(self._mav.command_long_encode(int(target_system), 1, int(command), 0, *values))
 
     def set_message_interval(self, target_system, message_id, interval_us):
         """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (511) to the autopilot (component 1)."""
-        return self._pack(self._mav.command_long_encode(
-            int(target_system), 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(message_id),
-            float(interval_us), 0, 0, 0, 0, 0))
+        return self.command_long(target_system, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval_us)
 
     def heartbeat(self):
         """Our HEARTBEAT: an onboard controller, not an autopilot."""

@@ -80,6 +80,7 @@ log = logging.getLogger(__name__)
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 0x80
+MAV_CMD_DO_GO_AROUND = 191
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
 CLOCK_JUMP_US = 1_000_000
 CAMERA_ALIGN_DT_S = (0.5, 2.0)  # two unique fixes this far apart start the SINS from the camera
@@ -112,7 +113,9 @@ class ServiceSettings:
     baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel; output_mode: "fused" or
     "camera"; decision_height_m: below it (above the touchdown point), a stop of the output is
     reported as final for this landing; messages: what goes out at each output instant
-    (OUTPUT_MESSAGES); signing_key: the 32-byte MAVLink 2 secret (None: no signing).
+    (OUTPUT_MESSAGES); signing_key: the 32-byte MAVLink 2 secret (None: no signing); go_around:
+    ask for MAV_CMD_DO_GO_AROUND when the output stops below decision_height_m (once per
+    alignment).
     """
 
     touchdown_lla: tuple
@@ -137,7 +140,8 @@ class ServiceSettings:
     output_mode: str = "fused"
     decision_height_m: float = 30.0
     messages: tuple = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE")
-    signing_key: bytes | None = None
+    signing_key: bytes | None = dataclasses.field(default=None, repr=False)  # never in a log line
+    go_around: bool = False
 
 
 @dataclasses.dataclass
@@ -197,6 +201,7 @@ class Session:
         self._next_output_t = -math.inf  # IMU time of the next fused output
         self._align_source = None  # how the SINS was started: "autopilot_gnss" or "camera"
         self._align_fix = None  # the first unique camera fix of a camera alignment
+        self._go_around_sent = False
         self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
         self.events = []  # JSON-ready records of what happened, for the recording
 
@@ -439,10 +444,17 @@ class Session:
                                          np.array(self.settings.touchdown_lla))[2]
         self._event("output", state="stopped", why=why_not, height_m=height)
         text = f"companion: vision output stopped: {why_not}"
+        out = []
         if height is not None and height < self.settings.decision_height_m and why_not != "not_fusing":
-            text += f" at {height:.0f} m, below decision height: landing continues without vision"
+            if self.settings.go_around and not self._go_around_sent and self.ap.system_id is not None:
+                self._go_around_sent = True
+                self._count("go_around_requested")
+                text += f" at {height:.0f} m, below decision height: go-around requested"
+                out.append(self.codec.command_long(self.ap.system_id, MAV_CMD_DO_GO_AROUND))
+            else:
+                text += f" at {height:.0f} m, below decision height: landing continues without vision"
         log.warning(text)
-        return self.statustext(text)
+        return self.statustext(text) + out
 
     def output_blocked(self):
         """Why no output may go out now (a short snake_case word), or None."""
@@ -796,6 +808,7 @@ class Session:
         self.estimator = Estimator(nav, filter_config, vertical=vertical, limits=limits)
         self._align_source = source
         self._align_fix = None
+        self._go_around_sent = False
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S
@@ -883,7 +896,7 @@ class Session:
 
     def statustext(self, text):
         """A STATUSTEXT (INFO) for the autopilot and its ground station ([bytes])."""
-        return [self.codec.statustext(6, text)]  # MAV_SEVERITY_INFO
+        return self.codec.statustext(6, text)  # MAV_SEVERITY_INFO
 
     def _event(self, kind, **fields):
         t = None if self.estimator is None else self.estimator.sins.t

@@ -57,6 +57,7 @@ output:
   coast_limit_s: 5.0       # no output this long after the last accepted fix
   decision_height_m: 30.0  # an output stop below this height above the touchdown point is said to
                            # be final: the landing continues without vision
+  go_around: false         # true: that stop asks the autopilot for MAV_CMD_DO_GO_AROUND (once)
 service:
   state_dir: /var/lib/companion   # the persisted reset_counter (relative: to this file's folder)
   log_interval_s: 10.0     # counters to the log

@@ -323,3 +323,17 @@ def test_highres_imu_pressure_is_the_barometer_without_scaled_pressure(monkeypat
     late = errors[errors[:, 0] > 10.0, 1]
     # the loop's steady state to the bias, 0.75 m (see above); this pressure is noiseless
     assert np.abs(late).max() < 1.5, late
+
+
+def test_go_around_is_asked_once_when_vision_stops_below_decision_height():
+    # the camera ends at 25 s (above 1000 m the whole approach is "below" this decision height):
+    # the stop after the coast limit asks for MAV_CMD_DO_GO_AROUND once, and says so
+    session = Session(settings(go_around=True, decision_height_m=1000.0))
+    outputs = []
+    fly(session, np.random.default_rng(5), duration_s=35.0, camera=lambda t, uv: uv if t < 25.0 else None,
+        record=outputs)
+    msgs = [m for data in outputs for m in mavlink.MAVLink(None).parse_buffer(data) or []]
+    commands = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == 191]
+    assert len(commands) == 1 and commands[0].target_system == 1
+    text = "".join(m.text for m in msgs if m.get_type() == "STATUSTEXT" and m.id != 0)
+    assert "vision output stopped: coast_limit" in text and "go-around requested" in text

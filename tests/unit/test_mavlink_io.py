@@ -354,3 +354,18 @@ def test_the_parse_buffer_stays_bounded_when_reads_never_end_on_a_frame():
         decoded += len(codec.feed(stream[k:min(k + 997, len(stream) - 1)]))
         assert len(codec._parser.buf) < 300  # at most one partial frame (<= 280 bytes)
     assert decoded == 3999
+
+
+def test_a_long_statustext_goes_in_chunks_a_ground_station_joins():
+    codec = mavlink_io.Codec(1)
+    text = "companion: vision output stopped: coast_limit at 12 m, below decision height: go-around"
+    frames = codec.statustext(6, text) + codec.statustext(6, "short")
+    peer = mavlink.MAVLink(None)
+    msgs = [m for data in frames for m in peer.parse_buffer(data) or []]
+    assert [(m.id, m.chunk_seq) for m in msgs] == [(1, 0), (1, 1), (0, 0)]
+    assert "".join(m.text for m in msgs[:2]) == text and msgs[2].text == "short"
+
+
+def test_command_long_pads_its_params():
+    msg = mavlink.MAVLink(None).parse_buffer(mavlink_io.Codec(1).command_long(7, 191, 25.0))[0]
+    assert (msg.target_system, msg.target_component, msg.command, msg.param1, msg.param7) == (7, 1, 191, 25.0, 0.0)

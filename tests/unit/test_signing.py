@@ -217,7 +217,7 @@ def test_without_a_key_signed_messages_are_accepted_and_counted():
 def test_everything_we_send_verifies_with_the_key_at_the_autopilot():
     c = codec(link_id=7)
     cov6 = [[float(i == j) for j in range(6)] for i in range(6)]
-    frames = [c.heartbeat(), c.timesync(0, 5), c.statustext(6, "hello"),
+    frames = [c.heartbeat(), c.timesync(0, 5), *c.statustext(6, "hello"),
               c.set_message_interval(1, 27, 5000),
               c.vision_position_estimate(1, (0, 0, 0), (0, 0, 0), cov6, 0),
               c.vision_speed_estimate(1, (0, 0, 0), [[1, 0, 0], [0, 1, 0], [0, 0, 1]], 0),
