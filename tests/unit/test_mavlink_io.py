@@ -368,4 +368,5 @@ def test_a_long_statustext_goes_in_chunks_a_ground_station_joins():
 
 def test_command_long_pads_its_params():
     msg = mavlink.MAVLink(None).parse_buffer(mavlink_io.Codec(1).command_long(7, 191, 25.0))[0]
-    assert (msg.target_system, msg.target_component, msg.command, msg.param1, msg.param7) == (7, 1, 191, 25.0, 0.0)
+    assert (msg.target_system, msg.target_component, msg.command) == (7, 1, 191)
+    assert (msg.param1, msg.param7) == (25.0, 0.0)
