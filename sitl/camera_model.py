@@ -1,26 +1,45 @@
 """The frame a camera would see on approach: textured ground, painted discs, optics, sensor.
 
-Truth side of the simulator: imports only companion.frames / companion.earth (here neither is
-needed beyond numpy and OpenCV), never the photogrammetry it tests. Geometry is exact ray
-casting onto the flat ground plane ``d = ground_d`` of the map frame w (NED about the touchdown
-point):
+Truth side of the simulator: imports only numpy and OpenCV (not companion's photogrammetry,
+which it tests). The ground is the plane ``d = ground_d`` of the map frame w (NED about the
+touchdown point), so a frame is cheap (~10 ms at 1280 x 720; the SITL camera stream renders the
+approach at 30 Hz in real time):
 
-* every pixel centre is undistorted once (OpenCV's model, ``cv2.undistortPointsIter``; the map
-  is cached per camera) into a ray ``C_wc [x, y, 1]``, intersected with the ground, and shaded
-  by a band-limited procedural texture (low-saturation olive/brown, sinusoids attenuated by the
-  pixel footprint so distant ground does not alias into false colour);
-* painted patches (the landmarks R, G, B as discs of their physical diameter; distractors such
-  as a red car or a green field as rectangles) are area-averaged: in the patch's image box each
-  pixel is supersampled S x S (S <= 8, fewer for big boxes), each sub-ray is cast to the ground,
-  and the covered fraction a mixes ``(1 - a) ground + a paint`` - so a disc 1.5 px tall renders
-  as the partial pixels a real sensor integrates;
-* atmosphere: colours fade towards the haze colour as ``exp(-s / haze_m)`` with slant range s;
-* sensor and link (:class:`Effects`): optical blur (Gaussian, sigma px), exposure gain,
-  Gaussian read noise (DN), 8-bit quantisation, JPEG compression.
+* **Optics, once per camera**: every pixel centre is undistorted (OpenCV's model,
+  ``cv2.undistortPointsIter``) to its normalised ray ``[x, y, 1]``, and so is a half-resolution
+  grid; both maps are kept.
+* **Ground, per frame, on the half-resolution grid**: a ray ``C_wc [x, y, 1]`` meets the ground
+  at ``r_cw_w + (h / d_z) C_wc [x, y, 1]`` (h the camera's height above the ground, d_z the
+  ray's down component), which is a few whole-grid OpenCV/numpy operations (the grid holds a
+  quarter of the pixels: ~5 ms instead of ~50). The shade is a band-limited procedural texture
+  (low-saturation olive/brown, five sinusoids attenuated by the footprint of a grid sample,
+  ``exp(-(k foot)^2 / 8)`` with ``foot = s / (f sin(grazing))`` times the 2-px grid step, so
+  that nothing finer than the grid can sample aliases into false colour) faded towards the haze
+  colour as ``exp(-s / haze_m)`` with slant range s; rays that do not meet the ground are sky.
+  The grid is interpolated (bilinear) to the full frame: the ground has no detail finer than
+  ~4 px, as a real camera's optics would also give, and stays fixed to the ground as the camera
+  moves.
+* **Painted patches, at full resolution, area-averaged** (the landmarks R, G, B as discs of
+  their physical diameter; distractors such as a red car or a green field as rectangles): in
+  the patch's image box each pixel's ray is taken from the undistortion map, with the map's
+  local derivative for sub-pixel positions (the distortion is smooth: its second-order term
+  over half a pixel is ~1e-4 px). A disc's rim is a conic in the ray coordinates and a
+  rectangle is four half-planes, so a pixel is decided wholly inside or outside from its centre
+  and a bound on the variation over the pixel, and only the pixels the rim crosses are
+  supersampled (16 x 16 for a small disc, 8 x 8 or 4 x 4 for a long rim); the covered fraction a mixes
+  ``(1 - a) ground + a paint`` (the paint hazed at the pixel's slant range) - so a disc 1.5 px
+  tall renders as the partial pixels a real sensor integrates.
+* **Sensor and link** (:class:`Effects`): optical blur (Gaussian, sigma px), exposure gain,
+  read noise (Gaussian with sd ``noise_sd`` DN: a 256-level quantile table indexed by random
+  bytes from ``rng``, exact variance, tails cut at 2.9 sigma - 7x faster than drawing normals),
+  8-bit rounding, JPEG compression.
+
+Deterministic: the same pose, patches, effects and rng state give the same frame.
 """
 
 import dataclasses
 import math
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -107,6 +126,12 @@ _TEXTURE = (
     (3.1, 45.0, 5.0, (1.0, 1.0, 1.0)),
 )
 _GROUND_BGR = np.array([92.0, 106.0, 114.0])
+# a sinusoid whose attenuation exp(-(k foot)^2 / 8) is below 1e-3 is left out: k foot > 7.43
+_CUT_K_FOOT = 7.43
+# 256 equiprobable values of the standard normal (quantiles at (i + 0.5) / 256), unit variance
+_NORMAL_LUT = np.array([NormalDist().inv_cdf((i + 0.5) / 256.0) for i in range(256)])
+_NORMAL_LUT = (_NORMAL_LUT / _NORMAL_LUT.std()).astype(np.float32)
+_SAMPLE_BUDGET = 100_000  # sub-samples per patch: 16 x 16 per rim pixel, fewer if it is long
 
 
 class Renderer:
@@ -131,54 +156,35 @@ class Renderer:
         self.width_px, self.height_px = int(width_px), int(height_px)
         self.ground_d = float(ground_d)
         self.haze_m = haze_m
-        vv, uu = np.mgrid[0:self.height_px, 0:self.width_px].astype(np.float64)
-        self._rays_c = self._rays(np.column_stack([uu.ravel(), vv.ravel()]))
         self.f_px = 0.5 * (self.K[0, 0] + self.K[1, 1])
+        H, W = self.height_px, self.width_px
+        # full-resolution rays, for the patches: x, y (H, W) of [x, y, 1]
+        vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+        xy = self._undistort(np.column_stack([uu.ravel(), vv.ravel()]))
+        self._x = xy[:, 0].reshape(H, W).astype(np.float32)
+        self._y = xy[:, 1].reshape(H, W).astype(np.float32)
+        # the half-resolution grid of the ground: the positions cv2.resize interpolates from
+        h2, w2 = (H + 1) // 2, (W + 1) // 2
+        gu = (np.arange(w2) + 0.5) * W / w2 - 0.5
+        gv = (np.arange(h2) + 0.5) * H / h2 - 0.5
+        gvv, guu = np.meshgrid(gv, gu, indexing="ij")
+        gxy = self._undistort(np.column_stack([guu.ravel(), gvv.ravel()]))
+        self._gx = gxy[:, 0].reshape(h2, w2).astype(np.float32)
+        self._gy = gxy[:, 1].reshape(h2, w2).astype(np.float32)
+        self._gnorm = np.sqrt(1.0 + self._gx.astype(np.float64) ** 2
+                              + self._gy.astype(np.float64) ** 2).astype(np.float32)
+        self._grid_step_px = 0.5 * (W / w2 + H / h2)
 
     @classmethod
     def for_camera(cls, camera, **kw):
         """Build from any object with K, dist, width_px, height_px (e.g. photogrammetry.Camera)."""
         return cls(camera.K, camera.dist, camera.width_px, camera.height_px, **kw)
 
-    def _rays(self, uv):
-        """Camera-frame rays [x, y, 1] (n, 3) of raw pixels uv (n, 2)."""
+    def _undistort(self, uv):
+        """Normalised coordinates [x, y] (n, 2) of raw pixels uv (n, 2)."""
         xy = cv2.undistortPointsIter(np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 1, 2),
                                      self.K, self.dist, None, None, _UNDISTORT_CRITERIA)
-        xy = xy.reshape(-1, 2)
-        return np.column_stack([xy, np.ones(len(xy))])
-
-    def _cast(self, rays_c, r_cw_w, C_wc):
-        """Ground hits of camera rays: (n_north, e_east, slant range s, valid) arrays."""
-        d_w = rays_c @ C_wc.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = (self.ground_d - r_cw_w[2]) / d_w[:, 2]
-        valid = (d_w[:, 2] > 1e-9) & (lam > 0.0)
-        lam = np.where(valid, lam, np.nan)
-        n = r_cw_w[0] + lam * d_w[:, 0]
-        e = r_cw_w[1] + lam * d_w[:, 1]
-        s = lam * np.linalg.norm(d_w, axis=1)
-        return n, e, s, valid, d_w
-
-    def _ground(self, n, e, s, d_w):
-        """Ground colour (n, 3) BGR float of hits with slant range s and ray directions d_w."""
-        # pixel footprint on the ground: s / f across, stretched by 1/sin(grazing angle) along
-        graze = np.abs(d_w[:, 2]) / np.linalg.norm(d_w, axis=1)
-        foot = s / self.f_px / np.maximum(graze, 0.02)
-        col = np.tile(_GROUND_BGR, (len(n), 1))
-        for lam, ang, amp, w in _TEXTURE:
-            k = 2.0 * np.pi / lam
-            a = math.radians(ang)
-            phase = k * (math.cos(a) * n + math.sin(a) * e)
-            # band limiting: a sinusoid averaged over the footprint fades as exp(-(k foot)^2/8)
-            att = np.exp(-0.125 * (k * foot) ** 2)
-            col = col + (amp * att * np.sin(phase))[:, None] * np.asarray(w)[None, :]
-        return col
-
-    def _haze(self, col, s):
-        if self.haze_m is None:
-            return col
-        t = np.exp(-np.nan_to_num(s, nan=1e9) / self.haze_m)[:, None]
-        return t * col + (1.0 - t) * np.asarray(HAZE_BGR)
+        return xy.reshape(-1, 2)
 
     def render(self, r_cw_w, C_wc, patches, effects=Effects(), rng=None):
         """One BGR frame.
@@ -199,30 +205,89 @@ class Renderer:
         -------
         ndarray (height_px, width_px, 3) uint8
         """
+        if effects.noise_sd > 0.0 and rng is None:
+            raise ValueError("rng: required when effects.noise_sd > 0")
         r_cw_w = np.asarray(r_cw_w, dtype=float)
-        n, e, s, valid, d_w = self._cast(self._rays_c, r_cw_w, C_wc)
-        img = np.tile(np.asarray(SKY_BGR), (len(n), 1))
-        if valid.any():
-            g = self._ground(n[valid], e[valid], s[valid], d_w[valid])
-            img[valid] = self._haze(g, s[valid])
-        img = img.reshape(self.height_px, self.width_px, 3)
+        C_wc = np.asarray(C_wc, dtype=float)
+        img = cv2.resize(self._ground(r_cw_w, C_wc), (self.width_px, self.height_px),
+                         interpolation=cv2.INTER_LINEAR)
         for patch in patches:
             self._paint(img, patch, r_cw_w, C_wc)
         if effects.blur_sd_px > 0.0:
             img = cv2.GaussianBlur(img, (0, 0), effects.blur_sd_px)
-        img = img * effects.exposure
+        # gain, noise, rounding (half to even, as np.rint) and saturation to 8 bits in one pass
         if effects.noise_sd > 0.0:
-            if rng is None:
-                raise ValueError("rng: required when effects.noise_sd > 0")
-            img = img + rng.normal(0.0, effects.noise_sd, img.shape)
-        out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            n = img.size
+            raw = rng.bit_generator.random_raw(-(-n // 8)).view(np.uint8)[:n]
+            noise = cv2.LUT(raw.reshape(img.shape), _NORMAL_LUT * np.float32(effects.noise_sd))
+            out = cv2.addWeighted(img, float(effects.exposure), noise, 1.0, 0.0, dtype=cv2.CV_8U)
+        else:
+            out = cv2.convertScaleAbs(img, alpha=float(effects.exposure))  # img >= 0: |x| = x
         if effects.jpeg_quality is not None:
             ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(effects.jpeg_quality)])
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         return out
 
+    def _ground(self, r_cw_w, C_wc):
+        """Ground and sky on the half-resolution grid: (h2, w2, 3) float32 BGR."""
+        h2, w2 = self._gx.shape
+        planes = [np.full((h2, w2), c, np.float32) for c in SKY_BGR]
+        height = self.ground_d - float(r_cw_w[2])
+        if not height > 0.0:
+            return cv2.merge(planes)  # at or below the ground: no ray meets it going down
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C_wc.tolist()
+        d_z = cv2.addWeighted(self._gx, c20, self._gy, c21, c22)
+        valid = d_z > 1e-9
+        rows = np.flatnonzero(valid.any(axis=1))
+        if rows.size == 0:
+            return cv2.merge(planes)
+        # only the rows that see the ground
+        j0, j1 = int(rows[0]), int(rows[-1]) + 1
+        gx, gy, norm = self._gx[j0:j1], self._gy[j0:j1], self._gnorm[j0:j1]
+        d_z, valid = np.maximum(d_z[j0:j1], np.float32(1e-9)), valid[j0:j1]
+        lam = cv2.divide(height, d_z)  # ray scale to the ground: hit = r + lam [x, y, 1]_w
+        dn = cv2.multiply(cv2.addWeighted(gx, c00, gy, c01, c02), lam)
+        de = cv2.multiply(cv2.addWeighted(gx, c10, gy, c11, c12), lam)
+        slant = cv2.multiply(lam, norm)
+        # footprint of a grid sample: s / f across, stretched by 1 / sin(grazing angle) along
+        graze = np.maximum(cv2.divide(d_z, norm), np.float32(0.02))
+        foot = cv2.divide(slant, graze, scale=self._grid_step_px / self.f_px)
+        foot2 = cv2.multiply(foot, foot)
+        foot_row_min = foot.min(axis=1)
+        # texture per channel: the sum of the waves, plus the departures of blue and red from
+        # the (1, 1, 1) channel weights
+        shade = [np.zeros_like(foot) for _ in range(3)]
+        for lam_w, ang, amp, wgt in _TEXTURE:
+            k = 2.0 * math.pi / lam_w
+            near = np.flatnonzero(foot_row_min * k < _CUT_K_FOOT)
+            if near.size == 0:
+                continue
+            a, b = int(near[0]), int(near[-1]) + 1
+            ca, sa = math.cos(math.radians(ang)), math.sin(math.radians(ang))
+            phase0 = math.fmod(k * (ca * float(r_cw_w[0]) + sa * float(r_cw_w[1])), 2.0 * math.pi)
+            wave = np.sin(cv2.addWeighted(dn[a:b], k * ca, de[a:b], k * sa, phase0))
+            # band limiting: a sinusoid averaged over the footprint fades as exp(-(k foot)^2/8)
+            wave *= np.exp(foot2[a:b] * np.float32(-0.125 * k * k))
+            shade[1][a:b] += np.float32(amp) * wave
+            for c in (0, 2):
+                if wgt[c] != 1.0:
+                    shade[c][a:b] += np.float32(amp * (wgt[c] - 1.0)) * wave
+        shade[0] += shade[1]
+        shade[2] += shade[1]
+        t = None if self.haze_m is None else np.exp(slant * np.float32(-1.0 / self.haze_m))
+        for c in range(3):
+            ch = shade[c]
+            if t is None:
+                ch += np.float32(_GROUND_BGR[c])
+            else:  # haze + t (ground - haze)
+                ch += np.float32(_GROUND_BGR[c] - HAZE_BGR[c])
+                ch *= t
+                ch += np.float32(HAZE_BGR[c])
+            np.copyto(planes[c][j0:j1], ch, where=valid)
+        return cv2.merge(planes)
+
     def _paint(self, img, patch, r_cw_w, C_wc):
-        """Area-averaged paint of one patch into img (H, W, 3) float, in place."""
+        """Area-averaged paint of one patch into img (H, W, 3) float32, in place."""
         pts = patch.outline()
         p_w = np.column_stack([pts, np.full(len(pts), self.ground_d)])
         r_c = (p_w - r_cw_w) @ C_wc
@@ -236,25 +301,62 @@ class Renderer:
         u1, v1 = min(u1, self.width_px), min(v1, self.height_px)
         if u1 <= u0 or v1 <= v0:
             return
-        npx = (u1 - u0) * (v1 - v0)
-        S = int(max(2, min(8, math.floor(math.sqrt(400_000 / npx)))))
-        off = (np.arange(S) + 0.5) / S - 0.5
-        vv, uu = np.mgrid[v0:v1, u0:u1]
-        su = np.broadcast_to(uu[..., None, None] + off[None, None, None, :],
-                             (v1 - v0, u1 - u0, S, S)).ravel()
-        sv = np.broadcast_to(vv[..., None, None] + off[None, None, :, None],
-                             (v1 - v0, u1 - u0, S, S)).ravel()
-        rays = self._rays(np.column_stack([su, sv]))
-        n, e, s, valid, _ = self._cast(rays, r_cw_w, C_wc)
-        inside = valid & patch.contains(np.nan_to_num(n), np.nan_to_num(e))
-        a = inside.reshape(v1 - v0, u1 - u0, S * S).mean(-1)
-        if not a.any():
+        # rays of the box's pixel centres and their derivatives along u and v (central
+        # differences of the map, one-sided at the image edge)
+        e0, e1 = max(v0 - 1, 0), min(v1 + 1, self.height_px)
+        f0, f1 = max(u0 - 1, 0), min(u1 + 1, self.width_px)
+        xs = self._x[e0:e1, f0:f1].astype(np.float64)
+        ys = self._y[e0:e1, f0:f1].astype(np.float64)
+        inner = (slice(v0 - e0, v1 - e0), slice(u0 - f0, u1 - f0))
+        x_v, x_u = (g[inner] for g in np.gradient(xs))
+        y_v, y_u = (g[inner] for g in np.gradient(ys))
+        x, y = xs[inner], ys[inner]
+        # the patch as linear forms L_i(p) of the ray p = [x, y, 1]: the ground hit is
+        # r + (h / d_z) C_wc p, so (hit - centre) d_z is linear in p
+        C = C_wc
+        height = self.ground_d - float(r_cw_w[2])
+        rel_n = float(r_cw_w[0]) - patch.centre_ne[0]
+        rel_e = float(r_cw_w[1]) - patch.centre_ne[1]
+        l_n = rel_n * C[2] + height * C[0]  # (n - n0) d_z
+        l_e = rel_e * C[2] + height * C[1]  # (e - e0) d_z
+        if patch.shape == "disc":
+            forms = [l_n, l_e, 0.5 * patch.size_m[0] * C[2]]  # inside: L0^2 + L1^2 - L2^2 <= 0
+        else:
+            c, s = math.cos(math.radians(patch.yaw_deg)), math.sin(math.radians(patch.yaw_deg))
+            along, across = c * l_n + s * l_e, -s * l_n + c * l_e
+            ha, hb = 0.5 * patch.size_m[0] * C[2], 0.5 * patch.size_m[1] * C[2]
+            forms = [along - ha, -along - ha, across - hb, -across - hb]  # inside: all <= 0
+        alpha = [f[0] * x + f[1] * y + f[2] for f in forms]           # at the pixel centres
+        beta = [(f[0] * x_u + f[1] * y_u, f[0] * x_v + f[1] * y_v) for f in forms]  # per px
+        spread = [0.5 * (np.abs(bu) + np.abs(bv)) for bu, bv in beta]  # max |beta . o|
+        if patch.shape == "disc":
+            q0 = alpha[0] ** 2 + alpha[1] ** 2 - alpha[2] ** 2
+            var = sum(2.0 * np.abs(a) * b + b * b for a, b in zip(alpha, spread, strict=True))
+            inside, outside = q0 + var < 0.0, q0 - var > 0.0
+        else:
+            inside = np.logical_and.reduce([a + b < 0.0 for a, b in zip(alpha, spread, strict=True)])
+            outside = np.logical_or.reduce([a - b > 0.0 for a, b in zip(alpha, spread, strict=True)])
+        cover = inside.astype(np.float64)
+        rim = ~(inside | outside)
+        n_rim = int(np.count_nonzero(rim))
+        if n_rim:
+            S = 16 if n_rim * 256 <= _SAMPLE_BUDGET else (8 if n_rim * 64 <= _SAMPLE_BUDGET else 4)
+            off = (np.arange(S) + 0.5) / S - 0.5
+            ou, ov = (o.ravel() for o in np.meshgrid(off, off))
+            vals = [a[rim][:, None] + bu[rim][:, None] * ou + bv[rim][:, None] * ov
+                    for a, (bu, bv) in zip(alpha, beta, strict=True)]
+            if patch.shape == "disc":
+                hit = vals[0] ** 2 + vals[1] ** 2 - vals[2] ** 2 <= 0.0
+            else:
+                hit = np.logical_and.reduce([v <= 0.0 for v in vals])
+            cover[rim] = hit.mean(axis=1)
+        if not cover.any():
             return
-        shape = (v1 - v0, u1 - u0, S * S)
-        hits = inside.reshape(shape).sum(-1)
-        s_mean = np.where(inside, s, 0.0).reshape(shape).sum(-1) / np.maximum(hits, 1)
-        paint = np.tile(np.asarray(patch.bgr, dtype=float), ((v1 - v0) * (u1 - u0), 1))
-        paint = self._haze(paint, s_mean.ravel())
-        paint = paint.reshape(v1 - v0, u1 - u0, 3)
+        paint = np.broadcast_to(np.asarray(patch.bgr, dtype=float), cover.shape + (3,))
+        if self.haze_m is not None:
+            d_z = np.maximum(C[2, 0] * x + C[2, 1] * y + C[2, 2], 1e-12)  # covered: d_z > 0
+            slant = height * np.sqrt(1.0 + x * x + y * y) / d_z
+            t = np.exp(-slant / self.haze_m)[..., None]
+            paint = t * paint + (1.0 - t) * np.asarray(HAZE_BGR)
         block = img[v0:v1, u0:u1]
-        img[v0:v1, u0:u1] = (1.0 - a[..., None]) * block + a[..., None] * paint
+        block += (cover[..., None] * (paint - block)).astype(np.float32)
