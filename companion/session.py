@@ -266,8 +266,10 @@ class Session:
         reason = Reason(record["reason"])
         if reason is not Reason.ACCEPTED:
             return self._frame(time_usec, None, None, reason, now_ns)
-        return self._frame(time_usec, np.array(record["uv_px"], dtype=float),
-                           np.array(record["sigma_px"], dtype=float), None, now_ns)
+        # the detector's sigma is its pixel noise alone; what it cannot see (JPEG, the disc's edge
+        # sampling, calibration) is floored by the configured centroid sigma
+        sigma_px = np.maximum(np.array(record["sigma_px"], dtype=float), self.settings.detection_sigma_px)
+        return self._frame(time_usec, np.array(record["uv_px"], dtype=float), sigma_px, None, now_ns)
 
     def _frame(self, time_usec, uv_px, sigma_px, reason, now_ns):
         """A frame's centroids (3, 2) and their sigmas (3, 2), or the reason it gave none.
