@@ -23,7 +23,9 @@ camera:
   calibration: null        # OpenCV calibration file (cv2.FileStorage); null: the shipped default
   landmarks: null          # landmarks.yaml (touchdown-frame NED); null: the shipped default
   mount: {rpy_deg: [0.0, -2.0, 0.0], r_cb_b_m: [0.5, 0.0, 0.1]}
-  detection_sigma_px: 0.5  # one-sigma of a landmark centroid
+  detection_sigma_px: 0.5  # one-sigma of a landmark centroid: the detections stream's, and the floor
+                           # of the detector's own (its pixel noise alone: JPEG, edge sampling and
+                           # calibration are not in it)
 touchdown:                 # the surveyed touchdown point: the landmark frame's origin
   lat_deg: 55.0
   lon_deg: 37.0
