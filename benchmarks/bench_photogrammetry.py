@@ -6,9 +6,11 @@ camera, mount and landmarks from ``companion/data``), then ``pose.process_frame`
 
 * acquisition: no prior, full-frame search, pixel covariance;
 * tracking: prior 3 m / 0.3 deg off with sigma 5 m / 0.5 deg, windows only;
-* tracking with Table 1 covariance (no numeric Jacobian).
+* tracking with Table 1 covariance (no pixel Jacobian);
 
-Prints median and p99 ms per frame; asserts nothing.
+and the renderer itself (``Renderer.render``), plain and with the SITL camera stream's effects
+(1.5 DN read noise, 0.6 px blur). Prints median and p99 ms per frame and the load average
+(the machine is shared: run it a few times); asserts nothing.
 
 ``--study`` instead flies the 5 deg glide from 1000 m (``sitl.trajectory.landing_approach``,
 the paper's profile with its flare and turbulence attitudes) and prints, per range bin: the
@@ -24,6 +26,7 @@ import argparse
 import collections
 import gc
 import math
+import os
 import time
 
 import numpy as np
@@ -36,6 +39,7 @@ from sitl.camera_model import Effects, Renderer, landmark_patches
 from sitl import trajectory
 
 LLA0 = np.array([math.radians(55.0), math.radians(37.0), 150.0])
+STREAM_EFFECTS = Effects(noise_sd=1.5, blur_sd_px=0.6)  # what the SITL camera stream renders
 
 
 def approach():
@@ -70,10 +74,26 @@ def timing(n_frames):
     motion, t_td = approach()
     ts = np.linspace(0.1, 0.9, 8) * t_td
     imgs = []
+    poses = []
     for r_b, C_wb in truth_along(motion, ts):
         r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+        poses.append((r_c, C_wc))
         imgs.append((ren.render(r_c, C_wc, patches), r_b, C_wb))
+    load0 = os.getloadavg()[0]
     rows = []
+    rng = np.random.default_rng(1)
+    for name, eff in (("render", Effects()),
+                      ("render, stream effects (noise, blur)", STREAM_EFFECTS)):
+        times = []
+        gc.disable()
+        for i in range(max(n_frames // 4, 20)):
+            r_c, C_wc = poses[i % len(poses)]
+            t0 = time.perf_counter()
+            ren.render(r_c, C_wc, patches, eff, rng)
+            times.append(time.perf_counter() - t0)
+        gc.enable()
+        ms = np.array(times) * 1e3
+        rows.append((name, np.median(ms), np.percentile(ms, 99)))
     for name, kw in (("acquisition (full frame, pixel cov)", dict(prior=False, cov="pixel")),
                      ("tracking (windows, pixel cov)", dict(prior=True, cov="pixel")),
                      ("tracking (windows, Table 1 cov)", dict(prior=True, cov="table1")),
@@ -97,11 +117,13 @@ def timing(n_frames):
         gc.enable()
         ms = np.array(times) * 1e3
         rows.append((name, np.median(ms), np.percentile(ms, 99)))
-    print(f"photogrammetry per 1280x720 frame, {n_frames} frames each (ms)")
+    print(f"photogrammetry per 1280x720 frame, {n_frames} frames each, renders "
+          f"{max(n_frames // 4, 20)} (ms); load average {load0:.2f} -> {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} cores")
     print(f"{'':40s} {'median':>8s} {'p99':>8s}")
     for name, med, p99 in rows:
         print(f"{name:40s} {med:8.2f} {p99:8.2f}")
-    print("targets: acquisition <= 15 ms, tracking <= 1 ms")
+    print("targets: acquisition <= 15 ms, tracking <= 1 ms, render <= 15 ms")
 
 
 def study(step_s):

@@ -282,25 +282,20 @@ def check_image(image, camera, config=DetectorConfig()):
     if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3
             or image.shape[2] != 3 or image.shape[:2] != (camera.height_px, camera.width_px)):
         return Reason.BAD_IMAGE
-    # every 16th pixel; OpenCV's per-channel max/min (numpy's reduction over a 3-long axis
-    # costs ~0.1 ms here, a tenth of the tracking budget)
-    b, g, r = cv2.split(np.ascontiguousarray(image[::16, ::16]))
-    v = cv2.max(cv2.max(b, g), r)
-    if _median_u8(v) < config.dark_v:
+    # a 1/16 nearest-neighbour thumbnail (every 16th pixel when the size divides) and OpenCV's
+    # per-channel max/min: numpy's strided copy and reduction over a 3-long axis cost ~0.1 ms
+    thumb = cv2.resize(image, (max(image.shape[1] // 16, 1), max(image.shape[0] // 16, 1)),
+                       interpolation=cv2.INTER_NEAREST)
+    b, g, r = cv2.split(thumb)
+    v = cv2.max(cv2.max(b, g), r).ravel()
+    n = v.size
+    mid = np.partition(v, [(n - 1) // 2, n // 2])  # the median's order statistics
+    if 0.5 * (float(mid[(n - 1) // 2]) + float(mid[n // 2])) < config.dark_v:
         return Reason.BAD_IMAGE
-    saturated = cv2.min(cv2.min(b, g), r) >= 250
-    if np.count_nonzero(saturated) > config.bright_frac * saturated.size:
+    low = cv2.min(cv2.min(b, g), r)
+    if cv2.countNonZero(cv2.compare(low, 250, cv2.CMP_GE)) > config.bright_frac * n:
         return Reason.BAD_IMAGE
     return None
-
-
-def _median_u8(a):
-    """np.median of a uint8 array, from its histogram."""
-    cum = np.cumsum(np.bincount(a.ravel(), minlength=256))
-    n = int(cum[-1])
-    lo = int(np.searchsorted(cum, (n - 1) // 2 + 1))
-    hi = int(np.searchsorted(cum, n // 2 + 1))
-    return 0.5 * (lo + hi)
 
 
 def _median0(a):

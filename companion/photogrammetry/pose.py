@@ -176,23 +176,26 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
     """
     r_c, C_wc = camera_pose_from_body(prior.r_bw_w, prior.C_wb, mount)
     P_w = landmark_map.positions_w
-    diam = np.array([lm.diameter_m for lm in landmark_map.landmarks], dtype=float)
+    diam = [lm.diameter_m for lm in landmark_map.landmarks]
     c, M, _, ok = disc_ellipses(r_c, C_wc, P_w, diam)
     f = camera.f_px
     n = len(P_w)
-    uv = np.full((n, 2), np.nan)
+    uv = camera.px_from_normalised(np.where(ok[:, None], c, 0.0))
+    uv[~ok] = np.nan
     half = np.ones((n, 2))
     area = np.zeros(n)
-    inside = np.zeros(n, bool)
-    if ok.any():
-        uv[ok] = camera.px_from_normalised(c[ok])
-        depth = np.sqrt(((P_w[ok] - r_c) ** 2).sum(1))
-        ext = 2.0 * np.sqrt(np.stack([M[ok, 0, 0], M[ok, 1, 1]], 1)) * f  # semi-axes u, v, px
-        s_px = f * np.hypot(prior.sigma_pos / depth, prior.sigma_att)
-        half[ok] = np.maximum(n_sigma * s_px[:, None] + ext + 2.0, min_half_px)
-        det = M[ok, 0, 0] * M[ok, 1, 1] - M[ok, 0, 1] * M[ok, 1, 0]
-        area[ok] = math.pi * 4.0 * np.sqrt(np.maximum(det, 0.0)) * f * f
-        inside[ok] = camera.in_image(uv[ok], margin_px=0.0)
+    # scalar code: three landmarks, and numpy's per-call cost would be most of the time
+    for k, ((pn, pe, pd), ((m00, m01), (_, m11)), good) in enumerate(
+            zip((P_w - r_c).tolist(), M.tolist(), ok.tolist(), strict=True)):
+        if not good:
+            continue
+        s_px = f * math.hypot(prior.sigma_pos / math.sqrt(pn * pn + pe * pe + pd * pd),
+                              prior.sigma_att)
+        # the blob's semi-axes along u and v, px, beyond n_sigma of the pose's pixel sigma
+        half[k] = (max(n_sigma * s_px + 2.0 * math.sqrt(m00) * f + 2.0, min_half_px),
+                   max(n_sigma * s_px + 2.0 * math.sqrt(m11) * f + 2.0, min_half_px))
+        area[k] = math.pi * 4.0 * math.sqrt(max(m00 * m11 - m01 * m01, 0.0)) * f * f
+    inside = camera.in_image(uv, margin_px=0.0) & ok
     return Prediction(uv, half, area, inside)
 
 
@@ -216,6 +219,7 @@ def _p3p(xy, P_w):
 
 
 _EYE3 = np.eye(3)
+_ZERO3 = np.zeros(3)
 
 
 def _angle(C_a, C_b):
@@ -271,33 +275,35 @@ def centroid_bias_px(camera, r_cw_w, C_wc, landmark):
 
 def centroid_biases_px(camera, r_cw_w, C_wc, positions_w, diameters_m):
     """Centroid bias (n, 2) px of n discs (positions_w (n, 3) m, diameters_m (n,) m): the
-    area-weighted centroid of each image ellipse, integrated over the ellipse (a 7-point
-    quadrature) after distortion, weighted by the distortion's area change (its Jacobian
-    determinant, by a 1e-6 finite difference), minus the
-    distorted image of the disc's centre; zeros where a disc does not image to an ellipse. One
-    projection call for all discs (this runs for every fix)."""
+    area-weighted centroid of each image ellipse after distortion (a 7-point quadrature of the
+    distorted points, weighted by the distortion's area change, the determinant of its
+    Jacobian), minus the distorted image of the disc's centre; zeros where a disc does not image
+    to an ellipse. One projection call, with its Jacobian, for all discs (this runs every fix)."""
     c, M, ctr, ok = disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m)
-    bias = np.zeros((len(c), 2))
-    if not ok.any():
+    n = len(c)
+    bias = np.zeros((n, 2))
+    if not ok.all():
+        if not ok.any():
+            return bias
+        bias[ok] = centroid_biases_px(camera, r_cw_w, C_wc, np.asarray(positions_w)[ok],
+                                      np.asarray(diameters_m)[ok])
         return bias
-    c, M, ctr = c[ok], M[ok], ctr[ok]
     # the ellipse is c + L (unit disc) with L L^T = 4 M: its Cholesky factor, written out
     l00 = np.sqrt(4.0 * M[:, 0, 0])
     l10 = 4.0 * M[:, 1, 0] / l00
     l11 = np.sqrt(np.maximum(4.0 * M[:, 1, 1] - l10 * l10, 0.0))
-    pts = np.empty((len(c), len(_DISC), 2))
-    pts[..., 0] = c[:, None, 0] + _DISC[None, :, 0] * l00[:, None]
-    pts[..., 1] = c[:, None, 1] + _DISC[None, :, 0] * l10[:, None] + _DISC[None, :, 1] * l11[:, None]
-    eps = 1e-6
-    m = len(c) * len(_DISC)
-    flat = pts.reshape(-1, 2)
-    p0 = camera.px_from_normalised(np.vstack([flat, flat + [eps, 0.0], flat + [0.0, eps], ctr]))
-    d_u, d_v = (p0[m:2 * m] - p0[:m]) / eps, (p0[2 * m:3 * m] - p0[:m]) / eps
-    w = np.abs(d_u[:, 0] * d_v[:, 1] - d_u[:, 1] * d_v[:, 0]).reshape(len(c), -1) * _DISC_W
-    uv = p0[:m].reshape(len(c), -1, 2)
-    cen = (w[..., None] * uv).sum(1) / w.sum(1)[:, None]
-    bias[ok] = cen - p0[3 * m:]
-    return bias
+    k = len(_DISC)
+    pts = np.ones((n * k + n, 1, 3))  # camera-frame points [x, y, 1]: the samples, the centres
+    s = pts[:n * k, 0, :2].reshape(n, k, 2)
+    s[..., 0] = c[:, None, 0] + _DISC[None, :, 0] * l00[:, None]
+    s[..., 1] = c[:, None, 1] + _DISC[None, :, 0] * l10[:, None] + _DISC[None, :, 1] * l11[:, None]
+    pts[n * k:, 0, :2] = ctr
+    uv, jac = cv2.projectPoints(pts, _ZERO3, _ZERO3, camera.K, camera.dist)
+    uv = uv.reshape(-1, 2)
+    d = jac[:2 * n * k, 3:5].reshape(n * k, 2, 2)  # d uv / d (x, y): the translation columns
+    w = (np.abs(d[:, 0, 0] * d[:, 1, 1] - d[:, 0, 1] * d[:, 1, 0]).reshape(n, k) * _DISC_W)
+    cen = np.einsum("nk,nkj->nj", w, uv[:n * k].reshape(n, k, 2)) / w.sum(1)[:, None]
+    return cen - uv[n * k:]
 
 
 _MAX_CONDITION = 1e12
