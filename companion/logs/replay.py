@@ -105,8 +105,11 @@ def session_service(folder, header):
     return config.load_service(pathlib.Path(folder) / header["config"])
 
 
-def replay(folder, progress=None):
-    """Replay the session in folder; progress: a callable(records done) or None."""
+def replay(folder, progress=None, on_call=None):
+    """Replay the session in folder; progress: a callable(records done) or None; on_call: a
+    callable(session, record) or None, called after each replayed call (record: its core line
+    as a dict, with "c", "n" and "a") while ``session.events`` still holds the events that call
+    produced (for the analysis: the Session's state, sampled as it goes)."""
     folder = recording.session_folder(folder)
     header, records, truncated = read_core(folder)
     service = session_service(folder, header)
@@ -133,6 +136,8 @@ def replay(folder, progress=None):
             log.exception("replayed %s failed", name)
             outputs = []
         result.outputs += [(now_ns, data) for data in outputs]
+        if on_call is not None:
+            on_call(session, record)
         result.events += session.events
         session.events = []
     if progress is not None:
