@@ -873,7 +873,8 @@ def _sigma_figure(name, t, nav):
     for ax, (i0, scale, unit, axes_names) in zip(axes, groups, strict=True):
         tt, y = _broken(t, sd[:, i0:i0 + 3] * scale)
         for j, axis in enumerate(axes_names):
-            ax.semilogy(tt, y[:, j], label=axis)
+            # the biases' sigma moves by a few per cent: a log axis would be all tick labels
+            (ax.plot if i0 >= 9 else ax.semilogy)(tt, y[:, j], label=axis)
         ax.set_ylabel(unit, fontsize=8)
         ax.legend(loc="upper right", fontsize=7)
         ax.grid(alpha=0.3, which="both")
@@ -1051,9 +1052,11 @@ def _session_markdown(s, settings, events, figures, nav_t, nav, sent):
             "autopilot's IMU clock, s (empty before alignment).", "",
             "| t, s | IMU t, s | what |", "|---:|---:|---|"]
     out += [f"| {t:.3f} | {_fmt(it, 3)} | {text} |" for t, it, text, _ in _event_rows(events)]
-    out += ["", f"Phase at the end: **{st.get('phase')}**; resets {st.get('resets', 0)}; output "
-            f"{'blocked: ' + str(st['output']['blocked']) if st.get('output', {}).get('blocked') else 'on'} "
-            "at the end.", ""] + fig("timeline.png", "timeline")
+    last = next((e for _, e in reversed(events) if e.get("event") == "output"), None)
+    output = ("never started" if last is None else "on" if last.get("state") == "started"
+              else f"stopped ({last.get('why')})")
+    out += ["", f"At the end: phase **{st.get('phase')}**, output {output}, {st.get('resets', 0)} resets.",
+            ""] + fig("timeline.png", "timeline")
     out += ["## Navigation", ""]
     if len(nav):
         last = nav[-1]
@@ -1127,7 +1130,7 @@ def _session_markdown(s, settings, events, figures, nav_t, nav, sent):
                         f"median {stamp[0] * 1e3:.2f} ms, max {stamp[2] * 1e3:.1f} ms; "
                         f"**{vpe['stamp_off']}** stamped more than {STAMP_OFF_S * 1e3:.0f} ms off. "
                         f"{vpe['before_timesync']} were sent before TIMESYNC converged, stamped with "
-                        "their arrival time: after a stall of the link their state is older than that.")
+                        "their arrival time: late by the link's delay, and by any stall.")
         out += [""]
         for title, key in (("the autopilot's estimate", "vs_autopilot"), ("truth", "vs_truth")):
             v = s[key]
