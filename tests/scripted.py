@@ -194,3 +194,92 @@ class LoopbackAutopilot:
     def close(self):
         self.sock.close()
         self.det.close()
+
+
+# -- helpers for the fault-injection and resource tests (tests/integration/test_fault*.py,
+# test_restart.py, test_flood.py, test_disk_full.py) ------------------------------------------
+
+
+def start_daemon(cfg, log_path, **popen_kw):
+    """``companion run --config cfg`` as a process, its stderr (the log) into the file log_path
+    (a file, not a pipe: a killed process's log stays readable and a full pipe never stalls it)."""
+    import subprocess
+    import sys
+
+    with open(log_path, "ab") as log:
+        return subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg)],
+                                stdout=subprocess.DEVNULL, stderr=log, **popen_kw)
+
+
+def logged_counters(log_text):
+    """The last ``counters: {...}`` line of a daemon's log as a dict ({} if none)."""
+    lines = [line for line in log_text.splitlines() if "counters: " in line]
+    return json.loads(lines[-1].split("counters: ", 1)[1]) if lines else {}
+
+
+def statustexts(received):
+    """(monotonic ns, text) of every STATUSTEXT in LoopbackAutopilot.received, MAVLink 2 chunks
+    (same nonzero id) joined in order."""
+    out, chunks = [], {}
+    for t_ns, msg in received:
+        if msg.get_type() != "STATUSTEXT":
+            continue
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+        chunk_id = getattr(msg, "id", 0)
+        if chunk_id:
+            first = chunks.setdefault(chunk_id, (t_ns, []))
+            first[1].append(text)
+            if len(text) < 50:
+                out.append((first[0], "".join(first[1])))
+                del chunks[chunk_id]
+        else:
+            out.append((t_ns, text))
+    return out
+
+
+def vm_rss_kb(pid):
+    """VmRSS of a live process (kB), from /proc/PID/status."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    raise ValueError(f"no VmRSS for {pid}")
+
+
+def udp_drops(port):
+    """Datagrams the kernel dropped for the IPv4 UDP socket bound to port (its receive buffer
+    was full), from the last column of /proc/net/udp; None if no such socket."""
+    with open("/proc/net/udp") as f:
+        next(f)
+        for line in f:
+            fields = line.split()
+            if int(fields[1].split(":")[1], 16) == port:
+                return int(fields[-1])
+    return None
+
+
+def fly_while(link, events, step, send=None):
+    """Deliver events in real time from now like LoopbackAutopilot.fly, calling step(t) after
+    each (t its approach time); stops when step returns a false value or the events end. send(kind,
+    payload) replaces link.send (to alter or multiply what goes out). Returns the last t."""
+    send = link.send if send is None else send
+    link.start_ns = time.monotonic_ns()
+    t = 0.0
+    for t, kind, payload in events:
+        while time.monotonic_ns() - link.start_ns < t * 1e9:
+            if not link.poll():
+                time.sleep(0.0005)
+        send(kind, payload)
+        if not step(t):
+            break
+    return t
+
+
+def wait_bound(port, timeout_s=20.0):
+    """Wait until an IPv4 UDP socket is bound to port (a starting daemon's link is open), so
+    that nothing sent to it is lost before it listens. Raises TimeoutError."""
+    deadline = time.monotonic() + timeout_s
+    while udp_drops(port) is None:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"nothing bound UDP port {port} within {timeout_s} s")
+        time.sleep(0.02)

@@ -1,0 +1,194 @@
+"""Fault-injection rows on real `companion run` processes (docs/reliability.md): the daemon killed
+with SIGKILL mid-approach and restarted by the test (as systemd's Restart= does on a board), and
+the config changed while running (SIGHUP refused). The scripted autopilot and camera are paced
+in real time over loopback UDP (tests/scripted.LoopbackAutopilot)."""
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from companion import config
+from sitl.landing import free_port
+from tests.scripted import (
+    LoopbackAutopilot,
+    approach_events,
+    fly_while,
+    is_wrong,
+    logged_counters,
+    loopback_config,
+    start_daemon,
+    statustexts,
+    truth_ned,
+    wait_bound,
+)
+
+FLIGHT_S = 30.0  # the most the approach may take; the restart scenario ends as soon as it is done
+SENT_BEFORE_KILL = 30  # VPE a daemon must have sent (1 s of output: it is fusing) before it is killed
+COAST_AFTER_S = 3.0  # the last daemon is watched this long for anything it should not send
+SERVICE = "service: {state_dir: state, log_interval_s: 1.0, status_socket: status.sock}"
+
+
+def vpe_of(received, start_ns):
+    """[(arrival s, state time s, message)] of the VPE received, on the flight's timeline."""
+    out = []
+    for t_ns, m in received:
+        if m.get_type() == "VISION_POSITION_ESTIMATE":
+            # usec is on the daemon's monotonic clock, which is ours: the state's time
+            out.append(((t_ns - start_ns) * 1e-9, (m.usec * 1000 - start_ns) * 1e-9, m))
+    return out
+
+
+@pytest.fixture(scope="module")
+def restarts(tmp_path_factory):
+    """Daemon 1 fuses and sends, is killed and restarted at once (same config, ports and state
+    folder: what systemd's Restart=on-failure does); daemon 2 re-initialises from the autopilot's
+    GNSS solution and sends; the GNSS is lost (as in a GNSS-denied landing), daemon 2 is killed
+    and restarted; daemon 3 has nothing to align on. The steps wait for what the daemons do, not
+    for fixed times, so a loaded machine makes the test slower, not wrong."""
+    tmp = tmp_path_factory.mktemp("restart")
+    mav_port, det_port = free_port(), free_port()
+    cfg = loopback_config(tmp, f"udpin:127.0.0.1:{mav_port}", det_port,
+                          "output: {rate_hz: 30, frame: ekf_origin}\n" + SERVICE)
+    settings = config.load_service(cfg).settings
+    logs = [tmp / f"daemon-{k}.log" for k in range(3)]
+    procs = [start_daemon(cfg, logs[0])]
+    link = LoopbackAutopilot(mav_port, det_port)
+    events = approach_events(np.random.default_rng(17), settings.camera, settings.mount,
+                             settings.landmark_map, duration_s=FLIGHT_S, gnss_lost_s=FLIGHT_S)
+    times = {}
+
+    def now_s():
+        return (time.monotonic_ns() - link.start_ns) * 1e-9
+
+    counted = {"read": 0}
+
+    def sent_with(counter):
+        for _, m in link.received[counted["read"]:]:
+            if m.get_type() == "VISION_POSITION_ESTIMATE":
+                counted[m.reset_counter] = counted.get(m.reset_counter, 0) + 1
+        counted["read"] = len(link.received)
+        return counted.get(counter, 0)
+
+    def kill_and_restart(k):
+        procs[-1].send_signal(signal.SIGKILL)
+        procs[-1].wait(5)
+        times[f"kill_{k}"] = now_s()
+        procs.append(start_daemon(cfg, logs[k]))
+
+    def send(kind, payload):
+        if kind == "mavlink" and payload.get_type() == "GPS_RAW_INT" and "gnss_lost" in times:
+            payload.fix_type = 0  # no fix: the autopilot's solution is no longer trusted
+        link.send(kind, payload)
+
+    def step(t):
+        if "kill_1" not in times and sent_with(0) >= SENT_BEFORE_KILL:
+            kill_and_restart(1)
+        elif "kill_1" in times and "gnss_lost" not in times and sent_with(1) >= SENT_BEFORE_KILL:
+            times["gnss_lost"] = now_s()
+        elif "gnss_lost" in times and "kill_2" not in times and now_s() > times["gnss_lost"] + 1.0:
+            kill_and_restart(2)
+        return "kill_2" not in times or now_s() < times["kill_2"] + COAST_AFTER_S
+
+    wait_bound(mav_port)  # the first daemon's start-up
+    wall = time.monotonic()
+    fly_while(link, events, step, send)
+    alive = procs[-1].poll() is None
+    procs[-1].send_signal(signal.SIGTERM)
+    procs[-1].wait(20)
+    link.close()
+    return {"received": link.received, "start": link.start_ns, "times": times, "alive": alive,
+            "rcs": [p.returncode for p in procs], "logs": [p.read_text() for p in logs],
+            "state": tmp / "state", "wall_s": time.monotonic() - wall}
+
+
+def test_a_killed_daemon_restarts_cleanly_and_bumps_the_persisted_reset_counter(restarts):
+    logs = restarts["logs"]
+    assert restarts["rcs"][:2] == [-signal.SIGKILL, -signal.SIGKILL]
+    assert restarts["alive"] and restarts["rcs"][2] == 0, logs[2][-2000:]
+    assert not any("Traceback" in log for log in logs), [log[-2000:] for log in logs]
+    # each start read the persisted counter and bumped it: 0, 1, 2 (a stale status socket left
+    # by the killed process is replaced, not fatal)
+    for k, log in enumerate(logs):
+        assert f"reset_counter {k}" in log, log[:2000]
+    assert (restarts["state"] / "reset_counter").read_text().strip() == "2"
+    assert "no status socket" not in logs[1] + logs[2]
+
+
+def test_after_a_restart_nothing_stale_is_sent(restarts):
+    assert set(restarts["times"]) == {"kill_1", "gnss_lost", "kill_2"}, restarts["times"]
+    vpe = vpe_of(restarts["received"], restarts["start"])
+    kill_1 = restarts["times"]["kill_1"]
+    by_counter = {}
+    for arrival, t_state, m in vpe:
+        by_counter.setdefault(m.reset_counter, []).append((arrival, t_state))
+    # the counter says which daemon sent: 0 the first, 1 the second, 2 (the third) sent nothing
+    # — it had no GNSS solution to start from, and it has no state from before to send
+    assert set(by_counter) == {0, 1}, sorted(by_counter)
+    assert max(t for _, t in by_counter[0]) < kill_1
+    # the second re-initialised from the autopilot: every state it sends is one of its own (none
+    # from before the kill), with the counter bumped so the autopilot's EKF re-anchors on it
+    assert min(t for _, t in by_counter[1]) > kill_1
+    assert min(a for a, _ in by_counter[1]) > kill_1 + 1.0  # start-up, alignment and 5 fixes first
+    # fresh: each state arrives within 0.3 s of its time (10 output periods: loopback takes
+    # < 1 ms, the rest is scheduling on a loaded 2-core machine; a stale state is seconds old)
+    assert all(a - t < 0.3 for a, t, _ in vpe), max(a - t for a, t, _ in vpe)
+    wrong = [(a, t) for a, t, m in vpe if is_wrong(m, truth_ned(t)[0])]
+    assert not wrong, wrong[:5]
+    texts = statustexts(restarts["received"])
+    after_1 = [text for t_ns, text in texts if (t_ns - restarts["start"]) * 1e-9 > kill_1]
+    assert "companion: vision output started" in after_1, after_1
+    assert any(text.startswith("companion: SINS aligned") for text in after_1), after_1
+
+
+@pytest.fixture(scope="module")
+def sighup(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sighup")
+    mav_port, det_port = free_port(), free_port()
+    cfg = loopback_config(tmp, f"udpin:127.0.0.1:{mav_port}", det_port,
+                          "output: {rate_hz: 30, frame: ekf_origin}\n" + SERVICE)
+    settings = config.load_service(cfg).settings
+    proc = start_daemon(cfg, tmp / "daemon.log")
+    link = LoopbackAutopilot(mav_port, det_port)
+    hup = {"read": 0, "vpe": 0}
+
+    def step(t):
+        hup["vpe"] += sum(m.get_type() == "VISION_POSITION_ESTIMATE" for _, m in link.received[hup["read"]:])
+        hup["read"] = len(link.received)
+        if "t" not in hup and hup["vpe"] >= 30:
+            # fusing and sending: the operator edits the config (a 10 Hz output) and sends SIGHUP
+            cfg.write_text(cfg.read_text().replace("rate_hz: 30", "rate_hz: 10"))
+            hup["t"] = (time.monotonic_ns() - link.start_ns) * 1e-9
+            proc.send_signal(signal.SIGHUP)
+        return "t" not in hup or t < hup["t"] + 5.0
+
+    wait_bound(mav_port)
+    wall = time.monotonic()
+    # the GNSS is kept: alignment must not depend on how fast a loaded machine starts the daemon
+    events = approach_events(np.random.default_rng(19), settings.camera, settings.mount,
+                             settings.landmark_map, duration_s=25.0, gnss_lost_s=25.0)
+    fly_while(link, events, step)
+    alive = proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(20)
+    link.close()
+    return {"received": link.received, "start": link.start_ns, "t_hup": hup["t"], "alive": alive,
+            "rc": proc.returncode, "log": (tmp / "daemon.log").read_text(), "wall_s": time.monotonic() - wall}
+
+
+def test_sighup_is_refused_said_and_counted_and_the_config_is_kept(sighup):
+    log = sighup["log"]
+    assert sighup["alive"] and sighup["rc"] == 0 and "Traceback" not in log, log[-2000:]
+    assert logged_counters(log).get("sighup_refused") == 1
+    assert "the config is not reloaded while running" in log
+    texts = [(t_ns - sighup["start"]) * 1e-9 for t_ns, text in statustexts(sighup["received"])
+             if text == "companion: config reload refused; restart to apply"]
+    # said at once (the signal is handled on the loop's next turn; 2 s for a loaded machine)
+    assert len(texts) == 1 and sighup["t_hup"] <= texts[0] < sighup["t_hup"] + 2.0, texts
+    vpe = vpe_of(sighup["received"], sighup["start"])
+    after = np.array([a for a, _, _ in vpe if a > sighup["t_hup"] + 2.0])
+    # the output goes on at the rate it started with (30 Hz +- 10 %), not the edited 10 Hz
+    rate = (after.size - 1) / (after[-1] - after[0])
+    assert after[-1] - after[0] > 2.5 and 27.0 <= rate <= 33.0, rate
+    assert not [a for a, t, m in vpe if is_wrong(m, truth_ned(t)[0])]
