@@ -359,8 +359,8 @@ def _check_records(folder, records):
 
 
 def _read_tlog(folder, unix0_ns):
-    """The session's tlog parts decoded: [(t s from the recording's start, message)], and a
-    readers.Truncation when the last part ends inside a record (else None)."""
+    """The session's tlog parts decoded: [(t s from the recording's start, message)], a
+    readers.Truncation when the last part ends inside a record (else None), the parts' count."""
     from companion import mavlink_io
     from companion.logs import replay
 
@@ -377,7 +377,7 @@ def _read_tlog(folder, unix0_ns):
         for unix_us, data in packets:
             t = (unix_us * 1000 - unix0_ns) * 1e-9
             out += [(t, msg) for msg in codec.feed(data)]
-    return out, cut
+    return out, cut, len(parts)
 
 
 def _read_truth(path):
@@ -602,8 +602,8 @@ def _timesync_summary(sampler, status, sec):
 
 
 def _comparisons(sent, messages, settings, truth, truth_path):
-    """(against the autopilot's estimate, against truth, wrong positions [(t, d2, error)]): the
-    first two dicts with the difference arrays d / e, d2, or None."""
+    """(against the autopilot's estimate, against truth, wrong positions [(t s, usec, d2, error
+    (3,) m)], the d2 limit): the first two dicts with the difference arrays d / e, d2, or None."""
     from scipy.stats import chi2
 
     vs_ap, vs_truth, wrong = None, None, []
@@ -623,7 +623,8 @@ def _comparisons(sent, messages, settings, truth, truth_path):
         d2 = _mahalanobis2(e, sent["P"])
         covered = np.isfinite(e).all(axis=1)
         bad = covered & ~(d2 <= limit)  # a NaN or singular covariance is wrong too
-        wrong = [(float(sent["t"][k]), float(d2[k]), e[k].tolist()) for k in np.flatnonzero(bad)]
+        wrong = [(float(sent["t"][k]), int(sent["usec"][k]), float(d2[k]), e[k].tolist())
+                 for k in np.flatnonzero(bad)]
         vs_truth = {"file": str(truth_path), "e": e, "d2": d2, "compared": int(covered.sum()),
                     "horizontal_m": _stats(np.hypot(e[:, 0], e[:, 1])),
                     "vertical_m": _stats(np.abs(e[:, 2])), "d2_max": _stats(d2[covered])[2],
@@ -675,7 +676,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         return (np.asarray(n, dtype=float) - t0_ns) * 1e-9
 
     # the files that may be bad, before the replay's time is spent
-    messages, tlog_cut = _read_tlog(folder, int(header["unix_ns"]))
+    messages, tlog_cut, tlog_parts = _read_tlog(folder, int(header["unix_ns"]))
     truncated = truncated or tlog_cut
     truth_path = _find_truth(folder)
     truth = None if truth_path is None else _read_truth(truth_path)
@@ -719,6 +720,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
     stamp = np.abs(sent["stamp_error_s"])
     summary = {
         "session": str(folder), "span_s": replay.span_s(result), "calls": result.calls,
+        "tlog": {"parts": tlog_parts, "messages": len(messages)},
         "calls_by_kind": dict(collections.Counter(r["c"] for r in records if "c" in r)),
         "replay_wall_s": replay_wall_s, "events": len(events),
         "events_identical": replayed == [e for _, e in recorded_events],
@@ -966,7 +968,7 @@ def _output_figure(name, sent, vs_ap, vs_truth, limit):
     sd = np.sqrt(np.diagonal(sent["P"], axis1=1, axis2=2))
     for i, axis in enumerate("NED"):
         ax = axes[i]
-        if vs_ap is not None:
+        if vs_ap is not None and "d" in vs_ap:
             ax.plot(*_broken(t, vs_ap["d"][:, i]), lw=0.8, label="ours - autopilot's")
         if vs_truth is not None:
             ax.plot(*_broken(t, vs_truth["e"][:, i]), lw=0.8, label="ours - truth")
@@ -1028,11 +1030,13 @@ def _session_markdown(s, settings, events, figures, nav_t, nav, sent):
            f"- {span:.1f} s on companion's clock, {s['calls']} calls ("
            + ", ".join(f"{k} {v}" for k, v in sorted(s["calls_by_kind"].items())) + ")",
            f"- replayed through today's core in {s['replay_wall_s']:.2f} s "
-           f"({span / max(s['replay_wall_s'], 1e-9):.0f}x real time); the {s['events']} events it made are "
+           f"({span / max(s['replay_wall_s'], 1e-9):.0f}x real time); the events it made ({s['events']}) are "
            + ("identical to the recorded ones" if s["events_identical"] else
               "**not** those recorded (the code changed since the recording?): the figures of the "
               "solution are today's code on the recorded inputs; the events are the recorded ones. "
               f"First difference: {s['events_first_difference']}")]
+    out.append(f"- tlog: {s['tlog']['parts']} parts, {s['tlog']['messages']} messages"
+               + ("" if s["tlog"]["parts"] else " (**no tlog**: nothing on what was sent or received)"))
     if s["handler_errors"]:
         out.append(f"- **{s['handler_errors']} replayed calls raised** (see the log)")
     if s["truncated"] is not None:
@@ -1134,16 +1138,16 @@ def _session_markdown(s, settings, events, figures, nav_t, nav, sent):
         out += [""]
         for title, key in (("the autopilot's estimate", "vs_autopilot"), ("truth", "vs_truth")):
             v = s[key]
-            if v is None:
+            if v is None or "why_not" in v:
                 continue
             h, z = v["horizontal_m"], v["vertical_m"]
             what = v["source"] if key == "vs_autopilot" else f"`{v['file']}`"
             out += [f"Against {title} ({what}): {v['compared']} compared; horizontal median {_fmt(h[0])} m, "
                     f"95 % {_fmt(h[1])} m, max {_fmt(h[2])} m; vertical median {_fmt(z[0])} m, 95 % "
                     f"{_fmt(z[1])} m, max {_fmt(z[2])} m.", ""]
-        if s["vs_autopilot"] is None:
-            out += ["Not compared with the autopilot's estimate (no usable LOCAL_POSITION_NED / "
-                    "GLOBAL_POSITION_INT in the tlog).", ""]
+        if s["vs_autopilot"] is None or "why_not" in s["vs_autopilot"]:
+            why = (s["vs_autopilot"] or {}).get("why_not", "nothing to compare")
+            out += [f"Not compared with the autopilot's estimate: {why}.", ""]
         out += fig("output.png", "output")
     else:
         out += ["", "No VISION_POSITION_ESTIMATE was sent.", ""]
@@ -1158,10 +1162,10 @@ def _session_markdown(s, settings, events, figures, nav_t, nav, sent):
                 f"chi2_3(1 - 1e-9) = {limit:.1f}); the largest d^2 {_fmt(s['vs_truth']['d2_max'])}.", ""]
     else:
         out += [f"**{len(s['wrong_positions'])} wrong positions** among {s['vs_truth']['compared']} "
-                f"(d^2 above {limit:.1f}):", "", "| sent at t, s | d^2 | error N, E, D, m |",
-                "|---:|---:|---|"]
-        out += [f"| {t:.3f} | {_fmt(d2, 1)} | {', '.join(f'{x:.2f}' for x in e)} |"
-                for t, d2, e in s["wrong_positions"][:20]]
+                f"(d^2 above {limit:.1f}):", "", "| sent at t, s | usec | d^2 | error N, E, D, m |",
+                "|---:|---:|---:|---|"]
+        out += [f"| {t:.3f} | {usec} | {_fmt(d2, 1)} | {', '.join(f'{x:.2f}' for x in e)} |"
+                for t, usec, d2, e in s["wrong_positions"][:20]]
         out.append("")
     if s["session_log"]:
         out += ["## The Session's log (warnings, as the live run logged them)", "", "```text"]

@@ -247,13 +247,15 @@ def test_wrong_positions_where_the_truth_moved_and_the_dof_of_the_config(recorde
     # five rows give other NIS (and so other events) than the six the session ran with
     assert not s["events_identical"] and "First difference: event" in altered["report"]
     # every VPE inside the window is 30 m off against a sigma of a few m at most (d^2 > 44.8 by
-    # far), those outside are judged as before; the cut core log does not cut what was sent
+    # far), those outside are judged as before; the cut core log does not cut what was sent.
+    # Truth is interpolated between its 5 ms samples: within 5 ms of the window's edges a VPE is
+    # moved only in part, and may or may not be wrong.
     lo, hi = altered["window"]
-    moved = sum(lo <= u <= hi for u in altered["usec"])
-    before = {round(w[0], 6) for w in recorded["summary"]["wrong_positions"]}
-    inside = {round(w[0], 6) for w in s["wrong_positions"] if abs(w[2][0]) > MOVED_M / 2}
-    assert moved > 20 and len(inside) == moved
-    assert {round(w[0], 6) for w in s["wrong_positions"]} - inside <= before
+    moved = {u for u in altered["usec"] if lo + 5000 <= u <= hi - 5000}
+    edges = {u for u in altered["usec"] if lo - 5000 < u < hi + 5000} - moved
+    before = {w[1] for w in recorded["summary"]["wrong_positions"]}
+    wrong = {w[1] for w in s["wrong_positions"]}
+    assert len(moved) > 20 and moved <= wrong <= moved | edges | before
     assert f"**{len(s['wrong_positions'])} wrong positions**" in altered["report"]
 
 
