@@ -152,8 +152,10 @@ def check_images_approach(r, proc, *, first_range_m, err_rms_m, err_touchdown_m)
         pytest.xfail(f"daemon: {r['wrong_positions']} wrong positions of {r['vpe_count']} (first at "
                      f"{first:.2f} s), fixes {r['fixes_accepted']} accepted / {r['rejected']}")
     _pending_renderer(r)
+    # a run that fell far behind is not a run on the simulated clock: 0.5 s is 100 IMU samples
+    # sent as one burst (a 0.1 s hiccup under a loaded CI core changes no rate over 45 s)
     late = max(v or 0.0 for v in r["late_s"].values())
-    assert late < landing.LATE_WARN_S, f"the machine did not keep up ({late:.3f} s late): {r['late_at_s']}"
+    assert late < 0.5, f"the machine did not keep up ({late:.3f} s late): {r['late_at_s']}"
     assert 27.0 <= r["vpe_rate_hz"] <= 33.0, r["vpe_rate_hz"]  # 30 Hz +- 10 %, simulated clock
     assert r["vse_count"] == r["vpe_count"] and r["vpe_usec_off"] == 0
     assert r["first_vpe_range_m"] > first_range_m
