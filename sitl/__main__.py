@@ -107,8 +107,9 @@ def build_parser():
     r.add_argument("--profile", choices=("paper", "fixed-wing"), default="paper",
                    help="approach: paper (10 m/s, ~100 s) or fixed-wing (22 m/s) (default: %(default)s)")
     r.add_argument("--ps", choices=("table", "image"), default="table",
-                   help="photogrammetric fixes from the paper's Table 1, or rendered frames through "
-                        "the photogrammetry (not yet available) (default: %(default)s)")
+                   help="photogrammetric fixes from the paper's Table 1, or frames rendered at the "
+                        "true pose through the product's detector and P3P (~10 ms a frame, 1000 "
+                        "frames a run on the paper's profile) (default: %(default)s)")
     r.add_argument("--measurements", type=int, choices=(5, 6), default=5,
                    help="the paper's 5 (x, y, heading, pitch, roll) or 6 with height "
                         "(default: %(default)s)")

@@ -131,6 +131,8 @@ _CUT_K_FOOT = 7.43
 # 256 equiprobable values of the standard normal (quantiles at (i + 0.5) / 256), unit variance
 _NORMAL_LUT = np.array([NormalDist().inv_cdf((i + 0.5) / 256.0) for i in range(256)])
 _NORMAL_LUT = (_NORMAL_LUT / _NORMAL_LUT.std()).astype(np.float32)
+_BAND_ROWS = 24  # ground rows per band: ~10 float32 arrays of 24 x 640 stay in a 1 MB cache
+_FINISH_ROWS = 32  # frame rows per band of the finishing: two float32 arrays of 32 x 1280 x 3
 _SAMPLE_BUDGET = 100_000  # sub-samples per patch: 16 x 16 per rim pixel, fewer if it is long
 
 
@@ -209,20 +211,58 @@ class Renderer:
             raise ValueError("rng: required when effects.noise_sd > 0")
         r_cw_w = np.asarray(r_cw_w, dtype=float)
         C_wc = np.asarray(C_wc, dtype=float)
-        img = cv2.resize(self._ground(r_cw_w, C_wc), (self.width_px, self.height_px),
-                         interpolation=cv2.INTER_LINEAR)
-        for patch in patches:
-            self._paint(img, patch, r_cw_w, C_wc)
-        if effects.blur_sd_px > 0.0:
-            img = cv2.GaussianBlur(img, (0, 0), effects.blur_sd_px)
-        # gain, noise, rounding (half to even, as np.rint) and saturation to 8 bits in one pass
+        ground = self._ground(r_cw_w, C_wc)
+        boxes = [(p, b) for p in patches if (b := self._patch_box(p, r_cw_w, C_wc)) is not None]
+        sigma = float(effects.blur_sd_px)
+        # blur is linear: blur(ground + paint) = blur(ground) + blur(paint - ground), the first
+        # on the ground's half-resolution grid (rms 0.2 DN from blurring the full frame), the
+        # second only in the patches' box, padded by the kernel's radius
+        source = ground if sigma <= 0.0 else cv2.GaussianBlur(ground, (0, 0), sigma / self._grid_step_px)
+        delta = None
+        if boxes:
+            pad = int(math.ceil(4.0 * sigma)) + 1 if sigma > 0.0 else 0
+            u0 = max(min(b[0] for _, b in boxes) - pad, 0)
+            v0 = max(min(b[1] for _, b in boxes) - pad, 0)
+            u1 = min(max(b[2] for _, b in boxes) + pad, self.width_px)
+            v1 = min(max(b[3] for _, b in boxes) + pad, self.height_px)
+            bare = self._upsampled(ground, u0, v0, u1, v1)
+            painted = bare.copy()
+            for patch, box in boxes:
+                self._paint(painted, patch, r_cw_w, C_wc, box, (u0, v0))
+            painted -= bare
+            delta = (u0, v0, u1, v1, painted if sigma <= 0.0 else cv2.GaussianBlur(painted, (0, 0), sigma))
+        # the full frame in bands of rows that stay in the cache (the frame's float32 passes are
+        # bound by memory): upsampled ground, plus the patches, times the gain, plus the noise,
+        # rounded (half to even, as np.rint) and saturated to 8 bits
+        H, W = self.height_px, self.width_px
+        out = np.empty((H, W, 3), np.uint8)
+        gain = float(effects.exposure)
         if effects.noise_sd > 0.0:
-            n = img.size
-            raw = rng.bit_generator.random_raw(-(-n // 8)).view(np.uint8)[:n]
-            noise = cv2.LUT(raw.reshape(img.shape), _NORMAL_LUT * np.float32(effects.noise_sd))
-            out = cv2.addWeighted(img, float(effects.exposure), noise, 1.0, 0.0, dtype=cv2.CV_8U)
-        else:
-            out = cv2.convertScaleAbs(img, alpha=float(effects.exposure))  # img >= 0: |x| = x
+            n = H * W * 3
+            raw = rng.bit_generator.random_raw(-(-n // 8)).view(np.uint8)[:n].reshape(H, W, 3)
+            lut = _NORMAL_LUT * np.float32(effects.noise_sd)
+        h2, w2 = source.shape[:2]
+        whole = (None if (H, W) == (2 * h2, 2 * w2)
+                 else cv2.resize(source, (W, H), interpolation=cv2.INTER_LINEAR))  # odd sizes
+        for r0 in range(0, H, _FINISH_ROWS):
+            r1 = min(r0 + _FINISH_ROWS, H)
+            if whole is None:
+                # rows r0:r1 of the 2x upsampling from the grid rows they interpolate (r0 even):
+                # the same values as cv2.resize of the whole grid
+                s0, s1 = max(r0 // 2 - 1, 0), min((r1 + 1) // 2 + 1, h2)
+                up = cv2.resize(source[s0:s1], (W, 2 * (s1 - s0)), interpolation=cv2.INTER_LINEAR)
+                band = up[r0 - 2 * s0:r1 - 2 * s0]
+            else:
+                band = whole[r0:r1].copy()
+            if delta is not None and r0 < delta[3] and r1 > delta[1]:
+                u0, v0, u1, v1, d = delta
+                a, b = max(r0, v0), min(r1, v1)
+                band[a - r0:b - r0, u0:u1] += d[a - v0:b - v0]
+            if effects.noise_sd > 0.0:
+                cv2.addWeighted(band, gain, cv2.LUT(raw[r0:r1], lut), 1.0, 0.0, dst=out[r0:r1],
+                                dtype=cv2.CV_8U)
+            else:
+                cv2.convertScaleAbs(band, dst=out[r0:r1], alpha=gain)  # band >= 0: |x| = x
         if effects.jpeg_quality is not None:
             ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(effects.jpeg_quality)])
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
@@ -241,10 +281,18 @@ class Renderer:
         rows = np.flatnonzero(valid.any(axis=1))
         if rows.size == 0:
             return cv2.merge(planes)
-        # only the rows that see the ground
-        j0, j1 = int(rows[0]), int(rows[-1]) + 1
+        # only the rows that see the ground, in bands that stay in the cache (~3x faster than
+        # whole-grid operations, which are bound by memory)
+        for j0 in range(int(rows[0]), int(rows[-1]) + 1, _BAND_ROWS):
+            j1 = min(j0 + _BAND_ROWS, int(rows[-1]) + 1)
+            self._ground_band(planes, j0, j1, d_z[j0:j1], valid[j0:j1], height, r_cw_w, C_wc)
+        return cv2.merge(planes)
+
+    def _ground_band(self, planes, j0, j1, d_z, valid, height, r_cw_w, C_wc):
+        """Rows j0:j1 of the ground into planes (3 of (h2, w2) float32), where valid."""
+        (c00, c01, c02), (c10, c11, c12), _ = C_wc.tolist()
         gx, gy, norm = self._gx[j0:j1], self._gy[j0:j1], self._gnorm[j0:j1]
-        d_z, valid = np.maximum(d_z[j0:j1], np.float32(1e-9)), valid[j0:j1]
+        d_z = np.maximum(d_z, np.float32(1e-9))
         lam = cv2.divide(height, d_z)  # ray scale to the ground: hit = r + lam [x, y, 1]_w
         dn = cv2.multiply(cv2.addWeighted(gx, c00, gy, c01, c02), lam)
         de = cv2.multiply(cv2.addWeighted(gx, c10, gy, c11, c12), lam)
@@ -253,25 +301,23 @@ class Renderer:
         graze = np.maximum(cv2.divide(d_z, norm), np.float32(0.02))
         foot = cv2.divide(slant, graze, scale=self._grid_step_px / self.f_px)
         foot2 = cv2.multiply(foot, foot)
-        foot_row_min = foot.min(axis=1)
+        foot_min = float(foot.min())
         # texture per channel: the sum of the waves, plus the departures of blue and red from
         # the (1, 1, 1) channel weights
         shade = [np.zeros_like(foot) for _ in range(3)]
         for lam_w, ang, amp, wgt in _TEXTURE:
             k = 2.0 * math.pi / lam_w
-            near = np.flatnonzero(foot_row_min * k < _CUT_K_FOOT)
-            if near.size == 0:
+            if foot_min * k >= _CUT_K_FOOT:
                 continue
-            a, b = int(near[0]), int(near[-1]) + 1
             ca, sa = math.cos(math.radians(ang)), math.sin(math.radians(ang))
             phase0 = math.fmod(k * (ca * float(r_cw_w[0]) + sa * float(r_cw_w[1])), 2.0 * math.pi)
-            wave = np.sin(cv2.addWeighted(dn[a:b], k * ca, de[a:b], k * sa, phase0))
+            wave = np.sin(cv2.addWeighted(dn, k * ca, de, k * sa, phase0))
             # band limiting: a sinusoid averaged over the footprint fades as exp(-(k foot)^2/8)
-            wave *= np.exp(foot2[a:b] * np.float32(-0.125 * k * k))
-            shade[1][a:b] += np.float32(amp) * wave
+            wave *= np.exp(foot2 * np.float32(-0.125 * k * k))
+            shade[1] += np.float32(amp) * wave
             for c in (0, 2):
                 if wgt[c] != 1.0:
-                    shade[c][a:b] += np.float32(amp * (wgt[c] - 1.0)) * wave
+                    shade[c] += np.float32(amp * (wgt[c] - 1.0)) * wave
         shade[0] += shade[1]
         shade[2] += shade[1]
         t = None if self.haze_m is None else np.exp(slant * np.float32(-1.0 / self.haze_m))
@@ -284,23 +330,41 @@ class Renderer:
                 ch *= t
                 ch += np.float32(HAZE_BGR[c])
             np.copyto(planes[c][j0:j1], ch, where=valid)
-        return cv2.merge(planes)
 
-    def _paint(self, img, patch, r_cw_w, C_wc):
-        """Area-averaged paint of one patch into img (H, W, 3) float32, in place."""
+    def _upsampled(self, ground, u0, v0, u1, v1):
+        """The box [u0, u1) x [v0, v1) of the full-frame bilinear upsampling of ground (the
+        values cv2.resize gives there), (v1 - v0, u1 - u0, 3) float32."""
+        h2, w2 = ground.shape[:2]
+        sx, sy = w2 / self.width_px, h2 / self.height_px
+        M = np.array([[sx, 0.0, (u0 + 0.5) * sx - 0.5], [0.0, sy, (v0 + 0.5) * sy - 0.5]])
+        return cv2.warpAffine(ground, M, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+
+    def _patch_box(self, patch, r_cw_w, C_wc):
+        """The pixel box (u0, v0, u1, v1) the patch can cover, or None if nothing of it shows
+        (it is off the frame, behind the camera, or the camera is at or below the ground)."""
+        if not self.ground_d - float(r_cw_w[2]) > 0.0:
+            return None
         pts = patch.outline()
         p_w = np.column_stack([pts, np.full(len(pts), self.ground_d)])
         r_c = (p_w - r_cw_w) @ C_wc
         if (r_c[:, 2] <= 0.0).any():
-            return  # (partly) behind the camera: not needed on approach
+            return None  # (partly) behind the camera: not needed on approach
         uv, _ = cv2.projectPoints(r_c.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
         uv = uv.reshape(-1, 2)
         u0, v0 = np.floor(uv.min(0)).astype(int) - 1
         u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
-        u0, v0 = max(u0, 0), max(v0, 0)
-        u1, v1 = min(u1, self.width_px), min(v1, self.height_px)
+        u0, v0 = max(int(u0), 0), max(int(v0), 0)
+        u1, v1 = min(int(u1), self.width_px), min(int(v1), self.height_px)
         if u1 <= u0 or v1 <= v0:
-            return
+            return None
+        return u0, v0, u1, v1
+
+    def _paint(self, img, patch, r_cw_w, C_wc, box, origin=(0, 0)):
+        """Area-averaged paint of one patch into img (float32, BGR), in place: box (u0, v0, u1,
+        v1) from _patch_box, in frame pixels; origin: the frame pixel of img[0, 0]."""
+        u0, v0, u1, v1 = box
+        height = self.ground_d - float(r_cw_w[2])
         # rays of the box's pixel centres and their derivatives along u and v (central
         # differences of the map, one-sided at the image edge)
         e0, e1 = max(v0 - 1, 0), min(v1 + 1, self.height_px)
@@ -314,7 +378,6 @@ class Renderer:
         # the patch as linear forms L_i(p) of the ray p = [x, y, 1]: the ground hit is
         # r + (h / d_z) C_wc p, so (hit - centre) d_z is linear in p
         C = C_wc
-        height = self.ground_d - float(r_cw_w[2])
         rel_n = float(r_cw_w[0]) - patch.centre_ne[0]
         rel_e = float(r_cw_w[1]) - patch.centre_ne[1]
         l_n = rel_n * C[2] + height * C[0]  # (n - n0) d_z
@@ -358,5 +421,5 @@ class Renderer:
             slant = height * np.sqrt(1.0 + x * x + y * y) / d_z
             t = np.exp(-slant / self.haze_m)[..., None]
             paint = t * paint + (1.0 - t) * np.asarray(HAZE_BGR)
-        block = img[v0:v1, u0:u1]
+        block = img[v0 - origin[1]:v1 - origin[1], u0 - origin[0]:u1 - origin[0]]
         block += (cover[..., None] * (paint - block)).astype(np.float32)

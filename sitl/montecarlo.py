@@ -1,7 +1,8 @@
 """Experiment harness: fly simulated approaches through companion's estimator, one or many.
 
-Truth from :mod:`sitl.trajectory`, IMU errors from :mod:`sitl.imu_model`, statistical PS fixes
-from :mod:`sitl.ps_model`; the estimator is companion's own. Each run draws everything random
+Truth from :mod:`sitl.trajectory`, IMU errors from :mod:`sitl.imu_model`, PS fixes from
+:mod:`sitl.ps_model` (Table 1 statistics, or rendered frames through the product's detector and
+P3P); the estimator is companion's own. Each run draws everything random
 from its own ``numpy.random.SeedSequence`` child, spawned from one seed in run-index order, and
 results are reduced in that order: a seed gives the same Monte Carlo on one worker or two.
 """
@@ -9,6 +10,7 @@ results are reduced in that order: a seed gives the same Monte Carlo on one work
 import concurrent.futures
 import dataclasses
 import functools
+import math
 
 import numpy as np
 
@@ -27,7 +29,9 @@ class Experiment:
 
     imu: ImuErrorModel; config: the filter's FilterConfig; profile: a key of PROFILES;
     touchdown_lla: (lat rad, lon rad, ellipsoidal h m), the landmark frame's origin;
-    imu_rate_hz, ps_rate_hz; range_m: horizontal range at the start; heading_deg: runway.
+    imu_rate_hz, ps_rate_hz; range_m: horizontal range at the start; heading_deg: runway;
+    ps_mode: "table" (Table 1 statistics) or "image" (rendered frames, the shipped camera, mount
+    and landmarks, 2 DN read noise, pixel covariance).
     """
 
     imu: object
@@ -38,6 +42,7 @@ class Experiment:
     ps_rate_hz: float = 10.0
     range_m: float = 1000.0
     heading_deg: float = 0.0
+    ps_mode: str = "table"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +90,7 @@ def fly(experiment, seed):
     dx0 = rng.normal(0.0, np.sqrt(np.diag(e.config.P0())[:9]))
     estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
     fix_every = int(round(e.imu_rate_hz / e.ps_rate_hz))
+    image_ps = ps_model.default_image_ps() if e.ps_mode == "image" else None
     true_bias = np.concatenate(biases)
     times, omega_m, f_m = t.tolist(), omega_m.tolist(), f_m.tolist()
     rows, outcomes = [], []
@@ -92,7 +98,13 @@ def fly(experiment, seed):
         estimator.on_imu(times[k], *omega_m[k], *f_m[k])
         if k == 0 or k % fix_every:
             continue
-        result = estimator.on_pose_fix(ps_model.statistical_fix(times[k], lla[k], C[k], ranges[k], rng))
+        if e.ps_mode == "image":
+            fix, reason = ps_model.image_fix(image_ps, times[k], lla[k], C[k], e.touchdown_lla,
+                                             estimator.nav(), estimator.P, rng)
+            result = (estimator.on_pose_fix(fix) if fix is not None
+                      else eskf.CorrectionResult(times[k], False, math.nan, 0, reason))
+        else:
+            result = estimator.on_pose_fix(ps_model.statistical_fix(times[k], lla[k], C[k], ranges[k], rng))
         s = estimator.sins
         truth = NavState(times[k], *lla[k], v[k], frames.q_from_C(C[k]))
         err = np.concatenate([eskf.nav_error(estimator.nav(), truth),

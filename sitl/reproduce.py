@@ -15,6 +15,8 @@ report.json, schema 1::
      "final": {KEY: {"rms", "sigma"}},    # at the last grid time before touchdown
      "nees": {"pos"|"vel"|"att": {"mean": [...], "band95": [lo, hi]}},
      "nis": {"mean", "band95": [lo, hi], "accepted", "rejected"},
+     "fix_outcomes": {REASON: count},     # every frame's outcome: accepted, the filter's gate,
+                                          # or (--ps image) the photogrammetry's rejection
      "wall_s"}
 
 "rms" is the RMS over runs of (estimate - truth), "sigma" the square root of the mean over runs
@@ -24,6 +26,7 @@ the paper's alpha and gamma; att_d: heading). Biases are in body axes. The same 
 same report, wall_s aside.
 """
 
+import collections
 import json
 import math
 import pathlib
@@ -47,6 +50,7 @@ KEYS = (("pos_n_m", 0, 1.0), ("pos_e_m", 1, 1.0), ("pos_d_m", 2, 1.0),
         ("gyro_bias_z_degph", 11, 1.0 / DEG_PER_H),
         ("accel_bias_x_mps2", 12, 1.0), ("accel_bias_y_mps2", 13, 1.0), ("accel_bias_z_mps2", 14, 1.0))
 GRID_EVERY = 5  # fixes at 10 Hz -> a 2 Hz report grid
+PS_MODES = ("table", "image")
 
 FIGURES = (("position", "Position error, m", ("pos_n_m", "pos_e_m")),
            ("velocity", "Velocity error, m/s", ("vel_n_mps", "vel_e_mps")),
@@ -88,15 +92,17 @@ def run(scenario, runs, seed, out_dir, *, profile="paper", ps_mode="table", meas
         workers=2, progress=True):
     """Run the reproduction and write report.json, the figures and compare.md into out_dir.
 
-    Returns the report (a dict). ps_mode "image" needs the photogrammetry pipeline: ValueError.
+    ps_mode: "table" (the paper's Table 1 statistics) or "image" (frames rendered at the true
+    pose through the product's detector and P3P, :func:`sitl.ps_model.image_fix`; ~10 ms a
+    frame: 1000 frames a run on the paper's profile). Returns the report (a dict); an unknown
+    ps_mode is ValueError.
     """
-    if ps_mode != "table":
-        raise ValueError("--ps image (rendered frames through the photogrammetry) is not "
-                         "available yet; use --ps table")
+    if ps_mode not in PS_MODES:
+        raise ValueError(f"--ps {ps_mode}: expected one of {', '.join(PS_MODES)}")
     sc = scenarios.load_scenario(scenario)
     form = FixForm.XY_ATT if measurements == 5 else FixForm.XYZ_ATT
     experiment = Experiment(sc.imu, scenarios.filter_config(sc, form), profile=profile,
-                            imu_rate_hz=sc.imu_rate_hz)
+                            imu_rate_hz=sc.imu_rate_hz, ps_mode=ps_mode)
     start = time.perf_counter()
     records = run_monte_carlo(experiment, runs, seed, workers=workers, progress=progress)
     report = build_report(records, sc.name, profile, runs, seed, sc.imu_rate_hz,
@@ -136,11 +142,14 @@ def build_report(records, scenario, profile, runs, seed, imu_rate_hz, ps_rate_hz
             for i, name in enumerate(("pos", "vel", "att"))}
     nis = np.concatenate([r.nis[r.accepted] for r in records])
     rejected = int(sum((~r.accepted).sum() for r in records))
+    outcomes = collections.Counter(reason for r in records for reason in r.reasons)
     return {"schema": 1, "scenario": scenario, "profile": profile, "runs": runs, "seed": seed,
             "imu_rate_hz": imu_rate_hz, "ps_rate_hz": ps_rate_hz, "ps_mode": ps_mode,
             "measurements": measurements, "t_s": t[grid].tolist(), "series": series, "final": final,
-            "nees": nees, "nis": {"mean": float(nis.mean()), "band95": nis_band(nis.size, measurements),
-                                  "accepted": int(nis.size), "rejected": rejected}}
+            "nees": nees, "nis": {"mean": float(nis.mean()) if nis.size else math.nan,
+                                  "band95": nis_band(nis.size, measurements) if nis.size else [math.nan] * 2,
+                                  "accepted": int(nis.size), "rejected": rejected},
+            "fix_outcomes": dict(sorted(outcomes.items()))}
 
 
 def nis_band(n, dof, probability=0.999):
@@ -245,7 +254,9 @@ def compare_markdown(report, records):
               "NIS of accepted fixes "
               f"{report['nis']['mean']:.2f} (band {report['nis']['band95'][0]:.2f}-"
               f"{report['nis']['band95'][1]:.2f}); {report['nis']['accepted']} accepted, "
-              f"{report['nis']['rejected']} rejected.", ""]
+              f"{report['nis']['rejected']} rejected ("
+              + ", ".join(f"{k} {v}" for k, v in report["fix_outcomes"].items() if k != "accepted")
+              + ").", ""]
     return "\n".join(lines)
 
 

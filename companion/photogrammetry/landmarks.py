@@ -198,13 +198,16 @@ class Prediction:
 
     uv_px (3, 2) predicted centroids, raw pixels; half_px (3, 2) search half-widths (u, v);
     area_px (3,) expected blob areas; in_frame (3,) bool: the predicted blob lies inside the
-    image. Rows in the map's order.
+    image; area_span (3,) or None: the factor by which the prior's position sigma can move the
+    area either way (its n-sigma: ``area_px / span`` to ``area_px * span``; None: 1). Rows in
+    the map's order.
     """
 
     uv_px: np.ndarray
     half_px: np.ndarray
     area_px: np.ndarray
     in_frame: np.ndarray
+    area_span: np.ndarray | None = None
 
 
 # -- detections -------------------------------------------------------------------------------------
@@ -282,9 +285,10 @@ def check_image(image, camera, config=DetectorConfig()):
     if (not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3
             or image.shape[2] != 3 or image.shape[:2] != (camera.height_px, camera.width_px)):
         return Reason.BAD_IMAGE
-    # a 1/16 nearest-neighbour thumbnail (every 16th pixel when the size divides) and OpenCV's
-    # per-channel max/min: numpy's strided copy and reduction over a 3-long axis cost ~0.1 ms
-    thumb = cv2.resize(image, (max(image.shape[1] // 16, 1), max(image.shape[0] // 16, 1)),
+    # a 1/32 nearest-neighbour thumbnail (every 32nd pixel when the size divides: 900 of a
+    # 1280 x 720 frame, each a cache miss) and OpenCV's per-channel max/min (numpy's reduction
+    # over a 3-long axis alone costs ~0.1 ms)
+    thumb = cv2.resize(image, (max(image.shape[1] // 32, 1), max(image.shape[0] // 32, 1)),
                        interpolation=cv2.INTER_NEAREST)
     b, g, r = cv2.split(thumb)
     v = cv2.max(cv2.max(b, g), r).ravel()
@@ -299,10 +303,17 @@ def check_image(image, camera, config=DetectorConfig()):
 
 
 def _median0(a):
-    """np.median(a, axis=0), by a sort (np.median's overhead is ~10 us a call)."""
+    """np.median(a, axis=0) of a 2-D a, by a sort (np.median's overhead is ~10 us a call)."""
     s = np.sort(a, axis=0)
     n = s.shape[0]
     return 0.5 * (s[(n - 1) // 2] + s[n // 2])
+
+
+def _median1(a):
+    """np.median of a 1-D array, as a float."""
+    s = np.sort(a)
+    n = s.shape[0]
+    return 0.5 * (float(s[(n - 1) // 2]) + float(s[n // 2]))
 
 
 def _in_range(hsv, color):
@@ -381,8 +392,7 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
                      4.0 * math.sqrt(max(half_tr - dif - 1.0 / 12.0, 0.0))])
     # noise of the coverage estimate from the background ring (MAD), at least 1 DN
     ring_cov = cov[ri]
-    noise = max(1.4826 * float(_median0(np.abs(ring_cov - _median0(ring_cov)))),
-                1.0 / math.sqrt(nn))
+    noise = max(1.4826 * _median1(np.abs(ring_cov - _median1(ring_cov))), 1.0 / math.sqrt(nn))
     # var of a weighted mean with independent weight noise: noise^2 sum_gate(dx^2) / W^2
     g = cv2.moments(gate)  # gate is 0/1
     sdu2 = g["m20"] - 2.0 * u * g["m10"] + u * u * g["m00"]
@@ -430,9 +440,9 @@ def _components(bgr, classes, colors, origin, full_shape, config):
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
     if n <= 1:
         return out, tiny
-    areas = stats[1:, cv2.CC_STAT_AREA]
     # biggest first; the rest can only add ambiguity, which max_candidates caps
-    order = np.argsort(-areas)[: 4 * config.max_candidates * len(colors)] + 1
+    order = [1] if n == 2 else (
+        np.argsort(-stats[1:, cv2.CC_STAT_AREA])[: 4 * config.max_candidates * len(colors)] + 1)
     for label in order:
         x, y, w, h, a = (int(s) for s in stats[label])
         if len(colors) == 1:
@@ -463,9 +473,11 @@ def _classes(bgr, colors):
 
 
 def _choose_predicted(cands, k, prediction, config):
-    """Candidates of landmark k inside its window and of the expected area; nearest wins."""
+    """Candidates of landmark k inside its window and of the expected area (within area_ratio,
+    widened by the prediction's own area span); nearest wins."""
     uv0, half = prediction.uv_px[k], prediction.half_px[k]
-    lo, hi = config.area_ratio
+    span = 1.0 if prediction.area_span is None else float(prediction.area_span[k])
+    lo, hi = config.area_ratio[0] / span, config.area_ratio[1] * span
     good = []
     for c in cands:
         d = np.abs(c.uv - uv0) / half
@@ -576,7 +588,9 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
                 continue
             picks[k], reasons[k] = _choose_predicted(cands[k], k, prediction, config)
             if picks[k] is None and reasons[k] is Reason.LANDMARK_MISSING and (
-                    tiny[k] or prediction.area_px[k] < config.min_area_px):
+                    tiny[k] or prediction.area_px[k] * (1.0 if prediction.area_span is None
+                                                        else prediction.area_span[k])
+                    < config.min_area_px):
                 reasons[k] = Reason.TOO_SMALL
     else:
         picks, reasons = _choose_unpredicted(cands, landmark_map, config)

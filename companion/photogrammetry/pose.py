@@ -184,19 +184,27 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
     uv[~ok] = np.nan
     half = np.ones((n, 2))
     area = np.zeros(n)
+    span = np.ones(n)
     # scalar code: three landmarks, and numpy's per-call cost would be most of the time
     for k, ((pn, pe, pd), ((m00, m01), (_, m11)), good) in enumerate(
             zip((P_w - r_c).tolist(), M.tolist(), ok.tolist(), strict=True)):
         if not good:
             continue
-        s_px = f * math.hypot(prior.sigma_pos / math.sqrt(pn * pn + pe * pe + pd * pd),
-                              prior.sigma_att)
+        depth = math.sqrt(pn * pn + pe * pe + pd * pd)
+        s_px = f * math.hypot(prior.sigma_pos / depth, prior.sigma_att)
         # the blob's semi-axes along u and v, px, beyond n_sigma of the pose's pixel sigma
         half[k] = (max(n_sigma * s_px + 2.0 * math.sqrt(m00) * f + 2.0, min_half_px),
                    max(n_sigma * s_px + 2.0 * math.sqrt(m11) * f + 2.0, min_half_px))
         area[k] = math.pi * 4.0 * math.sqrt(max(m00 * m11 - m01 * m01, 0.0)) * f * f
+        # a flat disc seen from height h at distance D covers ~ h / D^3: a position error moves
+        # ln(area) by sigma_pos sqrt(1 / h^2 + 9 / D^2); near the ground an uncertain height
+        # leaves the area open (the 5-measurement form does not fix the height)
+        height = pd  # the disc's down coordinate minus the camera's: its height above it
+        s_ln = (prior.sigma_pos * math.sqrt(1.0 / (height * height) + 9.0 / (depth * depth))
+                if height > 0.0 else math.inf)
+        span[k] = math.exp(min(n_sigma * s_ln, 50.0))
     inside = camera.in_image(uv, margin_px=0.0) & ok
-    return Prediction(uv, half, area, inside)
+    return Prediction(uv, half, area, inside, span)
 
 
 # -- P3P -----------------------------------------------------------------------------------------

@@ -1,10 +1,13 @@
-"""`companion-sitl reproduce` as a user runs it: files, schema, reproducibility, bad input."""
+"""`companion-sitl reproduce` as a user runs it: files, schema, reproducibility, bad input, and the
+image mode (rendered frames through the product's detector and P3P)."""
 
 import json
 import subprocess
 import sys
 
 import pytest
+
+from companion.reasons import Reason
 
 KEYS = {f"{g}_{a}_{u}" for g, u in (("pos", "m"), ("vel", "mps"), ("att", "deg")) for a in "ned"} | {
     f"{s}_bias_{a}_{u}" for s, u in (("gyro", "degph"), ("accel", "mps2")) for a in "xyz"}
@@ -61,8 +64,8 @@ def test_the_filter_reaches_the_papers_level(two_runs):
 def test_bad_input_exits_2_with_a_message(tmp_path):
     r = reproduce("--scenario", "nonesuch", "--runs", "1", "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "nonesuch" in r.stderr and "Traceback" not in r.stderr
-    r = reproduce("--ps", "image", "--runs", "1", "--out", str(tmp_path / "y"))
-    assert r.returncode == 2 and "--ps table" in r.stderr
+    r = reproduce("--ps", "video", "--runs", "1", "--out", str(tmp_path / "y"))
+    assert r.returncode == 2 and "invalid choice" in r.stderr
     r = reproduce("--runs", "0", "--out", str(tmp_path / "z"))
     assert r.returncode == 2 and "at least 1" in r.stderr
 
@@ -74,3 +77,33 @@ def test_demo_prints_error_against_sigma_along_the_approach():
     rows = [line for line in r.stdout.splitlines() if line.strip()[:1].isdigit()]
     assert [int(line.split("|")[0]) for line in rows] == [1000, 800, 600, 400, 200, 100, 50, 10]
     assert "mean NIS of accepted" in r.stdout
+
+
+@pytest.fixture(scope="module")
+def image_run(tmp_path_factory):
+    """One fixed-wing approach (45 s, 454 frames at 10 Hz: ~10 s) with --ps image."""
+    out = tmp_path_factory.mktemp("reproduce_image")
+    r = reproduce("--ps", "image", "--scenario", "mems", "--profile", "fixed-wing", "--runs", "1",
+                  "--workers", "1", "--seed", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "report.json").read_text()), (out / "compare.md").read_text()
+
+
+def test_image_mode_fixes_come_from_rendered_frames(image_run):
+    report, compare = image_run
+    assert report["ps_mode"] == "image" and "PS mode image" in compare
+    outcomes = report["fix_outcomes"]
+    assert sum(outcomes.values()) == 454  # every frame, 10 Hz over 45.4 s
+    reasons = {Reason(k) for k in outcomes}  # the product's wire strings (ValueError if not)
+    # every frame from 1000 m to 100 m before touchdown gives a fix; in the flare the depression
+    # to B falls under a degree and its disc becomes a sliver (docs/photogrammetry.md)
+    assert outcomes["accepted"] >= 400 and Reason.TOO_SMALL in reasons
+    final = report["final"]
+    # the fixes' own (pixel) covariance is centimetres where Table 1 says metres: the filter's
+    # horizontal sigma ends below 0.5 m (Table 1 mode: ~5 m) and the error is within it
+    for key in ("pos_n_m", "pos_e_m"):
+        assert final[key]["sigma"] < 0.5 and final[key]["rms"] < 3.0 * final[key]["sigma"] + 0.05
+    # and the filter is consistent with them (a single run: the 95 % band is 0.2-9.3)
+    nees = report["nees"]
+    assert all(nees[k]["band95"][0] < sum(nees[k]["mean"]) / len(nees[k]["mean"]) < nees[k]["band95"][1]
+               for k in ("pos", "att"))

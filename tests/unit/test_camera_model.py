@@ -25,12 +25,15 @@ def pose_at(x_m):
     return camera_pose_from_body(r_b, frames.C_nb_from_euler(0.02, -0.05, 0.01), Mount())
 
 
-@pytest.mark.parametrize("x_m", [600.0, 60.0])
-def test_disc_is_area_averaged(renderer, x_m):
+@pytest.mark.parametrize("x_m, camera", [(600.0, CAM), (60.0, CAM),
+                                         (300.0, Camera.from_fov(321, 181, 40.0))])  # odd size
+def test_disc_is_area_averaged(x_m, camera):
     """Painted-minus-bare frame, projected on (paint - ground), is the covered fraction per
     pixel: its sum is the ellipse's area and its centroid the conic's centre. The rim pixels are
     supersampled 16 x 16 here: 0.2 % of area at 600 m, 0.01 % at 60 m, 0.01 px of centroid; the
-    bounds (2 %, 0.05 px) leave room for the 8-bit rounding of the faint edge pixels."""
+    bounds (2 %, 0.05 px) leave room for the 8-bit rounding of the faint edge pixels. The odd
+    frame size takes the renderer's other upsampling path."""
+    renderer = Renderer.for_camera(camera, haze_m=None)
     r_c, C_wc = pose_at(x_m)
     bare = renderer.render(r_c, C_wc, []).astype(float)
     painted = renderer.render(r_c, C_wc, [DISC]).astype(float)
@@ -39,15 +42,15 @@ def test_disc_is_area_averaged(renderer, x_m):
     d = np.asarray(DISC.bgr) - bare.reshape(-1, 3)
     with np.errstate(invalid="ignore", divide="ignore"):
         a = np.where((d * d).sum(1) > 0, (frac * d).sum(1) / (d * d).sum(1), 0.0)
-    a = a.reshape(CAM.height_px, CAM.width_px)
+    a = a.reshape(camera.height_px, camera.width_px)
     lm = Landmark("B", np.array([100.0, 0.0, 0.0]), 15.0, NAMED_COLORS["blue"])
     c, M, _ = disc_ellipse(r_c, C_wc, lm)
-    area = math.pi * 4.0 * math.sqrt(np.linalg.det(M)) * CAM.f_px ** 2
+    area = math.pi * 4.0 * math.sqrt(np.linalg.det(M)) * camera.f_px ** 2
     assert a.max() <= 1.0 + 0.02  # rounding to 8 bits: 0.5 DN over ~150 DN of contrast
     assert a.sum() == pytest.approx(area, rel=0.02)
-    vv, uu = np.mgrid[0:CAM.height_px, 0:CAM.width_px]
+    vv, uu = np.mgrid[0:camera.height_px, 0:camera.width_px]
     uv = np.array([(a * uu).sum(), (a * vv).sum()]) / a.sum()
-    assert np.abs(uv - CAM.px_from_normalised(c)[0]).max() < 0.05
+    assert np.abs(uv - camera.px_from_normalised(c)[0]).max() < 0.05
     # sub-pixel discs are partial pixels, not a hard-edged blob
     assert ((a > 0.05) & (a < 0.95)).sum() > 0.3 * (a > 0.05).sum() or x_m < 100.0
 

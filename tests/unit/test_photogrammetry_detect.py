@@ -151,3 +151,20 @@ def test_garbage_frames_never_raise(rng):
         img = rng.integers(0, 256, (CAM.height_px, CAM.width_px, 3), dtype=np.uint8)
         fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP)
         assert isinstance(fix.reason, Reason)
+
+
+def test_an_uncertain_prior_height_widens_the_area_gate(renderer):
+    """The prior's height 16 m too low at 300 m out (60 % of it): the discs look 2.5x bigger
+    than predicted. Claimed to 1 m, that is a mismatch (the area gate, 1/4-4x widened by the
+    1 m only, refuses them); claimed to 10 m (1.6 sigma), the gate widens with the sigma (the
+    area of a flat disc goes as h / D^3) and the fix comes - the 5-measurement filter's vertical
+    channel drifts by as much near the ground."""
+    r_b, C_wb = body(300.0)
+    img = frame(renderer, r_b, C_wb)
+    low = r_b + np.array([0.0, 0.0, 0.6 * -r_b[2]])
+    sure = pose.Prior(low, C_wb, sigma_pos=1.0, sigma_att=math.radians(0.5))
+    fair = pose.Prior(low, C_wb, sigma_pos=10.0, sigma_att=math.radians(0.5))
+    assert pose.process_frame(0.0, img, CAM, MOUNT, MAP, sure).reason is Reason.LANDMARK_MISSING
+    fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP, fair)
+    assert fix.reason is Reason.ACCEPTED
+    assert np.abs(fix.r_bw_w - r_b).max() < 0.5  # the prior only opens the gate
