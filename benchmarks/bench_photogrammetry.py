@@ -17,9 +17,12 @@ the paper's profile with its flare and turbulence attitudes) and prints, per ran
 apparent landmark size and spacing in pixels, the horizontal distance to P3P's danger
 cylinder, the fraction of frames rejected per
 reason, and the empirical sigma of position and attitude next to the pixel covariance's and
-Table 1's. Frames carry read noise (2 DN, seeded). Run from the repo root::
+Table 1's. Frames carry read noise (2 DN, seeded).
 
-    python benchmarks/bench_photogrammetry.py [--study] [--frames N]
+``--jpeg`` measures the detection centroid error and the fix error versus JPEG quality along
+the approach (:func:`jpeg_study`). Run from the repo root::
+
+    python benchmarks/bench_photogrammetry.py [--study | --jpeg] [--frames N] [--step-s S]
 """
 
 import argparse
@@ -29,13 +32,14 @@ import math
 import os
 import time
 
+import cv2
 import numpy as np
 
 from companion import config, earth, frames
 from companion.photogrammetry import pose
 from companion.photogrammetry.camera import camera_pose_from_body
 from companion.photogrammetry.landmarks import disc_ellipse
-from sitl.camera_model import Effects, Renderer, landmark_patches
+from sitl.camera_model import JPEG_CHROMA, Effects, Renderer, landmark_patches
 from sitl import trajectory
 
 LLA0 = np.array([math.radians(55.0), math.radians(37.0), 150.0])
@@ -199,14 +203,92 @@ def study(step_s):
               f"({last[2]:.1f} m before touchdown)")
 
 
+# (quality, chroma): None is the raw frame; 420 is JPEG's usual 2 x 2 chroma subsampling (OpenCV's
+# default), 444 keeps the chroma at full resolution
+JPEG_QUALITIES = (None, (95, 420), (90, 420), (75, 420), (50, 420), (95, 444), (90, 444), (75, 444))
+JPEG_BINS = ((200, 400), (400, 600), (600, 800), (800, 1000), (1000, 1200))
+
+
+def jpeg_study(step_s):
+    """Centroid and fix errors versus JPEG quality along the approach (docs/photogrammetry.md).
+
+    Every frame is rendered once with the camera stream's effects (1.5 DN read noise, 0.6 px
+    blur), then encoded and decoded at each quality and chroma sampling (OpenCV's JPEG) and put
+    through the tracking path (prior 3 m / 0.3 deg off, sigma 5 m / 0.5 deg). The centroid error
+    is the detected centroid minus the true area centroid of the disc's image (its centre's
+    projection plus ``pose.centroid_bias_px``); the fix error is the body pose's.
+    """
+    cam, lm, mount, patches, ren = setup()
+    rng = np.random.default_rng(5)
+    motion, t_td = approach()
+    ts = np.arange(0.0, t_td, step_s)
+    diam = np.array([L.diameter_m for L in lm.landmarks])
+    rows = collections.defaultdict(lambda: collections.defaultdict(list))
+    sizes = collections.defaultdict(list)
+    for r_b, C_wb in truth_along(motion, ts):
+        r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+        key = next((b for b in JPEG_BINS if b[0] <= pose.range_to_landmarks(r_c, lm) < b[1]), None)
+        if key is None:
+            continue
+        true_uv = (cam.project((lm.positions_w - r_c) @ C_wc)
+                   + pose.centroid_biases_px(cam, r_c, C_wc, lm.positions_w, diam))
+        raw = ren.render(r_c, C_wc, patches, STREAM_EFFECTS, rng)
+        prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
+            np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5))
+        rpy_true = frames.rpy_from_q(frames.q_from_C(C_wb))
+        for q in JPEG_QUALITIES:
+            if q is None:
+                img = raw
+            else:
+                ok, buf = cv2.imencode(".jpg", raw, [cv2.IMWRITE_JPEG_QUALITY, q[0],
+                                                     cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_CHROMA[q[1]]])
+                sizes[q].append(buf.size)
+                img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            fix = pose.process_frame(0.0, img, cam, mount, lm, prior)
+            cell = rows[key][q]
+            if fix.reason != "accepted":
+                cell.append(None)
+                continue
+            det = fix.detection.detections
+            cerr = np.array([det[n].uv_px for n in lm.names]) - true_uv
+            sig = np.array([det[n].sigma_px for n in lm.names])
+            err = np.concatenate([fix.r_bw_w - r_b, frames.wrap_pi(np.subtract(fix.rpy, rpy_true))])
+            cell.append((cerr, sig, err))
+    print("JPEG quality along the approach: per range bin, frames; centroid error over R, G, B "
+          "(mean |bias| u v, sd u v, px); detector sigma (mean, px); fix RMS error (n e d m, "
+          "roll pitch yaw deg); rejected")
+    for key in JPEG_BINS:
+        for q in JPEG_QUALITIES:
+            cell = rows[key][q]
+            good = [c for c in cell if c is not None]
+            if len(good) < 3:
+                continue
+            ce = np.array([g[0] for g in good])          # (frames, 3, 2)
+            bias = np.abs(ce.mean(0)).mean(0)            # per landmark mean, then |.| averaged
+            sd = ce.std(0).mean(0)
+            sig = np.array([g[1] for g in good]).mean((0, 1))
+            fe = np.sqrt((np.array([g[2] for g in good]) ** 2).mean(0))
+            fe[3:] = np.degrees(fe[3:])
+            name = "raw" if q is None else f"q{q[0]} {q[1]}"
+            print(f"{key[0]:5d}-{key[1]:<5d} {name:8s} n={len(cell):3d} centroid bias "
+                  f"{bias[0]:.3f} {bias[1]:.3f} sd {sd[0]:.3f} {sd[1]:.3f} | sigma {sig[0]:.3f} "
+                  f"{sig[1]:.3f} | fix {' '.join(f'{x:.3g}' for x in fe)} | rejected "
+                  f"{len(cell) - len(good)}")
+    print("JPEG size per frame, kB (median): "
+          + ", ".join(f"q{q[0]} {q[1]} {np.median(sizes[q]) / 1e3:.0f}" for q in JPEG_QUALITIES if q))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", action="store_true")
+    ap.add_argument("--jpeg", action="store_true", help="centroid and fix errors versus JPEG quality")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--step-s", type=float, default=0.5, help="study: seconds between frames")
     args = ap.parse_args()
     if args.study:
         study(args.step_s)
+    elif args.jpeg:
+        jpeg_study(args.step_s)
     else:
         timing(args.frames)
 

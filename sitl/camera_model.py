@@ -32,7 +32,7 @@ approach at 30 Hz in real time):
 * **Sensor and link** (:class:`Effects`): optical blur (Gaussian, sigma px), exposure gain,
   read noise (Gaussian with sd ``noise_sd`` DN: a 256-level quantile table indexed by random
   bytes from ``rng``, exact variance, tails cut at 2.9 sigma - 7x faster than drawing normals),
-  8-bit rounding, JPEG compression.
+  8-bit rounding, JPEG compression (4:2:0 or 4:4:4 chroma).
 
 Deterministic: the same pose, patches, effects and rng state give the same frame.
 """
@@ -109,12 +109,19 @@ def green_field(centre_ne, size_m=(60.0, 40.0), yaw_deg=10.0):
 @dataclasses.dataclass(frozen=True)
 class Effects:
     """Sensor and link effects. exposure: gain on the linear DN; noise_sd: read noise, DN;
-    blur_sd_px: Gaussian optical blur; jpeg_quality: 1-100 or None for none."""
+    blur_sd_px: Gaussian optical blur; jpeg_quality: 1-100 or None for none; jpeg_chroma: 420
+    (JPEG's usual 2 x 2 chroma subsampling, OpenCV's default) or 444 (full-resolution chroma:
+    colour centroids 3-4x closer, docs/photogrammetry.md)."""
 
     exposure: float = 1.0
     noise_sd: float = 0.0
     blur_sd_px: float = 0.0
     jpeg_quality: int | None = None
+    jpeg_chroma: int = 420
+
+
+# OpenCV's JPEG chroma sampling flag per Effects.jpeg_chroma
+JPEG_CHROMA = {420: cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, 444: cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444}
 
 
 # texture: (wavelength m, direction deg, amplitude DN, channel weights B, G, R)
@@ -264,7 +271,9 @@ class Renderer:
             else:
                 cv2.convertScaleAbs(band, dst=out[r0:r1], alpha=gain)  # band >= 0: |x| = x
         if effects.jpeg_quality is not None:
-            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(effects.jpeg_quality)])
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(effects.jpeg_quality),
+                                                 cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                                 JPEG_CHROMA[effects.jpeg_chroma]])
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         return out
 

@@ -257,8 +257,9 @@ class DetectorConfig:
     (model error of area averaging and the residual of the perspective correction);
     hue_margin: extra hue around the class box when weighting edge pixels; extra_sd_px: added
     in quadrature to every centroid sigma for what the noise model does not see - set it for
-    compressed video (JPEG's 4:2:0 chroma subsampling moves colour centroids by 0.1-1 px;
-    0.4 px covers quality 85 in docs/photogrammetry.md).
+    compressed video (docs/photogrammetry.md, "JPEG": 0.1 px for quality 90 with 4:4:4
+    chroma; JPEG's usual 4:2:0 chroma subsampling moves colour centroids by 0.2-0.4 px at
+    quality 90 and 1 px at 75).
     """
 
     min_area_px: float = 2.0

@@ -138,3 +138,20 @@ def test_noise_is_seeded_zero_mean_and_as_set(renderer):
     assert abs(diff.mean()) < 0.02
     # the frame's own rounding adds 1/12 DN^2 twice (base and noisy frame)
     assert math.sqrt(diff.var() - 2.0 / 12.0) == pytest.approx(4.0, rel=0.01)
+
+
+def test_jpeg_chroma_444_keeps_the_disc_colour(renderer):
+    """JPEG at quality 90: with 4:4:4 chroma the disc's colour contrast (blue minus red, where
+    it is painted: a 3-px-tall ellipse) is kept to ~7 DN; 4:2:0 averages it over 2 x 2 blocks
+    and loses ~80 DN (the bound, 3x, leaves room; this is what moves colour centroids,
+    docs/photogrammetry.md)."""
+    r_c, C_wc = pose_at(300.0)
+    raw = renderer.render(r_c, C_wc, [DISC]).astype(float)
+    bare = renderer.render(r_c, C_wc, []).astype(float)
+    disc = np.abs(raw - bare).max(axis=2) > 20.0
+    err = {}
+    for chroma in (420, 444):
+        img = renderer.render(r_c, C_wc, [DISC], Effects(jpeg_quality=90, jpeg_chroma=chroma))
+        chroma_err = (img[..., 0] - img[..., 2].astype(float)) - (raw[..., 0] - raw[..., 2])
+        err[chroma] = np.abs(chroma_err[disc]).mean()
+    assert err[444] < err[420] / 3.0, err
