@@ -61,7 +61,7 @@ from companion.session import Session
 
 log = logging.getLogger(__name__)
 SERIAL_TX_BUFFER = 65536  # bytes: ~0.7 s at 921600 baud; more means the link is not draining
-CHECK_TIMESYNC_HZ = 5.0  # companion check asks for TIMESYNC faster, to converge within seconds
+FAST_TIMESYNC_HZ = 5.0  # TIMESYNC requests until it converges (and in check mode): within ~1 s
 FOLDER_POLL_S = 0.005  # how often a frames folder source checks the IMU time
 CAPTURE_POLL_S = 0.005  # how often a VideoCapture source's newest frame is taken
 RECONNECT_S = 1.0  # a lost camera stream is retried this often
@@ -230,7 +230,7 @@ class Daemon:
     """One service instance. ``run()`` returns when ``stop`` is set.
 
     check: the ``companion check`` mode (shadow, nothing persisted, no status socket, no
-    sd_notify, TIMESYNC requested at CHECK_TIMESYNC_HZ); see :func:`check`.
+    sd_notify, TIMESYNC requested at FAST_TIMESYNC_HZ throughout); see :func:`check`.
     """
 
     def __init__(self, service, *, check=False):
@@ -345,8 +345,7 @@ class Daemon:
                 tasks.create_task(self._every(self.service.log_interval_s, self._log_counters))
                 if source is not None:
                     tasks.create_task(self._camera(source))
-                if self.check_mode:
-                    tasks.create_task(self._every(1.0 / CHECK_TIMESYNC_HZ, self._tick_timesync))
+                tasks.create_task(self._every(1.0 / FAST_TIMESYNC_HZ, self._tick_timesync))
                 if self._tcp_reader is not None:
                     tasks.create_task(self._read_tcp())
                 await self.stop.wait()
@@ -482,7 +481,10 @@ class Daemon:
         self.send(self.session.statustext("companion: config reload refused; restart to apply"))
 
     def _tick_timesync(self):
-        self.guarded(self.session.timesync_request)
+        """Extra TIMESYNC requests while it has not converged (nothing is sent before it does:
+        at the start, after an autopilot reboot) and always in check mode."""
+        if self.check_mode or not self.session.timesync.converged:
+            self.guarded(self.session.timesync_request)
 
     # -- camera frames ---------------------------------------------------------------------------
 

@@ -35,6 +35,7 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy.special import chdtri
 
 from companion import earth, frames
 from companion.reasons import Reason
@@ -210,10 +211,10 @@ def propagate(P, Phi, Qd):
 
 
 def chi2_gate(probability, dof):
-    """NIS threshold: the chi-square quantile of the gate probability for dof measurement rows."""
-    from scipy.stats import chi2  # scipy.stats is slow to import; only the filter set-up needs it
-
-    return float(chi2.ppf(probability, dof))
+    """NIS threshold: the chi-square quantile of the gate probability for dof measurement rows.
+    (scipy.special's inverse survival function: importing scipy.stats for chi2.ppf took 0.7-1.3 s,
+    which, done lazily at the first alignment, stalled the daemon's loop and lost IMU messages.)"""
+    return float(chdtri(dof, 1.0 - probability))
 
 
 def correct(P, z, H, R, gate=math.inf, t=math.nan):

@@ -13,13 +13,15 @@ checkpoint of the whole filter at every covariance step and the raw IMU samples 
 one; it goes back to the last checkpoint before the fix, replays the samples up to the fix,
 applies it and replays the rest, so a late fix gives the same state, to the bit, as the same fix
 on time. Fixes must arrive in capture order: one older than the last fused fix is ``stale``, as
-is one older than the horizon. After an IMU gap the covariance is grown over the gap, since the
-motion there is unknown: the SINS coasts over it on its last velocity and attitude, so besides the
-IMU noise the error model gets what that coast misses, an unknown rotation and acceleration of
-the vehicle's own dynamics (``gap_rate_sd``, ``gap_accel_sd``): attitude sigma grows by
-gap_rate_sd * T, velocity by gap_accel_sd * T and position by gap_accel_sd * T^2 / 2, correlated
-as a constant unknown acceleration. Without it, a 0.2 s gap on a turbulent approach (0.5 deg of
-unseen rotation against a 0.1 deg attitude sigma) made the filter gate every later fix.
+is one older than the horizon; one captured inside an IMU gap (no sample within ``max_fix_age``
+of its time) is refused as ``imu_gap``: the state there is a coast, not a solution. After an IMU
+gap the covariance is grown over the gap, since the motion there is unknown: the SINS coasts
+over it on its last velocity and attitude, so besides the IMU noise the error model gets what
+that coast misses, an unknown rotation and acceleration of the vehicle's own dynamics
+(``gap_rate_sd``, ``gap_accel_sd``): attitude sigma grows by gap_rate_sd * T, velocity by
+gap_accel_sd * T and position by gap_accel_sd * T^2 / 2, correlated as a constant unknown
+acceleration. Without it, a 0.2 s gap on a turbulent approach (0.5 deg of unseen rotation
+against a 0.1 deg attitude sigma) made the filter gate every later fix.
 """
 
 import bisect
@@ -182,7 +184,11 @@ class Estimator:
         while k < len(samples) and samples[k][0] <= fix.t + self.config.max_fix_age:
             self._step(*samples[k])
             k += 1
-        result = self._fuse_now(fix)
+        if fix.t - self.sins.t > self.config.max_fix_age:
+            # captured inside an IMU gap: there is no state at its time to compare it with
+            result = self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.IMU_GAP))
+        else:
+            result = self._fuse_now(fix)
         for sample in samples[k:]:
             self._step(*sample)
         return result

@@ -181,6 +181,10 @@ class Session:
         self.counters = {}
         self.ap = _Autopilot()
         self._seconds = 0
+        self._ap_seconds = 0  # tick_seconds since the autopilot's first HEARTBEAT
+        self._seen = set()  # message types received since the start or the last autopilot reboot
+        self._raw_requested = False
+        self._rerequest = False
         self._future = collections.deque(maxlen=FUTURE_FIXES)  # frames ahead of the IMU stream
         self._last_imu_us = None
         self._last_imu_ns = None  # our clock at the last valid IMU sample
@@ -233,6 +237,7 @@ class Session:
     def on_message(self, msg, now_ns):
         kind = msg.get_type()
         self._count(f"rx_{kind.lower()}")
+        self._seen.add(kind)
         handler = getattr(self, f"_on_{kind.lower()}", None)
         return handler(msg, now_ns) if handler is not None else []
 
@@ -326,6 +331,8 @@ class Session:
         with it: that is said in STATUSTEXT)."""
         self._now_ns = now_ns
         self._seconds += 1
+        if self.ap.system_id is not None:
+            self._ap_seconds += 1
         self._measure_imu_rate()
         out = [self.codec.heartbeat()] + self.timesync_request(now_ns)
         if self.imu_silent(now_ns):
@@ -369,7 +376,7 @@ class Session:
         # what the filter cannot know: camera calibration, mount and landmark survey errors, and
         # the correlated part of the fixes' errors (a P3P bias at short range), as a floor
         cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
-        usec = self._local_usec(nav.t, now_ns)
+        usec = self._local_usec(nav.t)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:
@@ -420,14 +427,14 @@ class Session:
         self._sent_vision = True
         if self.settings.shadow:
             return []
-        usec = self._local_usec(fix.t, now_ns)
+        usec = self._local_usec(fix.t)
         rpy = frames.rpy_from_q(np.asarray(fix.q_nb))
         return [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter)]
 
-    def _local_usec(self, t, now_ns):
-        """IMU time t s as a time on our clock (the one TIMESYNC answers with), us."""
-        usec = self.timesync.local_from_remote_us(int(t * 1e6))
-        return now_ns // 1000 if usec is None else usec  # until TIMESYNC converges: arrival time
+    def _local_usec(self, t):
+        """IMU time t s as a time on our clock (the one TIMESYNC answers with), us (nothing is sent
+        before TIMESYNC converges)."""
+        return self.timesync.local_from_remote_us(int(t * 1e6))
 
     def _output_transition(self, why_not):
         """STATUSTEXT (and an event) when the output starts or stops."""
@@ -467,6 +474,8 @@ class Session:
             return "not_fusing"
         if est.fault:
             return "filter_fault"
+        if not self.timesync.converged:
+            return "no_timesync"  # usec would be a guess: after a stall, seconds off its state
         if self._accepted < self.settings.min_fixes:
             return "not_converged"
         if self._rejected_streak >= self.settings.max_rejected_streak:
@@ -829,7 +838,12 @@ class Session:
         return []
 
     def _reset(self, why):
+        """The autopilot rebooted (its clock went back): a new clock, new streams, a new filter."""
         self.estimator = None
+        self.timesync = TimeSync()  # its offset is that of the old boot
+        self.imu_rate_hz, self._imu_window, self._imu_used = None, None, 0
+        self._seen.clear()
+        self._rerequest = True
         self._future.clear()
         self._baro = self._baro_offset_m = None
         self._baro_aiding = False
@@ -870,15 +884,24 @@ class Session:
         """SET_MESSAGE_INTERVAL for every stream that has not arrived yet (the IMU: at its rate)."""
         imu_interval = int(1e6 / self.settings.imu_rate_hz)
         imu = self.settings.imu_message
-        if imu == "auto":
-            no_highres = self._seconds >= 3 and not self.counters.get("rx_highres_imu")
-            imu = "RAW_IMU" if no_highres else "HIGHRES_IMU"
         out = []
+        if imu == "auto":
+            no_highres = self._ap_seconds >= 3 and "HIGHRES_IMU" not in self._seen
+            imu = "RAW_IMU" if no_highres else "HIGHRES_IMU"
+            if imu == "HIGHRES_IMU" and self._raw_requested:
+                # HIGHRES_IMU came after all: stop the RAW_IMU stream asked for meanwhile (-1: off)
+                self._raw_requested = False
+                out.append(self.codec.set_message_interval(self.ap.system_id,
+                                                           mavlink_io.mavlink.MAVLINK_MSG_ID_RAW_IMU, -1))
+            elif imu == "RAW_IMU":
+                self._raw_requested = True
         # the IMU until it comes at 80 % of the rate asked for (an autopilot may send a trickle
         # of it before the request, e.g. ArduPilot's SRx_RAW_SENS default); the others until they come
         imu_short = self.imu_rate_hz is None or self.imu_rate_hz < 0.8 * self.settings.imu_rate_hz
+        every = self._rerequest  # after an autopilot reboot: its streams are back at their defaults
+        self._rerequest = False
         for name, interval in [(imu, imu_interval)] + [(name, 100_000) for name in STREAMS]:
-            if (name == imu and imu_short) or not self.counters.get(f"rx_{name.lower()}"):
+            if every or (name == imu and imu_short) or name not in self._seen:
                 msg_id = getattr(mavlink_io.mavlink, f"MAVLINK_MSG_ID_{name}")
                 out.append(self.codec.set_message_interval(self.ap.system_id, msg_id, interval))
         return out

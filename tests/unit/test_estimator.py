@@ -8,7 +8,7 @@ import pytest
 from companion import earth, eskf, frames
 from companion.estimator import Estimator, FilterConfig
 from companion.reasons import Reason
-from companion.strapdown import NavState
+from companion.strapdown import ImuLimits, NavState
 from companion.vision import PoseFix
 from companion.photogrammetry.pose import table1_sd
 from sitl.ps_model import statistical_fix
@@ -139,6 +139,30 @@ def test_an_imu_gap_grows_the_covariance_over_the_gap():
     assert est.P[3, 3] - P_before[3, 3] >= NOISE.accel_noise_psd**2 * 2.0 * 0.99
     # and the position uncertainty grows with the velocity's: ~ (1 m/s * 2 s)^2
     assert est.P[0, 0] > P_before[0, 0] + 3.0
+
+
+def test_the_gap_growth_covers_the_unseen_motion_and_a_fix_inside_the_gap_is_refused():
+    nav, omega, f, C = stationary()
+    config = FilterConfig(NOISE)
+    est = Estimator(nav, config, limits=ImuLimits(max_gap=0.05))  # the service's: 10 samples at 200 Hz
+    run_imu(est, omega, f, 1.0)
+    P_before = est.P.copy()
+    assert est.on_imu(1.2, *omega, *f) is Reason.IMU_GAP  # 0.2 s without samples
+    # what the coast misses, on top of the IMU noise: (gap_rate_sd * T)^2 of attitude and
+    # (gap_accel_sd * T)^2 of velocity (the noise over 0.2 s is orders of magnitude smaller)
+    T = 0.2
+    assert est.P[6, 6] - P_before[6, 6] == pytest.approx((config.gap_rate_sd * T) ** 2, rel=0.01)
+    assert est.P[3, 3] - P_before[3, 3] == pytest.approx((config.gap_accel_sd * T) ** 2, rel=0.05)
+    run_imu(est, omega, f, 1.5, t0=1.205)
+    before = (est.nav(), est.P.copy())
+    # a fix captured at 1.1 s, inside the gap: no state at its time, refused, nothing changes
+    result = est.on_pose_fix(offset_fix(1.1, C, 0.0, 100.0))
+    assert result.reason is Reason.IMU_GAP and not result.accepted
+    after = est.nav()
+    assert np.array_equal(before[1], est.P) and (after.lat, after.lon, after.h) == (
+        before[0].lat, before[0].lon, before[0].h)
+    # one after the gap is taken
+    assert est.on_pose_fix(offset_fix(1.3, C, 0.0, 100.0)).accepted
 
 
 def test_a_numerical_fault_resets_the_covariance_once_per_episode(caplog):
