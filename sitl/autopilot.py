@@ -334,7 +334,8 @@ class Emulator:
                "rx_while_booting": self.rx_while_booting,
                "sources": self.sources(),
                "vpe_series": {"t_s": [], "t_state_s": [], "err_m": [], "sd_m": [], "d2": [],
-                              "reset_counter": [], "usec_off": []}}
+                              "reset_counter": [], "usec_off": []},
+               "vpe_truth": []}
         if not vpe:
             return out
         arrivals = np.array([t for t, _ in vpe])
@@ -366,6 +367,9 @@ class Emulator:
                 out["mavlink1_frames"] += 1
             errors.append(np.linalg.norm(e))
             att_errors.append(math.degrees(angle))
+            # the true IMU point in the frame the VPE is in (the EKF origin's NED), at its state time
+            r_true = earth.ned_from_lla(lla[k], self.origin_at(arrival))
+            out["vpe_truth"].append([int(m.usec), *(round(float(x), 4) for x in r_true)])
             sd = math.sqrt(max(np.linalg.eigvalsh(P).max(), 0.0)) if np.isfinite(P).all() else math.nan
             for key, value in (("t_s", arrival), ("t_state_s", t_state[k]), ("err_m", errors[-1]),
                                ("sd_m", sd), ("d2", d2), ("reset_counter", int(m.reset_counter)),

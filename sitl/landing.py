@@ -224,6 +224,11 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
         router_rc = router_proc.stop(timeout=5.0) if router_proc is not None else None
         result.update(_read_report(ap_report) or {})
         result["camera"] = _read_report(cam_report)
+    truth = result.pop("vpe_truth", [])
+    if record_dir is not None:
+        # for companion analyze: the truth of every VPE, at its usec, in its frame
+        lines = ["usec,x_m,y_m,z_m"] + [",".join(map(str, row)) for row in truth]
+        pathlib.Path(record_dir, "truth.csv").write_text("\n".join(lines) + "\n")
     counters = {}
     for line in daemon.lines:
         if "counters: " in line:
