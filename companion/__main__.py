@@ -6,7 +6,8 @@ ins
     Offline mechanisation of an IMU file (:func:`companion.ins.run_ins`), or free-inertial on an
     autopilot log's IMU from the autopilot's own solution (:func:`companion.ins.run_log_file`).
 analyze
-    A report on an autopilot log (:func:`companion.logs.analyze.analyze`): DIR/report.md and
+    A report on an autopilot log or a recorded session (:func:`companion.logs.analyze.analyze`):
+    DIR/report.md and
     its PNG figures. ``ins --log`` and ``analyze`` exit 3 when the log was cut short (a crash
     log: processed up to its last whole record, with a warning naming the byte offset).
 pose
@@ -96,13 +97,18 @@ def build_parser():
     ins.set_defaults(handler=_cmd_ins)
 
     an = commands.add_parser(
-        "analyze", help="report on an autopilot log: IMU rate and gaps, free-inertial drift, modes",
+        "analyze", help="report on an autopilot log (IMU rate and gaps, free-inertial drift, modes) or a "
+                        "recorded session (phases, solution and sigma, NIS, fixes, outputs, truth)",
         description="Read an autopilot log (ArduPilot .bin, PX4 .ulg, MAVLink .tlog, the ansfl "
                     "IMU CSV) and write DIR/report.md with PNG figures beside it: the IMU's rate "
                     "and gaps, our free-inertial drift against the autopilot's own solution, "
-                    "and the modes timeline where the log has one. Exit 3 when the log was cut "
-                    "short (read up to its last whole record).")
-    an.add_argument("path", metavar="LOG")
+                    "and the modes timeline where the log has one. Or a session recorded by "
+                    "`companion run` (a session folder or a recording folder: its newest "
+                    "session), replayed: phases, the solution and its sigma, NIS against chi2, "
+                    "fixes by reason, IMU and TIMESYNC, what was sent against the autopilot's "
+                    "estimate and, with a truth.csv beside it, against truth (wrong positions). "
+                    "Exit 3 when the log was cut short (read up to its last whole record).")
+    an.add_argument("path", metavar="LOG|SESSION")
     an.add_argument("--out", required=True, metavar="DIR", help="the report's folder (created)")
     an.add_argument("--start", type=_log_time, default=None, metavar="T_S",
                     help="where the free-inertial run starts, s from the log's start (default: "

@@ -15,6 +15,7 @@ record, with a warning naming the file and byte offset (exit status 3 from the c
 """
 
 import base64
+import binascii
 import dataclasses
 import json
 import logging
@@ -124,8 +125,12 @@ def replay(folder, progress=None, on_call=None):
         name = record.get("c")
         if name not in CALLS:
             raise InputFileError(folder, f"record {i + 1}: unknown call {name!r}")
-        now_ns = int(record["n"])
-        args = [_arg(a) for a in record.get("a", [])]
+        try:
+            now_ns = int(record["n"])
+            args = [_arg(a) for a in record.get("a", [])]
+        except (KeyError, TypeError, ValueError, binascii.Error) as exc:
+            raise InputFileError(folder, f"record {i + 1}: a malformed call ({type(exc).__name__}: "
+                                         f"{exc})") from None
         result.calls += 1
         result.first_ns = now_ns if result.first_ns is None else result.first_ns
         result.last_ns = now_ns
