@@ -218,23 +218,24 @@ def logged_counters(log_text):
 
 
 def statustexts(received):
-    """(monotonic ns, text) of every STATUSTEXT in LoopbackAutopilot.received, MAVLink 2 chunks
-    (same nonzero id) joined in order."""
+    """(time, text) of every STATUSTEXT in [(time, message)] (e.g. LoopbackAutopilot.received),
+    MAVLink 2 chunks (the same nonzero ``id``) joined in ``chunk_seq`` order, at the first one's
+    time."""
     out, chunks = [], {}
-    for t_ns, msg in received:
+    for t, msg in received:
         if msg.get_type() != "STATUSTEXT":
             continue
         text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
         chunk_id = getattr(msg, "id", 0)
-        if chunk_id:
-            first = chunks.setdefault(chunk_id, (t_ns, []))
-            first[1].append(text)
-            if len(text) < 50:
-                out.append((first[0], "".join(first[1])))
-                del chunks[chunk_id]
-        else:
-            out.append((t_ns, text))
-    return out
+        if not chunk_id:
+            out.append((t, text))
+            continue
+        if chunk_id not in chunks:
+            chunks[chunk_id] = {}
+            out.append((t, chunk_id))
+        chunks[chunk_id][msg.chunk_seq] = text
+    return [(t, "".join(text for _, text in sorted(chunks[x].items())) if isinstance(x, int) else x)
+            for t, x in out]
 
 
 def vm_rss_kb(pid):
@@ -283,3 +284,17 @@ def wait_bound(port, timeout_s=20.0):
         if time.monotonic() > deadline:
             raise TimeoutError(f"nothing bound UDP port {port} within {timeout_s} s")
         time.sleep(0.02)
+
+
+def session_settings(**kw):
+    """ServiceSettings for a Session in process against approach_events (those of
+    tests/integration/test_session.py): the shipped camera, mount and landmarks, the filter told
+    the scripted IMU's noise; kw overrides the service's fields."""
+    from companion import config
+    from companion.eskf import ImuNoise
+    from companion.estimator import FilterConfig
+    from companion.session import ServiceSettings
+
+    noise = ImuNoise(math.radians(0.15) / 60, 0.03 / 60, math.radians(5.0) / 3600, 0.02)
+    return ServiceSettings(TOUCHDOWN, config.load_calibration(isolated=False), config.load_mount(),
+                           config.load_landmarks(), FilterConfig(noise, pos_sd=5.0, vel_sd=0.2), **kw)

@@ -15,15 +15,18 @@ import pytest
 
 from companion import config, daemon
 from companion.logs import recording
+from companion.session import Session
 from sitl.landing import free_port
 from tests.scripted import (
     BOOT_US,
     LoopbackAutopilot,
     approach_events,
+    autopilot_packer,
     fly_while,
     is_wrong,
     logged_counters,
     loopback_config,
+    session_settings,
     start_daemon,
     truth_ned,
     udp_drops,
@@ -265,3 +268,14 @@ def test_the_recorders_queue_is_bounded_and_counts_what_it_drops(tmp_path, monke
     lines = (rec.folder / "core-0000.jsonl").read_text().splitlines()
     assert len(lines) == 1 + recording.QUEUE_RECORDS  # the header, then what the queue held
     assert json.loads(lines[-1])["n"] == recording.QUEUE_RECORDS - 1  # the oldest kept, newest dropped
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: every COMMAND_ACK makes a counter named after its "
+                   "command and result (ack_<command>_<result>), 16.7 million possible keys: a peer that "
+                   "acks what we never sent grows the counters (and every status reply and counters log "
+                   "line) without bound; see docs/reliability.md")
+def test_the_counters_stay_bounded_under_a_flood_of_acks():
+    session, ap = Session(session_settings()), autopilot_packer()
+    for command in range(5000):
+        session.on_bytes(ap.command_ack_encode(command, 0).pack(ap), 0)
+    assert len(session.counters) < 100, len(session.counters)

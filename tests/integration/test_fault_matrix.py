@@ -1,0 +1,673 @@
+"""The fault-injection matrix on the simulated clock (docs/reliability.md): each row a scenario
+delivered in process to a Session (the service's synchronous brain) the way
+tests/integration/test_session.py does, with the fault injected into the scripted approach's
+events, and what the service must do checked. The real-process rows (SIGKILL and restart,
+SIGHUP, the UDP flood, the full disk) are in test_restart.py, test_flood.py, test_disk_full.py.
+
+For every row: no exception out of the Session (the daemon would count it as a handler error),
+no wrong position — the product's definition, tests/scripted.is_wrong: the Mahalanobis distance
+of the sent position under its sent 3x3 covariance above chi2_3(1 - 1e-9) = 44.8, against the
+truth at the time the message says (``usec`` on our clock: a right position stamped at the wrong
+time is a wrong position for the autopilot) — no stale output (each VPE's state newer than the
+last one's, and no older than 0.1 s when it goes out), and the counters and STATUSTEXT say what
+happened.
+"""
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion import session as session_mod
+from companion.session import Session
+from tests.scripted import (
+    BOOT_US,
+    approach_events,
+    autopilot_packer,
+    is_wrong,
+    session_settings,
+    statustexts,
+    truth_ned,
+)
+
+LOCAL_NS = 5_000_000_000  # our monotonic clock at t = 0
+SEED = 20261213
+STALE_S = 0.1  # an output whose state is older than this (3 output periods) when it goes out is stale
+COAST_LIMIT_S = 5.0  # ServiceSettings.coast_limit_s (default)
+_SETTINGS = []
+
+
+def settings(**kw):
+    """The service's settings of test_session.py (loaded once: the calibration file is parsed)."""
+    if not _SETTINGS:
+        _SETTINGS.append(session_settings())
+    return dataclasses.replace(_SETTINGS[0], **kw)
+
+
+def events(duration_s=20.0, seed=SEED, **kw):
+    """The scripted approach's events (a list: the rows alter them)."""
+    s = settings()
+    return list(approach_events(np.random.default_rng(seed), s.camera, s.mount, s.landmark_map,
+                                duration_s=duration_s, **kw))
+
+
+@dataclasses.dataclass
+class Flown:
+    """What a Session sent over a flight: VPE (arrival t s, message) and STATUSTEXT (``texts``:
+    (t s, text), MAVLink 2 chunks joined)."""
+
+    session: Session
+    vpe: list
+    statustexts: list  # (t, STATUSTEXT message), chunks as they came
+
+    @property
+    def texts(self):
+        return statustexts(self.statustexts)
+
+    def arrivals(self):
+        return np.array([t for t, _ in self.vpe])
+
+    def state_times(self):
+        """The time each VPE says its state is at (s on the flight's timeline): usec is on our clock."""
+        return np.array([(m.usec * 1000 - LOCAL_NS) * 1e-9 for _, m in self.vpe])
+
+    def wrong(self):
+        """[(arrival t, state t)] of the wrong positions sent."""
+        if not self.vpe:
+            return []
+        t_state = self.state_times()
+        truth = truth_ned(t_state)
+        return [(t, ts) for (t, m), ts, r in zip(self.vpe, t_state, truth, strict=True) if is_wrong(m, r)]
+
+    def stale(self):
+        """[(arrival t, state t)] of the VPE whose state is not newer than the previous one's, or
+        older than STALE_S when it went out."""
+        t_state, out, last = self.state_times(), [], -math.inf
+        for (t, _), ts in zip(self.vpe, t_state, strict=True):
+            if ts <= last or t - ts > STALE_S:
+                out.append((t, ts))
+            last = max(last, ts)
+        return out
+
+    def said(self, prefix):
+        """Times of the STATUSTEXT starting with prefix."""
+        return [t for t, text in self.texts if text.startswith(prefix)]
+
+    def sent_between(self, t0, t1):
+        return int(((self.arrivals() >= t0) & (self.arrivals() < t1)).sum())
+
+
+def fly(session, evs, remote_ns=None, *, until_s=None):
+    """Deliver events to the session on the simulated clock: (t, "mavlink", message) packed by
+    the scripted autopilot, (t, "bytes", raw datagram), (t, "detections", (time_usec, uv)).
+    Our clock reads LOCAL_NS + t; tick_second runs at every whole second (also through gaps in
+    the events, up to until_s); TIMESYNC requests are answered on the autopilot's clock
+    remote_ns(t) (BOOT_US at t = 0 by default) with a 0.2 ms round trip."""
+    ap = autopilot_packer()
+    ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    remote_ns = remote_ns or (lambda t: BOOT_US * 1000 + int(t * 1e9))
+    flown = Flown(session, [], [])
+
+    def deliver(outputs, now_ns, t):
+        for data in outputs:
+            for out in ground.parse_buffer(data) or []:
+                kind = out.get_type()
+                if kind == "TIMESYNC" and out.tc1 == 0:
+                    reply = ap.timesync_encode(remote_ns(t) + 100_000, out.ts1).pack(ap)
+                    deliver(session.on_bytes(reply, now_ns + 200_000), now_ns, t)
+                elif kind == "VISION_POSITION_ESTIMATE":
+                    flown.vpe.append((t, out))
+                elif kind == "STATUSTEXT":
+                    flown.statustexts.append((t, out))
+
+    next_tick = 0.0
+
+    def tick_until(t):
+        nonlocal next_tick
+        while next_tick <= t:
+            now_ns = LOCAL_NS + int(next_tick * 1e9)
+            deliver(session.tick_second(now_ns), now_ns, next_tick)
+            next_tick += 1.0
+
+    for t, kind, payload in evs:
+        tick_until(t)
+        now_ns = LOCAL_NS + int(t * 1e9)
+        if kind == "mavlink":
+            deliver(session.on_bytes(payload.pack(ap), now_ns), now_ns, t)
+        elif kind == "bytes":
+            deliver(session.on_bytes(payload, now_ns), now_ns, t)
+        else:
+            time_usec, uv = payload
+            uv = uv.tolist() if isinstance(uv, np.ndarray) else uv
+            deliver(session.on_detections(time_usec, uv, now_ns), now_ns, t)
+    if until_s is not None:
+        tick_until(until_s)
+    return flown
+
+
+def assert_safe(flown):
+    """What every row demands: something was sent, nothing wrong, nothing stale."""
+    assert flown.vpe, flown.session.counters
+    assert not flown.wrong(), flown.wrong()[:5]
+    assert not flown.stale(), flown.stale()[:5]
+
+
+def with_detections(evs, fn):
+    """evs with each detections payload replaced by fn(t, (time_usec, uv)) (None: not sent)."""
+    out = []
+    for t, kind, payload in evs:
+        if kind == "detections":
+            payload = fn(t, payload)
+            if payload is None:
+                continue
+        out.append((t, kind, payload))
+    return out
+
+
+def with_imu(evs, fn):
+    """evs with each HIGHRES_IMU message replaced by fn(t, msg) (None: not sent)."""
+    out = []
+    for t, kind, payload in evs:
+        if kind == "mavlink" and payload.get_type() == "HIGHRES_IMU":
+            payload = fn(t, payload)
+            if payload is None:
+                continue
+        out.append((t, kind, payload))
+    return out
+
+
+def retimed(evs, fn):
+    """evs delivered at fn(t, kind) instead of t (in delivery order)."""
+    return sorted(((fn(t, kind), kind, payload) for t, kind, payload in evs), key=lambda e: e[0])
+
+
+def shift_clock(evs, at_s, shift_us):
+    """The autopilot's clock jumps by shift_us at at_s: every time field it stamps from then on
+    (IMU, GNSS, attitude, barometer, and the camera's capture times, on the same clock)."""
+    out = []
+    for t, kind, payload in evs:
+        if t >= at_s and kind == "mavlink":
+            name = payload.get_type()
+            if name in ("HIGHRES_IMU", "GPS_RAW_INT"):
+                payload.time_usec += shift_us
+            elif name in ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "SCALED_PRESSURE"):
+                payload.time_boot_ms += shift_us // 1000
+        elif kind == "detections" and payload[0] >= BOOT_US + at_s * 1e6:
+            payload = (payload[0] + shift_us, payload[1])
+        out.append((t, kind, payload))
+    return out
+
+
+def clock_after(at_s, shift_us):
+    """The autopilot's clock (ns) at t for shift_clock(at_s, shift_us), for TIMESYNC."""
+    return lambda t: BOOT_US * 1000 + int(t * 1e9) + (shift_us * 1000 if t >= at_s else 0)
+
+
+def clock_jump(evs, at_s, shift_us):
+    """fly()'s events and remote_ns for the autopilot's clock jumping by shift_us at at_s."""
+    return shift_clock(evs, at_s, shift_us), clock_after(at_s, shift_us)
+
+
+def later_camera(extra_s, t0, t1):
+    """For retimed(): the detections delivered in [t0, t1) arrive extra_s later (earlier if < 0)."""
+    return lambda t, kind: t + extra_s if kind == "detections" and t0 <= t < t1 else t
+
+
+def fixes(flown, reason, t0=-math.inf, t1=math.inf):
+    """Frames of the flight (capture t s on the approach) with the given outcome."""
+    return [e["t_s"] - BOOT_US * 1e-6 for e in flown.session.events
+            if e["event"] == "fix" and e["reason"] == reason and t0 <= e["t_s"] - BOOT_US * 1e-6 < t1]
+
+
+# -- the camera ---------------------------------------------------------------------------------
+
+
+def test_camera_stops_the_filter_coasts_then_the_output_stops_and_resumes():
+    # Given the detections stopping at 10 s and coming back at 16 s
+    flown = fly(Session(settings()), with_detections(events(22.0), lambda t, p: None if 10 <= t < 16 else p))
+    assert_safe(flown)
+    # the filter coasts on the SINS for coast_limit_s after the last fix, then the output stops
+    # and says why; nothing in between; it starts again with the camera
+    (stop,) = flown.said("companion: vision output stopped: coast_limit")
+    assert 10.0 + COAST_LIMIT_S - 0.2 < stop < 10.0 + COAST_LIMIT_S + 0.1
+    assert flown.sent_between(10.0, stop) > 0.9 * 30 * (stop - 10.0)  # the coast: 30 Hz on
+    assert flown.sent_between(stop + 0.05, 16.0) == 0
+    assert [t for t in flown.said("companion: vision output started") if t > 16.0], flown.texts
+    assert flown.session.counters["output_blocked_coast_limit"] > 0
+
+
+def test_late_frames_within_the_fusion_horizon_are_fused_at_their_time():
+    # Given 0.3 s more camera latency from 10 to 16 s (the horizon is 0.5 s)
+    flown = fly(Session(settings()), retimed(events(), later_camera(0.3, 10.0, 16.0)))
+    assert_safe(flown)
+    assert len(fixes(flown, "accepted", 10.0, 15.9)) >= 58  # all 60 but at most the edges
+    assert not flown.said("companion: vision output stopped")
+
+
+def test_frames_later_than_the_horizon_are_stale_and_the_output_stops():
+    # Given 0.8 s more latency from 10 to 16 s: beyond the 0.5 s horizon, nothing can be fused
+    flown = fly(Session(settings()), retimed(events(), later_camera(0.8, 10.0, 16.0)))
+    assert_safe(flown)
+    assert len(fixes(flown, "stale")) >= 58 and not fixes(flown, "accepted", 10.0, 15.9)
+    assert flown.said("companion: vision output stopped")  # said, whatever the reason's name
+    assert flown.said("companion: vision output started")[-1] > 16.0  # and back once on time
+
+
+def test_frames_out_of_order_the_older_is_stale_the_newer_fused():
+    # Given pairs of consecutive frames swapped from 10 to 16 s (the newer one arrives first)
+    evs = events()
+    idx = [i for i, (t, kind, _) in enumerate(evs) if kind == "detections" and 10.0 <= t < 16.0]
+    for a, b in zip(idx[0::2], idx[1::2], strict=True):
+        evs[a], evs[b] = (evs[a][0], "detections", evs[b][2]), (evs[b][0], "detections", evs[a][2])
+    flown = fly(Session(settings()), evs)
+    assert_safe(flown)
+    # the newer one, ahead of the IMU, is held until the IMU reaches it and fused; the older one
+    # then arrives behind a fused fix: stale (the estimator takes fixes in capture order)
+    c = flown.session.counters
+    assert c["fix_held_for_imu"] == c["fix_stale"] == len(idx) // 2
+    assert len(fixes(flown, "accepted", 10.0, 16.0)) >= len(idx) // 2 - 1
+    assert not flown.said("companion: vision output stopped")  # one stale frame at a time
+
+
+def test_frames_ahead_of_a_late_imu_stream_are_held_within_a_bound():
+    # Given the IMU stream 3 s behind the camera from 10 to 16 s (a frame arrives before the IMU
+    # reaches its capture time): up to FUTURE_FIXES frames are held, the oldest dropped beyond
+    sess = Session(settings())
+    seen, on_detections = [], sess.on_detections
+
+    def watched(*args):
+        out = on_detections(*args)
+        seen.append(len(sess._future))  # the Session's deque of frames ahead of the IMU
+        return out
+
+    sess.on_detections = watched
+    flown = fly(sess, retimed(events(), later_camera(-3.0, 10.0, 16.0)))
+    assert_safe(flown)
+    assert max(seen) == session_mod.FUTURE_FIXES  # the bound is reached, never passed
+    c = sess.counters
+    assert c["fix_dropped_future_full"] > 0 and c["fix_held_for_imu"] > session_mod.FUTURE_FIXES
+
+
+def shifted_landmark(shift, t0, t1, rng=None):
+    """Detections whose G centroid is moved by shift px (or, with rng, to a random point of the
+    image: a distractor) for frames delivered in [t0, t1)."""
+    def fn(t, payload):
+        if not t0 <= t < t1:
+            return payload
+        uv = payload[1].copy()
+        uv[1] = rng.uniform((0.0, 0.0), (1280.0, 720.0)) if rng is not None else uv[1] + shift
+        return (payload[0], uv)
+    return fn
+
+
+def test_a_spurious_landmark_is_refused_and_a_burst_of_them_stops_the_output():
+    # Given G's centroid on a distractor (a random point of the image) from 10 to 13 s
+    rng = np.random.default_rng(SEED)
+    flown = fly(Session(settings()), with_detections(events(), shifted_landmark(None, 10.0, 13.0, rng)))
+    assert_safe(flown)
+    reasons = ("no_consistent_solution", "gated", "ambiguous_solution")
+    refused = sum(len(fixes(flown, r, 10, 13)) for r in reasons)
+    assert refused >= 29 and not fixes(flown, "accepted", 10.0, 12.95)
+    # five refused in a row: the output stops and says so; it starts again on good fixes
+    (stop,) = flown.said("companion: vision output stopped: rejected_streak")
+    assert 10.0 < stop < 11.0
+    assert [t for t in flown.said("companion: vision output started") if t > 13.0]
+
+
+def test_a_landmark_a_few_pixels_off_is_gated_or_harmless():
+    # Given G 3 px off for 3 s (6 sigma of the 0.5 px detections: the subtle case, some of it
+    # passes the gate): whatever is accepted must not make a wrong position
+    off = shifted_landmark(np.array([3.0, 0.0]), 10.0, 13.0)
+    flown = fly(Session(settings()), with_detections(events(), off))
+    assert_safe(flown)
+    assert fixes(flown, "gated", 10.0, 13.0)
+
+
+def test_a_single_spurious_frame_is_refused_without_stopping_the_output():
+    rng = np.random.default_rng(SEED)
+    flown = fly(Session(settings()), with_detections(events(), shifted_landmark(None, 10.0, 10.1, rng)))
+    assert_safe(flown)
+    assert not fixes(flown, "accepted", 9.99, 10.05)
+    assert not flown.said("companion: vision output stopped")
+
+
+def occluded(t0, t1, which=(1,)):
+    """Detections with the landmarks `which` (0 R, 1 G, 2 B) not found (null) in [t0, t1)."""
+    def fn(t, payload):
+        if not t0 <= t < t1:
+            return payload
+        return (payload[0], [None if k in which else payload[1][k].tolist() for k in range(3)])
+    return fn
+
+
+def test_one_landmark_occluded_gives_no_fix_and_no_wrong_position():
+    # Given G not found (a null entry) from 10 to 13 s
+    flown = fly(Session(settings()), with_detections(events(), occluded(10.0, 13.0)))
+    assert_safe(flown)
+    assert flown.session.counters["fix_landmark_missing"] == 30
+    assert not fixes(flown, "accepted", 10.0, 12.95)
+    assert [t for t in flown.said("companion: vision output started") if t > 13.0] or not flown.said(
+        "companion: vision output stopped")
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: a frame that gives no fix (landmark_missing, and "
+                   "likewise out_of_frame, too_small, bad_image, stale) counts in the rejected streak, "
+                   "so 0.5 s of occlusion stops the output (rejected_streak) where no frames at all "
+                   "coast for coast_limit_s; see docs/reliability.md")
+@pytest.mark.parametrize("which", [(1,), (0, 1, 2)], ids=["one_landmark", "all_landmarks"])
+def test_frames_without_a_fix_coast_like_no_frames(which):
+    # an occlusion shorter than coast_limit_s is a coast: the output goes on through it
+    flown = fly(Session(settings()), with_detections(events(), occluded(10.0, 13.0, which)))
+    assert not flown.said("companion: vision output stopped")
+    assert flown.sent_between(10.0, 13.0) > 0.9 * 30 * 3.0
+
+
+@functools.cache
+def lost_near_touchdown():
+    """The last 30 s of the approach (62 to 92 s; 25 m to 2 m above the touchdown point, the
+    GNSS lost at 66 s, SCALED_PRESSURE at 10 Hz), the camera losing every landmark at 82 s, 13 m
+    above the touchdown point (flown once for the tests that read it)."""
+    evs = [e for e in events(92.0, gnss_lost_s=66.0, baro_hz=10) if e[0] >= 62.0]
+    return fly(Session(settings()), with_detections(evs, lambda t, p: None if t >= 82.0 else p))
+
+
+def test_all_landmarks_lost_near_touchdown_the_filter_coasts_then_stops_and_says_so():
+    flown = lost_near_touchdown()
+    assert_safe(flown)  # the coast included: the last seconds before touchdown are the ones that matter
+    (stop,) = flown.said("companion: vision output stopped: coast_limit")
+    assert 82.0 + COAST_LIMIT_S - 0.2 < stop < 82.0 + COAST_LIMIT_S + 0.1
+    assert flown.sent_between(82.0, stop) > 0.9 * 30 * (stop - 82.0)
+    assert not flown.sent_between(stop + 0.05, 99.0)
+    assert flown.session.phases.phase.value == "fusing"  # losing the landmarks does not end the landing
+    assert flown.session.status()["baro"]["aiding"]  # the barometer holds the height from there
+
+
+def test_the_stop_below_decision_height_is_said_in_full():
+    # longer than a STATUSTEXT's 50 characters: sent in MAVLink 2 chunks (id, chunk_seq)
+    flown = lost_near_touchdown()
+    (text,) = [text for _, text in flown.texts if text.startswith("companion: vision output stopped")]
+    assert "below decision height" in text and "without vision" in text, text
+
+
+# -- the IMU ------------------------------------------------------------------------------------
+
+
+@functools.cache
+def imu_stopped():
+    """No IMU message from 10 to 13 s (everything else goes on)."""
+    return fly(Session(settings()), with_imu(events(), lambda t, m: None if 10.0 <= t < 13.0 else m))
+
+
+def test_imu_messages_stop_it_is_said_and_nothing_is_sent_until_they_return():
+    flown = imu_stopped()
+    assert_safe(flown)
+    # our once-a-second tick sees it (IMU_STALE_NS, 0.5 s, after the last message): said once
+    (said,) = flown.said("companion: IMU messages stopped")
+    assert 10.5 < said <= 11.0 + 1e-9
+    assert flown.said("companion: vision output stopped: imu_stopped") == [said]
+    assert flown.session.counters["imu_stopped"] == 1 and flown.session.counters["imu_imu_gap"] == 1
+    assert flown.sent_between(10.0, 13.0) == 0  # the output is driven by the IMU: nothing to coast on
+
+
+def test_after_imu_messages_return_the_filter_recovers():
+    # over the gap the SINS coasts on its last velocity and attitude; the filter grows P by what
+    # that misses (the turn and acceleration of 3 s of turbulence), so the fixes are taken again
+    flown = imu_stopped()
+    assert len(fixes(flown, "accepted", 13.5, 20.0)) > 40
+    assert [t for t in flown.said("companion: vision output started") if 13.0 < t < 15.0]
+
+
+def test_imu_nan_samples_are_refused_counted_and_survived():
+    # Given one HIGHRES_IMU in ten with a NaN from 10 to 12 s, and every one from 14 to 14.3 s
+    count = iter(range(10**9))
+
+    def nan(t, msg):
+        k = next(count)
+        if (10.0 <= t < 12.0 and k % 10 == 0) or 14.0 <= t < 14.3:
+            msg.xacc = math.nan
+        return msg
+
+    flown = fly(Session(settings()), with_imu(events(), nan))
+    assert_safe(flown)
+    c = flown.session.counters
+    assert c["imu_non_finite"] == 40 + 60
+    assert c["imu_imu_gap"] == 1  # the 0.3 s run of them is a gap, coasted over
+    assert flown.sent_between(15.0, 20.0) > 0.9 * 30 * 5.0  # and the output goes on after it
+
+
+def test_imu_huge_values_are_refused_and_counted():
+    # Given one HIGHRES_IMU in ten with a gyro at 1e6 rad/s from 10 to 12 s (beyond the
+    # sensor's full scale: refused, the next sample integrates over the interval)
+    count = iter(range(10**9))
+
+    def huge(t, msg):
+        if 10.0 <= t < 12.0 and next(count) % 10 == 0:
+            msg.xgyro = 1e6
+        return msg
+
+    flown = fly(Session(settings()), with_imu(events(), huge))
+    assert_safe(flown)
+    assert flown.session.counters["imu_out_of_range"] == 40
+    assert not flown.said("companion: vision output stopped")
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: a refused IMU sample (out_of_range) still triggers "
+                   "an output instant, so while samples are refused the SINS state frozen at the last good "
+                   "one is sent again and again, 30 times a second with the same usec; see "
+                   "docs/reliability.md")
+def test_a_run_of_out_of_range_imu_samples_sends_nothing_stale():
+    # Given 1 s of samples with a 3e38 m/s^2 accelerometer (a stuck sensor word)
+    def stuck(t, msg):
+        if 14.0 <= t < 15.0:
+            msg.zacc = 3e38
+        return msg
+
+    flown = fly(Session(settings()), with_imu(events(), stuck))
+    assert flown.session.counters["imu_out_of_range"] == 200
+    assert not flown.stale(), flown.stale()[:5]
+
+
+@functools.cache
+def rebooted():
+    """The autopilot's clock going back to zero at 10 s (a reboot), its GNSS still there."""
+    return fly(Session(settings()), events(gnss_lost_s=99.0, reboot_at_s=10.0), clock_after(10.0, -BOOT_US))
+
+
+def test_an_autopilot_reboot_resets_the_filter_and_bumps_the_reset_counter():
+    flown = rebooted()
+    sess = flown.session
+    assert sess.counters["resets"] == 1 and sess.reset_counter == 1
+    (reset,) = flown.said("companion: filter reset")
+    assert reset == pytest.approx(10.0, abs=0.01)
+    # the output before it carries reset_counter 0, every one after it 1 (the autopilot's EKF
+    # re-anchors on the next output instead of jumping)
+    counters = [(t, m.reset_counter) for t, m in flown.vpe]
+    assert {c for t, c in counters if t < 10.0} == {0} and {c for t, c in counters if t > 10.0} == {1}
+    assert [e for e in sess.events if e["event"] == "reset"][0]["reset_counter"] == 1
+
+
+def test_after_an_autopilot_reboot_nothing_wrong_or_stale_is_sent():
+    # the new boot's clock is a new clock: TIMESYNC restarts with the filter, and nothing goes
+    # out stamped through the old boot's offset (10 s, its uptime, in the past)
+    flown = rebooted()
+    assert_safe(flown)
+    assert flown.sent_between(10.0, 20.0) > 0  # and the output came back on the new boot
+
+
+def test_the_imu_clock_going_back_a_little_is_refused_and_nothing_wrong_is_sent():
+    # Given the autopilot's clock going back 0.5 s at 10 s (less than a reboot): the samples up
+    # to the old time are refused (time not increasing), the SINS misses that motion
+    flown = fly(Session(settings()), *clock_jump(events(), 10.0, -500_000))
+    assert_safe(flown)
+    assert flown.session.counters["imu_time_not_increasing"] == 100
+    assert flown.session.counters.get("resets", 0) == 0
+    assert flown.said("companion: vision output stopped")  # the fixes disagree with it: said and stopped
+
+
+def test_the_imu_clock_jumping_ahead_is_coasted_over_and_counted():
+    # Given the autopilot's clock jumping 2 s ahead at 10 s (no reboot): to the SINS a 2 s gap
+    flown = fly(Session(settings()), *clock_jump(events(), 10.0, 2_000_000))
+    assert flown.session.counters["imu_imu_gap"] == 1 and flown.session.counters.get("resets", 0) == 0
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: a forward jump of the autopilot's IMU clock is "
+                   "taken as an IMU gap: the SINS coasts motion that did not happen (the fixes, stamped on "
+                   "the same clock, then pull it back) and the output goes on stamped ahead by the jump "
+                   "through the old TIMESYNC offset: wrong positions for the autopilot (2 s: d2 ~350 for "
+                   "3 s; 30 s: from 10.07 s on); it must be seen as a clock jump (against our clock) and "
+                   "reset like a reboot, TIMESYNC included; see docs/reliability.md")
+@pytest.mark.parametrize("jump_s", [2.0, 30.0])
+def test_the_imu_clock_jumping_ahead_sends_nothing_wrong(jump_s):
+    jump_us = int(jump_s * 1e6)
+    flown = fly(Session(settings()), *clock_jump(events(), 10.0, jump_us))
+    assert_safe(flown)
+
+
+@functools.cache
+def frozen_clock():
+    """From 10 s on, every HIGHRES_IMU carries the same time_usec (a stuck clock: the messages
+    keep coming at 200 Hz, their time does not move). Returns the flight and the length of the
+    estimator's IMU history after each message."""
+    sess, first, lengths = Session(settings()), [], []
+
+    def freeze(t, msg):
+        if t >= 10.0:
+            first.append(msg.time_usec)
+            msg.time_usec = first[0]
+        return msg
+
+    on_bytes = sess.on_bytes
+
+    def watched(data, now_ns):
+        out = on_bytes(data, now_ns)
+        if sess.estimator is not None:
+            lengths.append(len(sess.estimator._history))  # the delayed-fusion horizon's samples
+        return out
+
+    sess.on_bytes = watched
+    return fly(sess, with_imu(events(), freeze)), lengths
+
+
+def test_a_frozen_imu_clock_is_refused_counted_and_sends_nothing():
+    flown, _ = frozen_clock()
+    assert not flown.wrong() and not flown.stale()
+    assert flown.session.counters["imu_time_not_increasing"] == 2000  # every sample from 10 s on
+    assert not flown.sent_between(10.01, 99.0)  # the output follows the IMU time: it stopped
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: the estimator appends every IMU sample to its "
+                   "delayed-fusion history before checking it, and prunes only at a covariance step; a "
+                   "clock that does not move makes none, so the history grows by 200 samples a second "
+                   "without bound (and each late fix scans it); see docs/reliability.md")
+def test_a_frozen_imu_clock_keeps_the_imu_history_bounded():
+    _, lengths = frozen_clock()
+    # the horizon (0.5 s) at 200 Hz is 100 samples; twice that is the bound
+    assert max(lengths) <= 200, max(lengths)
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: a frozen IMU clock stops the output without a word: "
+                   "the output instants follow the IMU time, and no STATUSTEXT says it stopped (the IMU "
+                   "messages still come, so 'IMU messages stopped' is not said either); see "
+                   "docs/reliability.md")
+def test_a_frozen_imu_clock_is_said():
+    flown, _ = frozen_clock()
+    assert [t for t in flown.said("companion: vision output stopped") if 10.0 <= t < 11.5], flown.texts
+
+
+# -- the link -----------------------------------------------------------------------------------
+
+
+def duplicated(evs, copies):
+    out = []
+    for e in evs:
+        out += [e] * copies
+    return out
+
+
+@functools.cache
+def twice():
+    """Every MAVLink message and every detections datagram delivered twice."""
+    evs = events()
+    return evs, fly(Session(settings()), duplicated(evs, 2))
+
+
+def test_duplicated_messages_are_refused_and_counted():
+    evs, flown = twice()
+    assert flown.vpe and not flown.wrong()
+    (aligned,) = flown.said("companion: SINS aligned")
+    imu = sum(1 for t, kind, p in evs if kind == "mavlink" and p.get_type() == "HIGHRES_IMU" and t >= aligned)
+    c = flown.session.counters
+    assert c["imu_time_not_increasing"] == imu  # from the alignment on, every copy refused, counted
+    assert c["fix_stale"] == c["fix_accepted"]  # the copy of a fused frame is older than it
+    late = flown.arrivals()[flown.arrivals() > 5.0]
+    assert abs((late.size - 1) / (late[-1] - late[0]) - 30.0) < 0.3  # the 30 Hz output, not 60
+    assert not flown.said("companion: vision output stopped")
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: the next output instant is floor(t * rate + 1) / "
+                   "rate; where t * rate falls just below a whole number (6.4 s * 30 = 191.99999999999997) "
+                   "it is t itself, so the copy of that IMU message (and the next sample, 5 ms on) send the "
+                   "output again: a VPE repeated with the same usec; see docs/reliability.md")
+def test_duplicated_imu_messages_never_repeat_an_output():
+    _, flown = twice()
+    assert not flown.stale(), flown.stale()[:5]
+
+
+@pytest.mark.xfail(strict=True, reason="service defect: a stale frame (a copy of one already fused) counts "
+                   "in the rejected streak; with ten copies of each frame the streak reaches 5 after every "
+                   "accepted fix and the output stops (rejected_streak) for as long as it lasts; see "
+                   "docs/reliability.md")
+def test_ten_copies_of_everything_do_not_stop_the_output():
+    flown = fly(Session(settings()), duplicated(events(12.0), 10))
+    assert_safe(flown)
+    assert not flown.said("companion: vision output stopped")
+
+
+def test_garbage_and_malformed_mavlink_are_counted_and_every_real_message_still_read():
+    # Given, around the real datagrams: random bytes; random bytes glued in front of a real
+    # datagram; copies of real IMU frames with a flipped payload byte (bad CRC), cut short, with
+    # a false start marker inside, and with a message id this dialect does not know
+    rng = np.random.default_rng(SEED)
+    ap = autopilot_packer()
+    evs, real_imu, bad = [], 0, 0
+    for k, (t, kind, payload) in enumerate(events()):
+        if kind != "mavlink":
+            evs.append((t, kind, payload))
+            continue
+        data = payload.pack(ap)
+        real_imu += payload.get_type() == "HIGHRES_IMU"
+        case = k % 7
+        if case == 0:  # random bytes, then the real datagram
+            noise = rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)
+            evs.append((t, "bytes", noise.tobytes()))
+            bad += 1
+        elif case == 1:  # random bytes glued in front of it, in the same datagram
+            data = rng.integers(0, 256, int(rng.integers(1, 40)), dtype=np.uint8).tobytes() + data
+        elif case == 2:  # a copy with a payload byte flipped: its CRC no longer matches
+            flipped = bytearray(data)
+            flipped[12] ^= 0x5A
+            evs.append((t, "bytes", bytes(flipped)))
+            bad += 1
+        elif case == 3:  # a copy cut short: the parser must resync on the real one after it
+            evs.append((t, "bytes", data[: int(rng.integers(1, len(data)))]))
+        elif case == 4:  # a false start announcing a 255-byte frame, in front of it
+            data = b"\xfd\xff" + data
+        elif case == 5:  # a copy with a message id this dialect does not know (11259375)
+            unknown = bytearray(data)
+            unknown[7:10] = (0xABCDEF).to_bytes(3, "little")
+            evs.append((t, "bytes", bytes(unknown)))
+        evs.append((t, "bytes", data))
+    # the link is a byte stream to the parser: a false start holds the frames after it until the
+    # length it announced has arrived (up to 280 bytes); these complete the last one
+    evs.append((t, "bytes", bytes(300)))
+    flown = fly(Session(settings()), evs)
+    assert_safe(flown)
+    c = flown.session.counters
+    assert c["rx_highres_imu"] == real_imu  # not one real IMU message lost to the garbage
+    assert c["bad_data"] >= bad and c["unknown_dropped"] > 0
+    assert c.get("imu_time_not_increasing", 0) == 0  # and none taken twice
+    late = flown.arrivals()[flown.arrivals() > 5.0]
+    assert abs((late.size - 1) / (late[-1] - late[0]) - 30.0) < 0.3
