@@ -22,6 +22,13 @@ that coast misses, an unknown rotation and acceleration of the vehicle's own dyn
 gap_accel_sd * T and position by gap_accel_sd * T^2 / 2, correlated as a constant unknown
 acceleration. Without it, a 0.2 s gap on a turbulent approach (0.5 deg of unseen rotation
 against a 0.1 deg attitude sigma) made the filter gate every later fix.
+
+While an external height aids the SINS's vertical channel (``sins.h_aid``: the barometer's loop,
+which corrects h and v_d outside the error model), the error model's free vertical channel is
+not what happens: after every covariance step the height and vertical-velocity errors are set to
+the loop's (``aided_h_sd``, ``aided_vd_sd``) and uncorrelated with the other states. Without it,
+3 s of barometer-held coast left P attributing the fixes' height innovations to the
+accelerometer bias when they came back, and every fix was gated 5 s later.
 """
 
 import bisect
@@ -49,7 +56,9 @@ class FilterConfig:
     NIS gate. max_fix_age (s): how far a fix's time may be from the IMU time to be applied there.
     fusion_horizon (s): how late a fix may arrive and still be fused at its own time (0: never).
     gap_rate_sd (rad/s), gap_accel_sd (m/s^2): the vehicle's unknown rotation rate and
-    acceleration over an IMU gap (one sigma; see the module docstring).
+    acceleration over an IMU gap (one sigma; see the module docstring). aided_h_sd (m),
+    aided_vd_sd (m/s): the vertical errors while an external height holds the SINS's vertical
+    channel (the strapdown's aided loop; see the module docstring).
     """
 
     imu_noise: eskf.ImuNoise
@@ -64,6 +73,8 @@ class FilterConfig:
     fusion_horizon: float = 0.5
     gap_rate_sd: float = math.radians(10.0)
     gap_accel_sd: float = 3.0
+    aided_h_sd: float = 2.0
+    aided_vd_sd: float = 0.5
 
     def __post_init__(self):
         for name in ("pos_sd", "vel_sd", "level_sd", "heading_sd", "covariance_interval"):
@@ -258,3 +269,13 @@ class Estimator:
                           noise.gyro_bias_tau, noise.accel_bias_tau)
         Phi, Qd = eskf.van_loan(F, self._Q, T)
         self.P = eskf.propagate(self.P, Phi, Qd)
+        if s.h_aid is not None:
+            self._vertical_from_aid()
+
+    def _vertical_from_aid(self):
+        """The vertical errors of the aided loop, uncorrelated (see the module docstring)."""
+        P = self.P
+        for i, sd in ((2, self.config.aided_h_sd), (5, self.config.aided_vd_sd)):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = sd * sd

@@ -337,3 +337,16 @@ def test_go_around_is_asked_once_when_vision_stops_below_decision_height():
     assert len(commands) == 1 and commands[0].target_system == 1
     text = "".join(m.text for m in msgs if m.get_type() == "STATUSTEXT" and m.id != 0)
     assert "vision output stopped: coast_limit" in text and "go-around requested" in text
+
+
+def test_after_a_barometer_held_coast_the_fixes_are_taken_again(rng):
+    # the camera drops out for 3 s with SCALED_PRESSURE at 10 Hz: the barometer's loop holds the
+    # vertical channel meanwhile (outside the error model); when the fixes come back they must be
+    # taken. Before the estimator set the vertical errors to the loop's while it ran, P blamed the
+    # fixes' height innovations on the accelerometer bias and every fix was gated 5 s later.
+    session = Session(settings())
+    sent, truth = fly(session, rng, duration_s=20.0, baro_hz=10,
+                      camera=lambda t, uv: None if 8.0 < t < 11.0 else uv)
+    assert session.counters.get("fix_gated", 0) == 0 and session.counters["fix_accepted"] >= 140
+    assert session.status()["output"]["blocked"] is None  # still sending at the end
+    assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
