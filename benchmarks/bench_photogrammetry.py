@@ -9,8 +9,10 @@ camera, mount and landmarks from ``companion/data``), then ``pose.process_frame`
 * tracking with Table 1 covariance (no pixel Jacobian);
 
 and the renderer itself (``Renderer.render``), plain and with the SITL camera stream's effects
-(1.5 DN read noise, 0.6 px blur). Prints median and p99 ms per frame and the load average
-(the machine is shared: run it a few times); asserts nothing.
+(1.5 DN read noise, 0.6 px blur). Prints median and p99 wall ms per frame, the median CPU
+ms of the thread (what the other processes on a shared machine do not add by taking the CPU
+away, though they still slow its caches) and the load average (run it a few times); asserts
+nothing.
 
 ``--study`` instead flies the 5 deg glide from 1000 m (``sitl.trajectory.landing_approach``,
 the paper's profile with its flare and turbulence attitudes) and prints, per range bin: the
@@ -88,28 +90,29 @@ def timing(n_frames):
     rng = np.random.default_rng(1)
     for name, eff in (("render", Effects()),
                       ("render, stream effects (noise, blur)", STREAM_EFFECTS)):
-        times = []
+        times, cpu = [], []
         gc.disable()
         for i in range(max(n_frames // 4, 20)):
             r_c, C_wc = poses[i % len(poses)]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             ren.render(r_c, C_wc, patches, eff, rng)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
         gc.enable()
         ms = np.array(times) * 1e3
-        rows.append((name, np.median(ms), np.percentile(ms, 99)))
+        rows.append((name, np.median(ms), np.percentile(ms, 99), np.median(cpu) * 1e3))
     for name, kw in (("acquisition (full frame, pixel cov)", dict(prior=False, cov="pixel")),
                      ("tracking (windows, pixel cov)", dict(prior=True, cov="pixel")),
                      ("tracking (windows, Table 1 cov)", dict(prior=True, cov="table1")),
                      ("detection only, full frame", dict(prior=False, cov=None)),
                      ("detection only, windows", dict(prior=True, cov=None))):
-        times = []
+        times, cpu = [], []
         gc.disable()
         for i in range(n_frames):
             img, r_b, C_wb = imgs[i % len(imgs)]
             prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
                 np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5)) if kw["prior"] else None
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             if kw["cov"] is None:
                 from companion.photogrammetry.landmarks import detect
                 pred = pose.predict(prior, cam, mount, lm) if prior else None
@@ -118,15 +121,16 @@ def timing(n_frames):
                 pose.process_frame(0.0, img, cam, mount, lm, prior,
                                          covariance=pose.CovarianceMode(kw["cov"]))
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
         gc.enable()
         ms = np.array(times) * 1e3
-        rows.append((name, np.median(ms), np.percentile(ms, 99)))
+        rows.append((name, np.median(ms), np.percentile(ms, 99), np.median(cpu) * 1e3))
     print(f"photogrammetry per 1280x720 frame, {n_frames} frames each, renders "
           f"{max(n_frames // 4, 20)} (ms); load average {load0:.2f} -> {os.getloadavg()[0]:.2f} "
-          f"on {os.cpu_count()} cores")
-    print(f"{'':40s} {'median':>8s} {'p99':>8s}")
-    for name, med, p99 in rows:
-        print(f"{name:40s} {med:8.2f} {p99:8.2f}")
+          f"on {os.cpu_count()} cores; OpenCV threads {cv2.getNumThreads()}")
+    print(f"{'':40s} {'median':>8s} {'p99':>8s} {'CPU median':>11s}")
+    for name, med, p99, cpu_med in rows:
+        print(f"{name:40s} {med:8.2f} {p99:8.2f} {cpu_med:11.2f}")
     print("targets: acquisition <= 15 ms, tracking <= 1 ms, render <= 15 ms")
 
 
@@ -284,7 +288,11 @@ def main():
     ap.add_argument("--jpeg", action="store_true", help="centroid and fix errors versus JPEG quality")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--step-s", type=float, default=0.5, help="study: seconds between frames")
+    ap.add_argument("--cv-threads", type=int, default=None,
+                    help="cv2.setNumThreads(N) first (default: OpenCV's own, one per core)")
     args = ap.parse_args()
+    if args.cv_threads is not None:
+        cv2.setNumThreads(args.cv_threads)
     if args.study:
         study(args.step_s)
     elif args.jpeg:

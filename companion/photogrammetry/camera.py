@@ -108,9 +108,9 @@ class Camera:
     def in_image(self, uv_px, margin_px=0.0):
         """True where the pixel (n, 2) lies inside the image by at least margin_px. -> (n,) bool."""
         uv = np.atleast_2d(uv_px)
-        with np.errstate(invalid="ignore"):
-            return ((uv[:, 0] >= margin_px - 0.5) & (uv[:, 0] <= self.width_px - 0.5 - margin_px)
-                    & (uv[:, 1] >= margin_px - 0.5) & (uv[:, 1] <= self.height_px - 0.5 - margin_px))
+        # NaN compares False (no warning): a point that does not project is not in the image
+        return ((uv[:, 0] >= margin_px - 0.5) & (uv[:, 0] <= self.width_px - 0.5 - margin_px)
+                & (uv[:, 1] >= margin_px - 0.5) & (uv[:, 1] <= self.height_px - 0.5 - margin_px))
 
 
 @dataclasses.dataclass(frozen=True, slots=True, eq=False)

@@ -334,9 +334,10 @@ class _Candidate:
     border: bool
 
 
-def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
+def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config, only=False):
     """Weighted centroid and moments of one component. box: (x, y, w, h) in the array's pixels;
-    origin: (x0, y0) of the array in the frame; full_shape: (H, W) of the frame.
+    origin: (x0, y0) of the array in the frame; full_shape: (H, W) of the frame; only: the
+    component is the array's only one and classes holds one colour (0 or 1).
 
     Weights are the covered fraction of each pixel, estimated by projecting its colour minus
     the local background onto (paint - background), which is exact for a linear mix
@@ -354,20 +355,28 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
     nh, nw = lab.shape
     sub = bgr[y0:y1, x0:x1].reshape(-1, 3).astype(np.float64)
     is_bg = lab == 0
-    mine = lab == label
-    own = mine & (np.bitwise_and(classes[y0:y1, x0:x1], bit) != 0)
-    ring = is_bg.copy()
-    ring[1:-1, 1:-1] = False
-    ri = np.flatnonzero(ring)
-    if ri.size == 0:
-        return None
-    B = _plane_design(nh, nw)
+    cls = classes[y0:y1, x0:x1]
+    if only:
+        own = cls.view(bool)  # one colour (0/1 classes), one component: every class pixel is its
+        mine = None
+    else:
+        mine = lab == label
+        own = mine & (np.bitwise_and(cls, bit) != 0)
+    B, border, ring_fit = _window_tables(nh, nw)
+    free = is_bg.ravel()[border]
     # background: a plane per channel fitted to the ring (the ground under a wide blob changes
     # colour along it; a single median would bias the centroid by the trend)
-    A, ring_bgr = B[ri], sub[ri]
-    solved, coef = cv2.solve(A.T @ A, A.T @ ring_bgr, flags=cv2.DECOMP_LU)
-    if not solved:  # the ring's free pixels on one line: least squares (minimum norm)
-        coef = cv2.solve(A, ring_bgr, flags=cv2.DECOMP_SVD)[1]
+    if free.all():  # the usual case: the whole ring is ground, the fit is a fixed matrix
+        ri = border
+        coef = ring_fit @ sub[border]
+    else:
+        ri = border[free]  # the free pixels of the window's outer ring
+        if ri.size == 0:
+            return None
+        A, ring_bgr = B[ri], sub[ri]
+        solved, coef = cv2.solve(A.T @ A, A.T @ ring_bgr, flags=cv2.DECOMP_LU)
+        if not solved:  # the ring's free pixels on one line: least squares (minimum norm)
+            coef = cv2.solve(A, ring_bgr, flags=cv2.DECOMP_SVD)[1]
     resid = sub - B @ coef
     # paint - background: the median of the component's own pixels above the plane
     dirn = _median0(resid[own.ravel()])
@@ -379,7 +388,8 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
         return None
     cov = resid @ (proj / nn)
     gate = cv2.dilate(own.view(np.uint8), _KERNEL_GATE)
-    gate &= (is_bg | mine).view(np.uint8)
+    if mine is not None:  # keep other components' pixels out (with one, every pixel is its or free)
+        gate &= (is_bg | mine).view(np.uint8)
     wgt = cov.reshape(nh, nw) * gate
     m = cv2.moments(wgt)
     W = m["m00"]
@@ -408,16 +418,24 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config):
 
 
 @functools.lru_cache(maxsize=256)
-def _plane_design(nh, nw):
-    """Design matrix (nh * nw, 3) of a plane over an nh x nw window, coordinates centred on it
-    (read-only; windows of a tracked blob keep their size from frame to frame)."""
+def _window_tables(nh, nw):
+    """For an nh x nw window (read-only; a tracked blob's window keeps its size from frame to
+    frame): the design matrix (nh * nw, 3) of a plane, coordinates centred on the window, the
+    flat indices of the window's outer ring of pixels, and the least-squares fit (3, n_ring)
+    of a plane to the whole ring, ``(A^T A)^-1 A^T``."""
     B = np.empty((nh, nw, 3))
     B[..., 0] = 1.0
     B[..., 1] = np.arange(nw) - 0.5 * (nw - 1)
     B[..., 2] = (np.arange(nh) - 0.5 * (nh - 1))[:, None]
     B = B.reshape(-1, 3)
-    B.setflags(write=False)
-    return B
+    ring = np.ones((nh, nw), bool)
+    ring[1:-1, 1:-1] = False
+    border = np.flatnonzero(ring)
+    A = B[border]
+    ring_fit = np.linalg.pinv(A)  # (A^T A)^-1 A^T; pinv also for a 1-row or 1-column window
+    for a in (B, border, ring_fit):
+        a.setflags(write=False)
+    return B, border, ring_fit
 
 
 def _components(bgr, classes, colors, origin, full_shape, config):
@@ -438,7 +456,9 @@ def _components(bgr, classes, colors, origin, full_shape, config):
     # a 1-px sliver of a far disc breaks into pieces along its length: bridge 1-px gaps by
     # labelling the dilated mask, and measure each group on its own (undilated) pixels
     grown = cv2.dilate(classes, _KERNEL3)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    # 16-bit labels when they cannot overflow: half the cost of 32-bit on a tracking window
+    ltype = cv2.CV_16U if grown.size < 65535 else cv2.CV_32S
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8, ltype=ltype)
     if n <= 1:
         return out, tiny
     # biggest first; the rest can only add ambiguity, which max_candidates caps
@@ -453,7 +473,7 @@ def _components(bgr, classes, colors, origin, full_shape, config):
             counts = [int(np.count_nonzero(sub_cls & (1 << k))) for k in range(len(colors))]
             idx = int(np.argmax(counts))
         cand = _measure(bgr, classes, labels, label, 1 << idx, (x, y, w, h), origin,
-                        full_shape, config)
+                        full_shape, config, only=n == 2 and len(colors) == 1)
         if cand is None:
             continue
         if cand.area < config.min_area_px or cand.axes[1] < config.min_minor_px:
@@ -476,15 +496,16 @@ def _classes(bgr, colors):
 def _choose_predicted(cands, k, prediction, config):
     """Candidates of landmark k inside its window and of the expected area (within area_ratio,
     widened by the prediction's own area span); nearest wins."""
-    uv0, half = prediction.uv_px[k], prediction.half_px[k]
+    (u0, v0), (hu, hv) = prediction.uv_px[k].tolist(), prediction.half_px[k].tolist()
     span = 1.0 if prediction.area_span is None else float(prediction.area_span[k])
     lo, hi = config.area_ratio[0] / span, config.area_ratio[1] * span
+    area = max(float(prediction.area_px[k]), 1e-9)
     good = []
     for c in cands:
-        d = np.abs(c.uv - uv0) / half
-        ratio = c.area / max(prediction.area_px[k], 1e-9)
-        if (d <= 1.0).all() and lo <= ratio <= hi:
-            good.append((float(np.hypot(*d)), c))
+        u, v = c.uv.tolist()
+        du, dv = abs(u - u0) / hu, abs(v - v0) / hv
+        if du <= 1.0 and dv <= 1.0 and lo <= c.area / area <= hi:
+            good.append((math.hypot(du, dv), c))
     if not good:
         return None, Reason.LANDMARK_MISSING
     good.sort(key=lambda g: g[0])

@@ -21,10 +21,11 @@ Solution
    ``ambiguous_solution``.
 2. **Perspective centroid**: the area centroid of a disc's image is not the image of its
    centre (see ``landmarks.disc_ellipse``). At the chosen pose the bias of each centroid is
-   computed in raw pixels (the ellipse sampled, distorted and area-weighted by the distortion's
-   Jacobian), subtracted from the measurement, and P3P solved again; the solution nearest the
-   first is kept. One pass suffices: the bias changes by far less than the pixel noise over the
-   pose change it causes.
+   computed in raw pixels (the ellipse integrated, distorted and area-weighted by the
+   distortion's Jacobian) and the pose moved by the linear step that removes it from the
+   measurement (the pose Jacobian below, :func:`camera_pose_jacobian`). One pass suffices: the
+   bias changes by far less than the pixel noise over the pose change it causes, and the step
+   is within 1 mm of re-solving P3P at 170 m.
 
 Covariance (:class:`CovarianceMode`), order (north, east, down m, roll, pitch, yaw rad):
 
@@ -180,8 +181,11 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
     c, M, _, ok = disc_ellipses(r_c, C_wc, P_w, diam)
     f = camera.f_px
     n = len(P_w)
-    uv = camera.px_from_normalised(np.where(ok[:, None], c, 0.0))
-    uv[~ok] = np.nan
+    if ok.all():
+        uv = camera.px_from_normalised(c)
+    else:
+        uv = camera.px_from_normalised(np.where(ok[:, None], c, 0.0))
+        uv[~ok] = np.nan
     half = np.ones((n, 2))
     area = np.zeros(n)
     span = np.ones(n)
@@ -232,31 +236,29 @@ _ZERO3 = np.zeros(3)
 
 def _angle(C_a, C_b):
     """Rotation angle (rad) between two DCMs."""
-    c = (np.trace(C_a @ C_b.T) - 1.0) / 2.0
+    c = (float(np.vdot(C_a, C_b)) - 1.0) / 2.0  # trace(C_a C_b^T) = sum of the products
     return math.acos(min(1.0, max(-1.0, c)))
 
 
 def _physical(r_c, C_wc, C_wb, P_w, limits):
-    r_c_c = (P_w - r_c) @ C_wc  # rows: C_cw (p - r_c)
-    if not (r_c_c[:, 2] > 0.0).all():
-        return False
-    nrm = _cross(P_w[1] - P_w[0], P_w[2] - P_w[0])
-    if nrm[2] > 0.0:
-        nrm = -nrm  # point up (negative down)
-    height = float(nrm @ (r_c - P_w[0])) / math.sqrt(float(nrm @ nrm))
+    # scalar code: it runs for each of P3P's up to four solutions
+    (rn, re, rd), C, P = r_c.tolist(), C_wc.tolist(), P_w.tolist()
+    for pn, pe, pd in P:  # landmarks in front: (C_cw (p - r_c))_z > 0
+        if not (pn - rn) * C[0][2] + (pe - re) * C[1][2] + (pd - rd) * C[2][2] > 0.0:
+            return False
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = P
+    u0, u1, u2 = b0 - a0, b1 - a1, b2 - a2
+    v0, v1, v2 = c0 - a0, c1 - a1, c2 - a2
+    n0, n1, n2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
+    if n2 > 0.0:
+        n0, n1, n2 = -n0, -n1, -n2  # point up (negative down)
+    height = (n0 * (rn - a0) + n1 * (re - a1) + n2 * (rd - a2)) / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     if not height > limits.min_height_m:
         return False
     roll = math.atan2(C_wb[2, 1], C_wb[2, 2])  # ZYX (frames.rpy_from_q), from the DCM
     pitch = -math.asin(min(1.0, max(-1.0, C_wb[2, 0])))
     return abs(math.degrees(roll)) <= limits.max_roll_deg and \
         abs(math.degrees(pitch)) <= limits.max_pitch_deg
-
-
-def _cross(a, b):
-    """a x b of two (3,) vectors (np.cross costs ~20 us a call)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _same(a, b, range_m, limits):
@@ -310,7 +312,7 @@ def centroid_biases_px(camera, r_cw_w, C_wc, positions_w, diameters_m):
     uv = uv.reshape(-1, 2)
     d = jac[:2 * n * k, 3:5].reshape(n * k, 2, 2)  # d uv / d (x, y): the translation columns
     w = (np.abs(d[:, 0, 0] * d[:, 1, 1] - d[:, 0, 1] * d[:, 1, 0]).reshape(n, k) * _DISC_W)
-    cen = np.einsum("nk,nkj->nj", w, uv[:n * k].reshape(n, k, 2)) / w.sum(1)[:, None]
+    cen = np.matmul(w[:, None, :], uv[:n * k].reshape(n, k, 2))[:, 0] / w.sum(1)[:, None]
     return cen - uv[n * k:]
 
 
@@ -323,9 +325,22 @@ def pixel_jacobian(camera, mount, r_cw_w, C_wc, P_w):
     (r_cw_w (3,) m, C_wc (3, 3)) that images the points P_w (3, 3) m exactly; None if the
     projection is singular there (see the module docstring).
 
-    With ``C_wc -> (I + [dtheta x]) C_wc`` and ``r_c -> r_c + dr``, a point's camera coordinates
-    change by ``-C_cw dr + C_cw [(p - r_c) x] dtheta``; the body shares dtheta and moves by
-    ``dr + [(C_wb r_cb_b) x] dtheta``; roll, pitch, yaw change by ``J_E^-1 dtheta``.
+    The body shares the camera's dtheta and moves by ``dr + [(C_wb r_cb_b) x] dtheta``; roll,
+    pitch, yaw change by ``J_E^-1 dtheta`` (:func:`camera_pose_jacobian` for dr, dtheta).
+    """
+    dpose = camera_pose_jacobian(camera, r_cw_w, C_wc, P_w)
+    return None if dpose is None else _body_state_jacobian(mount, C_wc) @ dpose
+
+
+def camera_pose_jacobian(camera, r_cw_w, C_wc, P_w):
+    """d (dr, dtheta) / d uv (6, 6): the camera pose's change (position m, and the rotation
+    ``C_wc -> (I + [dtheta x]) C_wc``, rad, both in the map frame) per raw pixel of the three
+    centroids, at a pose that images P_w (3, 3) m exactly; None if the projection is singular.
+
+    With that perturbation a point's camera coordinates change by
+    ``-C_cw dr + C_cw [(p - r_c) x] dtheta``; through the projection's Jacobian (OpenCV's,
+    distortion included) that is ``d uv = A (dr, dtheta)``, and P3P's solution moves by
+    ``A^-1 d uv`` (implicit function theorem: three points, six equations, six unknowns).
     """
     d_w = P_w - r_cw_w
     C_cw = C_wc.T
@@ -335,14 +350,18 @@ def pixel_jacobian(camera, mount, r_cw_w, C_wc, P_w):
     S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -d_w[:, 2], d_w[:, 1], -d_w[:, 0]
     S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = d_w[:, 2], -d_w[:, 1], d_w[:, 0]
     A = np.concatenate([-GC, GC @ S], axis=2).reshape(6, 6)
-    try:
-        A_inv = np.linalg.inv(A)
-    except np.linalg.LinAlgError:
+    invertible, A_inv = cv2.invert(A, flags=cv2.DECOMP_LU)
+    if not invertible:
         return None
     # numerically singular: a 1-norm condition beyond 1e12 (the approach spans 1e3-3e5; on the
     # danger cylinder itself it is ~1e18) leaves no digits in the covariance
     if float(np.abs(A).sum(0).max()) * float(np.abs(A_inv).sum(0).max()) > _MAX_CONDITION:
         return None
+    return A_inv
+
+
+def _body_state_jacobian(mount, C_wc):
+    """d (r_b, roll, pitch, yaw) / d (dr, dtheta) (6, 6) of the camera pose's perturbation."""
     C_wb = C_wc @ mount.C_bc.T
     sp = min(1.0, max(-1.0, -float(C_wb[2, 0])))
     cp = math.sqrt(1.0 - sp * sp)
@@ -353,7 +372,7 @@ def pixel_jacobian(camera, mount, r_cw_w, C_wc, P_w):
     T[:3, 3:] = frames.skew(C_wb @ mount.r_cb_b)
     # the inverse of frames.theta_n_from_rpy_jacobian(pitch, yaw), written out
     T[3:, 3:] = [[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [sp * cy / cp, sp * sy / cp, 1.0]]
-    return T @ A_inv
+    return T
 
 
 def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
@@ -422,25 +441,23 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
     if any(not _same(best[0], c[0], rng, limits) for c in cands[1:]):
         return rejected(Reason.AMBIGUOUS_SOLUTION)
 
-    sol = best[0]
+    r_c, C_wc = best[0]
+    dpose = camera_pose_jacobian(camera, r_c, C_wc, P_w)
+    if dpose is None:
+        return rejected(Reason.NO_CONSISTENT_SOLUTION)
     if correct_centroids:
+        # one linear step: the pose of the centroids less their bias is A^-1 (-bias) away (the
+        # bias is < 1 px: the step is within 1 mm of a second P3P at 170 m, 3 % of the sigma
+        # of 0.1 px, and far closer beyond)
         diam = np.array([lm.diameter_m for lm in landmark_map.landmarks], dtype=float)
-        uv = uv_px - centroid_biases_px(camera, sol[0], sol[1], P_w, diam)
-        again = _p3p(camera.normalised_from_px(uv), P_w)
-        if again:
-            # the solution nearest the first: the correction moves it by far less than the
-            # distance to P3P's other branches
-            near = sol
-            sol = min(again, key=lambda s: float(np.linalg.norm(s[0] - near[0]))
-                      + rng * _angle(s[1], near[1]))
-    r_b, C_wb = body_pose_from_camera(sol[0], sol[1], mount)
-    rng = _range(sol[0], P_w)
+        step = dpose @ -centroid_biases_px(camera, r_c, C_wc, P_w, diam).reshape(-1)
+        r_c, C_wc = r_c + step[:3], cv2.Rodrigues(step[3:])[0] @ C_wc
+    r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
+    rng = _range(r_c, P_w)
     if covariance is CovarianceMode.TABLE1:
         cov = table1_cov(rng)
     else:
-        J = pixel_jacobian(camera, mount, sol[0], sol[1], P_w)
-        if J is None:
-            return rejected(Reason.NO_CONSISTENT_SOLUTION)
+        J = _body_state_jacobian(mount, C_wc) @ dpose
         cov = (J * sigma_px.reshape(-1) ** 2) @ J.T
     cov = 0.5 * (cov + cov.T)
     return PsFix(t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, n_phys, used)
