@@ -89,6 +89,17 @@ class LandmarkMap:
     """The three landmarks, in the order R, G, B (see :mod:`companion.config` for the file)."""
 
     landmarks: tuple
+    # built once (every frame asks for them several times); read-only
+    _positions_w: np.ndarray = dataclasses.field(init=False, repr=False)
+    _diameters_m: np.ndarray = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self):
+        P = np.array([lm.position_w for lm in self.landmarks], dtype=float).reshape(-1, 3)
+        D = np.array([lm.diameter_m for lm in self.landmarks], dtype=float)
+        P.setflags(write=False)
+        D.setflags(write=False)
+        object.__setattr__(self, "_positions_w", P)
+        object.__setattr__(self, "_diameters_m", D)
 
     @property
     def names(self):
@@ -96,8 +107,13 @@ class LandmarkMap:
 
     @property
     def positions_w(self):
-        """(3, 3) m, one row per landmark, map frame."""
-        return np.array([lm.position_w for lm in self.landmarks], dtype=float)
+        """(3, 3) m, one row per landmark, map frame (read-only)."""
+        return self._positions_w
+
+    @property
+    def diameters_m(self):
+        """(3,) m, one per landmark (read-only)."""
+        return self._diameters_m
 
     @property
     def circumcircle(self):
@@ -362,15 +378,15 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config, 
     else:
         mine = lab == label
         own = mine & (np.bitwise_and(cls, bit) != 0)
-    B, border, ring_fit = _window_tables(nh, nw)
-    free = is_bg.ravel()[border]
+    B, ring_idx, ring_fit = _window_tables(nh, nw)
+    free = is_bg.ravel()[ring_idx]
     # background: a plane per channel fitted to the ring (the ground under a wide blob changes
     # colour along it; a single median would bias the centroid by the trend)
     if free.all():  # the usual case: the whole ring is ground, the fit is a fixed matrix
-        ri = border
-        coef = ring_fit @ sub[border]
+        ri = ring_idx
+        coef = ring_fit @ sub[ring_idx]
     else:
-        ri = border[free]  # the free pixels of the window's outer ring
+        ri = ring_idx[free]  # the free pixels of the window's outer ring
         if ri.size == 0:
             return None
         A, ring_bgr = B[ri], sub[ri]

@@ -177,8 +177,7 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
     """
     r_c, C_wc = camera_pose_from_body(prior.r_bw_w, prior.C_wb, mount)
     P_w = landmark_map.positions_w
-    diam = [lm.diameter_m for lm in landmark_map.landmarks]
-    c, M, _, ok = disc_ellipses(r_c, C_wc, P_w, diam)
+    c, M, _, ok = disc_ellipses(r_c, C_wc, P_w, landmark_map.diameters_m)
     f = camera.f_px
     n = len(P_w)
     if ok.all():
@@ -207,7 +206,9 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
         s_ln = (prior.sigma_pos * math.sqrt(1.0 / (height * height) + 9.0 / (depth * depth))
                 if height > 0.0 else math.inf)
         span[k] = math.exp(min(n_sigma * s_ln, 50.0))
-    inside = camera.in_image(uv, margin_px=0.0) & ok
+    W, H = camera.width_px - 0.5, camera.height_px - 0.5  # the image's outer pixel edges
+    inside = np.array([bool(good) and -0.5 <= u <= W and -0.5 <= v <= H
+                       for (u, v), good in zip(uv.tolist(), ok.tolist(), strict=True)])
     return Prediction(uv, half, area, inside, span)
 
 
@@ -449,8 +450,7 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
         # one linear step: the pose of the centroids less their bias is A^-1 (-bias) away (the
         # bias is < 1 px: the step is within 1 mm of a second P3P at 170 m, 3 % of the sigma
         # of 0.1 px, and far closer beyond)
-        diam = np.array([lm.diameter_m for lm in landmark_map.landmarks], dtype=float)
-        step = dpose @ -centroid_biases_px(camera, r_c, C_wc, P_w, diam).reshape(-1)
+        step = dpose @ -centroid_biases_px(camera, r_c, C_wc, P_w, landmark_map.diameters_m).reshape(-1)
         r_c, C_wc = r_c + step[:3], cv2.Rodrigues(step[3:])[0] @ C_wc
     r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
     rng = _range(r_c, P_w)
