@@ -214,9 +214,9 @@ class Prediction:
 
     uv_px (3, 2) predicted centroids, raw pixels; half_px (3, 2) search half-widths (u, v);
     area_px (3,) expected blob areas; in_frame (3,) bool: the predicted blob lies inside the
-    image; area_span (3,) or None: the factor by which the prior's position sigma can move the
-    area either way (its n-sigma: ``area_px / span`` to ``area_px * span``; None: 1). Rows in
-    the map's order.
+    image (a window that reaches into the image is searched all the same); area_span (3,) or
+    None: the factor by which the prior's position sigma can move the area either way (its
+    n-sigma: ``area_px / span`` to ``area_px * span``; None: 1). Rows in the map's order.
     """
 
     uv_px: np.ndarray
@@ -603,9 +603,11 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
     tiny = [0] * 3
     if windowed:
         for k in range(3):
-            if not prediction.in_frame[k]:
-                continue
-            (u, v), (hu, hv) = prediction.uv_px[k], prediction.half_px[k]
+            # a window that reaches into the frame is searched even when its centre is outside:
+            # an uncertain prior (a drifting height near the ground) can put it there
+            (u, v), (hu, hv) = prediction.uv_px[k].tolist(), prediction.half_px[k].tolist()
+            if not (math.isfinite(u) and math.isfinite(v)):
+                continue  # the disc does not image (behind the camera)
             x0, x1 = max(int(u - hu), 0), min(int(u + hu) + 2, W)
             y0, y1 = max(int(v - hv), 0), min(int(v + hv) + 2, H)
             if x1 - x0 < 3 or y1 - y0 < 3:
@@ -621,14 +623,16 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
     picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
     if prediction is not None:
         for k in range(3):
-            if not prediction.in_frame[k]:
-                reasons[k] = Reason.OUT_OF_FRAME
+            if not np.isfinite(prediction.uv_px[k]).all():
+                reasons[k] = Reason.OUT_OF_FRAME  # behind the camera
                 continue
             picks[k], reasons[k] = _choose_predicted(cands[k], k, prediction, config)
-            if picks[k] is None and reasons[k] is Reason.LANDMARK_MISSING and (
-                    tiny[k] or prediction.area_px[k] * (1.0 if prediction.area_span is None
-                                                        else prediction.area_span[k])
-                    < config.min_area_px):
+            if picks[k] is not None or reasons[k] is not Reason.LANDMARK_MISSING:
+                continue
+            if not prediction.in_frame[k]:
+                reasons[k] = Reason.OUT_OF_FRAME  # predicted outside and not found inside
+            elif tiny[k] or prediction.area_px[k] * (
+                    1.0 if prediction.area_span is None else prediction.area_span[k]) < config.min_area_px:
                 reasons[k] = Reason.TOO_SMALL
     else:
         picks, reasons = _choose_unpredicted(cands, landmark_map, config)

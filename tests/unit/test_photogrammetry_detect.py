@@ -131,6 +131,14 @@ def test_out_of_frame(renderer):
     assert detect(img, CAM, MAP).reason is Reason.LANDMARK_MISSING
     prior = pose.Prior(r_b, C_wb, sigma_pos=3.0, sigma_att=math.radians(0.3))
     assert pose.process_frame(0.0, img, CAM, MOUNT, MAP, prior).reason is Reason.OUT_OF_FRAME
+    # yawed 11 deg, G is in the frame; a prior 3 deg off (sigma 1.5 deg) predicts it just
+    # outside (u 1282 px), but its window reaches in and it is found there
+    r_b, C_wb = body(150.0, (0.0, -3.0, -11.0))
+    off = pose.Prior(r_b, frames.C_nb_from_euler(0.0, math.radians(-3.0), math.radians(-14.0)),
+                     sigma_pos=3.0, sigma_att=math.radians(1.5))
+    assert not pose.predict(off, CAM, MOUNT, MAP).in_frame[1]
+    fix = pose.process_frame(0.0, frame(renderer, r_b, C_wb), CAM, MOUNT, MAP, off)
+    assert fix.reason is Reason.ACCEPTED and np.abs(fix.r_bw_w - r_b).max() < 0.5
 
 
 def test_too_small(renderer):
