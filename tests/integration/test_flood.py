@@ -42,7 +42,7 @@ FRAMES_AT_S = 5.0  # their capture time on the approach (the daemon is aligned b
 FLOOD_AT_S = 6.0  # the flood starts once the daemon is fusing and sending, not before this
 AFTER_S = 4.0  # normal traffic after the burst: the daemon must be back to normal
 BIG = 5  # 60 kB detections datagrams
-RSS_GROWTH_KB = 10_000  # see test_memory_stays_bounded
+RSS_GROWTH_KB = 5_000  # see test_memory_stays_bounded
 
 
 def udp_queued(port):
@@ -196,9 +196,10 @@ def test_duplicates_and_oversized_datagrams_are_refused_and_counted(flood):
 
 def test_memory_stays_bounded(flood):
     # every queue of the daemon is bounded (docs/reliability.md): ~10x the traffic for 6 s and a
-    # burst leave its resident set where it was. 10 MB is the slack for the allocator's arenas
-    # and the counters' new keys; an unbounded queue of the flood (~60k datagrams of 60-200 bytes
-    # with their Python objects, or 200 frames of 2.7 MB) would be tens to hundreds of MB
+    # burst leave its resident set where it was (+1.3 MB measured: the allocator's arenas, the
+    # counters' new keys; the soak's criterion is 5 MB). An unbounded queue of the flood (~60k
+    # datagrams of 60-200 bytes with their Python objects, or 200 frames of 2.7 MB) would be tens
+    # to hundreds of MB
     growth = flood["rss_after_kb"] - flood["rss_before_kb"]
     c = flood["counters"]
     print(f"flood figures: VmRSS {flood['rss_before_kb']} kB before, {flood['rss_flood_kb']} kB after the "
