@@ -83,6 +83,11 @@ MAV_MODE_FLAG_SAFETY_ARMED = 0x80
 MAV_CMD_DO_GO_AROUND = 191
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
 CLOCK_JUMP_US = 1_000_000
+# the outcomes that say the camera and the filter disagree: a streak of them stops the output. A
+# frame without a fix (landmarks out of view near touchdown, too small far out, a late frame) says
+# nothing of the filter: the coast limit covers it.
+DISAGREEING = frozenset({Reason.GATED, Reason.NO_CONSISTENT_SOLUTION, Reason.AMBIGUOUS_SOLUTION,
+                         Reason.NUMERICAL_FAULT})
 CAMERA_ALIGN_DT_S = (0.5, 2.0)  # two unique fixes this far apart start the SINS from the camera
 FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
@@ -108,7 +113,8 @@ class ServiceSettings:
     "HIGHRES_IMU" or "RAW_IMU"; imu_rate_hz, output_rate_hz; output_frame: "ekf_origin" or "touchdown";
     detection_sigma_px: centroid one-sigma; pos_sd_limit_m: largest position sigma we send;
     pos_sd_floor_m: added (in quadrature) to the sent position sigma for unmodelled errors;
-    min_fixes: accepted fixes before the first output; max_rejected_streak; coast_limit_s;
+    min_fixes: accepted fixes before the first output; max_rejected_streak (of fixes the filter or
+    P3P's prior check refused: DISAGREEING); coast_limit_s;
     realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
     baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel; output_mode: "fused" or
     "camera"; decision_height_m: below it (above the touchdown point), a stop of the output is
@@ -521,7 +527,9 @@ class Session:
                           "t_s": None if self._last_align_t == -math.inf else self._last_align_t},
             "imu": {"message": self._imu_kind, "rate_hz": self.imu_rate_hz, "samples": self._imu_used,
                     "requested_hz": self.settings.imu_rate_hz},
-            "timesync": {"converged": ts.converged, "offset_ns": ts.offset_ns, "last_rtt_ns": ts.last_rtt_ns,
+            "timesync": {"converged": ts.converged, "offset_ns": ts.offset_ns,
+                         "skew_ppm": None if ts.skew is None else ts.skew * 1e6,
+                         "last_rtt_ns": ts.last_rtt_ns,
                          "resets": ts.resets, "refused_rtt": ts.refused_rtt},
             "fixes": fixes,
             "camera": {"detections": sum(fixes.values()), "accepted": fixes.get("accepted", 0)},
@@ -862,7 +870,7 @@ class Session:
         if reason is Reason.ACCEPTED:
             self._accepted += 1
             self._rejected_streak = 0
-        else:
+        elif reason in DISAGREEING:
             self._rejected_streak += 1
         return self._update_phase()
 

@@ -6,10 +6,14 @@ reply carries ``tc1 = the responder's time`` and ``ts1`` mirrored. For a reply t
 sent at ``ts1`` and received at ``now``: ``rtt = now - ts1`` and, the path taken as symmetric,
 ``offset = tc1 - (ts1 + now) / 2`` (remote minus local), as PX4's Timesync does.
 
-Filtering: replies with rtt above ``max_rtt_ns`` are refused; the estimate is the median of the
-last ``window`` accepted offsets (robust to a delayed reply); it is converged after
-``min_samples``. ``jump_samples`` consecutive offsets further than ``jump_ns`` from the estimate
-mean the remote clock jumped (an autopilot reboot): the estimate restarts and ``resets`` counts it.
+Filtering: replies with rtt above ``max_rtt_ns`` are refused; the last ``window`` accepted
+(our time, offset) pairs are fitted with a line, offset = a + skew (t - t_ref), by Theil-Sen (the
+median of the pairwise slopes, then the median intercept): robust to a delayed reply, and right
+when the two clocks do not run at the same rate (a crystal's tens of ppm; a simulator run K
+times faster than the wall clock, skew K - 1, where a constant offset was seconds off within a
+minute). It is converged after ``min_samples``. ``jump_samples`` consecutive offsets further than
+``jump_ns`` from the fit mean the remote clock jumped (an autopilot reboot): the estimate
+restarts and ``resets`` counts it.
 """
 
 import collections
@@ -25,8 +29,10 @@ class TimeSync:
         self.min_samples = min_samples
         self.jump_ns = jump_ns
         self.jump_samples = jump_samples
-        self._offsets = collections.deque(maxlen=window)
+        self._samples = collections.deque(maxlen=window)  # (our time ns, offset ns)
+        self._fit = None  # (t_ref ns, offset at t_ref ns, skew)
         self._outliers = 0
+        self._t_last = None
         self.refused_rtt = 0
         self.resets = 0
         self.last_rtt_ns = None
@@ -47,34 +53,57 @@ class TimeSync:
             self.refused_rtt += 1
             return False
         self.last_rtt_ns = rtt
-        offset = tc1 - (ts1 + now_ns) // 2
-        if self.converged and abs(offset - self.offset_ns) > self.jump_ns:
+        t_mid = (ts1 + now_ns) // 2
+        offset = tc1 - t_mid
+        if self.converged and abs(offset - self._offset_at(t_mid)) > self.jump_ns:
             self._outliers += 1
             if self._outliers < self.jump_samples:
                 return False
-            self._offsets.clear()
+            self._samples.clear()
             self.resets += 1
         self._outliers = 0
-        self._offsets.append(offset)
+        self._samples.append((t_mid, offset))
+        self._fit = self._theil_sen()
+        self._t_last = t_mid
         return True
+
+    def _theil_sen(self):
+        pts = list(self._samples)
+        slopes = [(o2 - o1) / (t2 - t1) for i, (t1, o1) in enumerate(pts)
+                  for t2, o2 in pts[i + 1:] if t2 != t1]
+        skew = statistics.median(slopes) if slopes else 0.0
+        t_ref = pts[len(pts) // 2][0]
+        a = statistics.median(o - skew * (t - t_ref) for t, o in pts)
+        return t_ref, a, skew
+
+    def _offset_at(self, t_local_ns):
+        t_ref, a, skew = self._fit
+        return a + skew * (t_local_ns - t_ref)
 
     @property
     def converged(self):
-        return len(self._offsets) >= self.min_samples
+        return len(self._samples) >= self.min_samples
 
     @property
     def offset_ns(self):
-        """Remote minus local clock, ns (median of the window); None before the first sample."""
-        return int(statistics.median(self._offsets)) if self._offsets else None
+        """Remote minus local clock at the latest sample, ns; None before the first sample."""
+        return None if self._fit is None else int(round(self._offset_at(self._t_last)))
+
+    @property
+    def skew(self):
+        """The remote clock's rate minus ours, relative (1e-6 is 1 ppm); None before a sample."""
+        return None if self._fit is None else self._fit[2]
 
     def local_from_remote_us(self, t_remote_us):
         """Our clock (us) at the remote time t_remote_us; None until converged."""
         if not self.converged:
             return None
-        return t_remote_us - self.offset_ns // 1000
+        t_ref, a, skew = self._fit
+        # t_r = t_l + a + skew (t_l - t_ref), solved for t_l
+        return int(round((t_remote_us * 1000 - a + skew * t_ref) / (1.0 + skew) / 1000))
 
     def remote_from_local_us(self, t_local_us):
         """The remote clock (us) at our time t_local_us; None until converged."""
         if not self.converged:
             return None
-        return t_local_us + self.offset_ns // 1000
+        return int(round((t_local_us * 1000 + self._offset_at(t_local_us * 1000)) / 1000))

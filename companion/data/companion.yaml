@@ -55,7 +55,8 @@ output:
                            # survey errors and the correlated part of the fixes' errors, which the
                            # filter cannot see (ArduPilot floors at VISO_POS_M_NSE = 0.2 m anyway)
   min_fixes: 5             # accepted fixes before the first output
-  max_rejected_streak: 5   # no output after this many rejected fixes in a row
+  max_rejected_streak: 5   # no output after this many fixes in a row the filter (or P3P's prior check)
+                           # refused; frames without a fix (landmarks out of view) do not count
   coast_limit_s: 5.0       # no output this long after the last accepted fix
   decision_height_m: 30.0  # an output stop below this height above the touchdown point is said to
                            # be final: the landing continues without vision

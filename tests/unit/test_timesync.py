@@ -51,3 +51,22 @@ def test_a_remote_clock_jump_restarts_the_estimate():
 def test_bad_parameters():
     with pytest.raises(ValueError):
         TimeSync(window=3, min_samples=5)
+
+
+@pytest.mark.parametrize("rate", [1.0 + 50e-6, 2.0, 0.5])
+def test_a_remote_clock_at_another_rate_is_followed(rate):
+    # a crystal 50 ppm fast, and a simulator at 2x and 0.5x the wall clock: one request a second
+    # (5 a second for the first five, as the daemon does), 0.3 ms each way
+    ts = TimeSync()
+    remote_at = lambda t_local: OFFSET + int(rate * t_local)  # noqa: E731
+    t, step = 10**9, 2 * 10**8
+    for k in range(70):
+        tc1 = remote_at(t + 300_000)
+        assert ts.on_reply(tc1, t, t + 600_000)
+        t += step if k < 5 else 10**9
+    assert ts.converged and ts.resets == 0 and ts.skew == pytest.approx(rate - 1.0, abs=1e-9)
+    # our time of a remote instant 0.5 s after the last exchange: within 1 us (a constant offset
+    # would be (rate - 1) * 0.5 s off at best: 25 us at 50 ppm, 0.5 s at 2x)
+    t_local = t + 5 * 10**8
+    assert abs(ts.local_from_remote_us(remote_at(t_local) // 1000) - t_local // 1000) <= 1
+    assert abs(ts.remote_from_local_us(t_local // 1000) - remote_at(t_local) // 1000) <= 1
