@@ -61,6 +61,7 @@ from companion.session import Session
 
 log = logging.getLogger(__name__)
 SERIAL_TX_BUFFER = 65536  # bytes: ~0.7 s at 921600 baud; more means the link is not draining
+LINK_TX_BUFFER = 65536  # bytes waiting in a UDP or TCP transport (~10 s of our output): beyond, dropped
 FAST_TIMESYNC_HZ = 5.0  # TIMESYNC requests until it converges (and in check mode): within ~1 s
 FOLDER_POLL_S = 0.005  # how often a frames folder source checks the IMU time
 CAPTURE_POLL_S = 0.005  # how often a VideoCapture source's newest frame is taken
@@ -91,6 +92,10 @@ class _MavlinkLink(asyncio.DatagramProtocol):
 
     def write(self, data):
         if self.transport is not None and self.peer is not None:
+            # asyncio buffers what the kernel refuses, without a limit: bound it like the serial link
+            if self.transport.get_write_buffer_size() + len(data) > LINK_TX_BUFFER:
+                self.daemon.count("link_tx_dropped")
+                return
             self.transport.sendto(data, self.peer)
 
 
@@ -293,6 +298,9 @@ class Daemon:
                 self.recorder.packet_out(data, now_ns)
         for data in outputs:
             if self._tcp_writer is not None:
+                if self._tcp_writer.transport.get_write_buffer_size() + len(data) > LINK_TX_BUFFER:
+                    self.count("link_tx_dropped")  # a peer that stopped reading: drop, never grow
+                    continue
                 self._tcp_writer.write(data)
             elif self._serial is not None:
                 self._serial.write(data)

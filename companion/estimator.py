@@ -132,7 +132,7 @@ class Estimator:
 
     def on_imu(self, t, a, b, c, d, e, f):
         """One IMU sample (rates or increments, as configured). Returns its Reason."""
-        if self.config.fusion_horizon > 0.0:
+        if self.config.fusion_horizon > 0.0 and t > self.sins.t:  # others are refused, replayed or not
             self._history.append((t, a, b, c, d, e, f))
         return self._step(t, a, b, c, d, e, f)
 

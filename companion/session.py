@@ -82,12 +82,13 @@ MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 0x80
 MAV_CMD_DO_GO_AROUND = 191
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
-CLOCK_JUMP_US = 1_000_000
+CLOCK_JUMP_US = 1_000_000  # the IMU clock ahead of ours by more: a jump, reset like a reboot
+CLOCK_BACKSTEP_US = 50_000  # the IMU clock going back by more (10 samples): a clock fault, not a reorder
 # the outcomes that say the camera and the filter disagree: a streak of them stops the output. A
 # frame without a fix (landmarks out of view near touchdown, too small far out, a late frame) says
 # nothing of the filter: the coast limit covers it.
 DISAGREEING = frozenset({Reason.GATED, Reason.NO_CONSISTENT_SOLUTION, Reason.AMBIGUOUS_SOLUTION,
-                         Reason.NUMERICAL_FAULT})
+                         Reason.LANDMARK_AMBIGUOUS, Reason.NUMERICAL_FAULT})
 CAMERA_ALIGN_DT_S = (0.5, 2.0)  # two unique fixes this far apart start the SINS from the camera
 FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
@@ -625,7 +626,10 @@ class Session:
         return out + self._update_phase()
 
     def _on_command_ack(self, msg, now_ns):
-        self._count(f"ack_{msg.command}_{msg.result}")
+        # only the commands we send get a counter each: a flood of others is one counter, not
+        # one per (command, result) pair
+        known = msg.command in (mavlink_io.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_DO_GO_AROUND)
+        self._count(f"ack_{msg.command}_{msg.result}" if known else "ack_unsolicited")
         return []
 
     def _on_timesync(self, msg, now_ns):
@@ -687,11 +691,17 @@ class Session:
             self._count(f"imu_{sample.value}")
             return []
         out = []
-        if self._last_imu_us is not None and sample.time_usec < self._last_imu_us - CLOCK_JUMP_US:
+        if self._last_imu_us is not None and sample.time_usec < self._last_imu_us - CLOCK_BACKSTEP_US:
             out += self._reset("the autopilot's clock went back (reboot?)")
+        elif self._last_imu_us is not None and (sample.time_usec - self._last_imu_us) - (
+                now_ns - self._last_imu_ns) // 1000 > CLOCK_JUMP_US:
+            # ahead of our own clock by more than a second: not a gap (that takes as long on ours)
+            out += self._reset("the autopilot's clock jumped ahead")
+        if self._last_imu_us is None or sample.time_usec > self._last_imu_us:
+            # the stream lives while its time moves: a stuck clock is a stopped stream
+            self._last_imu_ns = now_ns
+            self._imu_stopped = False
         self._last_imu_us = sample.time_usec
-        self._last_imu_ns = now_ns
-        self._imu_stopped = False
         t = sample.time_usec * 1e-6
         idle = self.phases.phase.value == "idle"
         due = idle and t - self._last_align_t >= self.settings.realign_s
@@ -705,10 +715,12 @@ class Session:
                 self._count(f"imu_{reason.value}")
             while self._future and self._future[0][0] * 1e-6 <= t + self.estimator.config.max_fix_age:
                 out += self._fuse_detection(*self._future.popleft(), now_ns)
-            if t >= self._next_output_t and self.estimator is not None:
+            integrated = reason in (Reason.ACCEPTED, Reason.IMU_GAP)  # the SINS is at t
+            if integrated and t >= self._next_output_t and self.estimator is not None:
                 out += self._output_instant(now_ns)
                 rate = self.settings.output_rate_hz
-                self._next_output_t = (math.floor(t * rate) + 1) / rate
+                # 1e-6: t * rate just below a whole number (6.4 * 30) must not give t itself
+                self._next_output_t = (math.floor(t * rate + 1e-6) + 1) / rate
         self._imu_used += 1
         return out
 

@@ -220,10 +220,12 @@ class Recorder:
                 self._rotate(stream if stream != "tlog_in" else "tlog")
             except OSError as exc:
                 self._fail(f"{exc}")
-        for part in self._parts.values():
-            part.close()
-        if frames_csv is not None:
-            frames_csv.close()
+        for closing in [*self._parts.values(), frames_csv]:
+            try:
+                if closing is not None:
+                    closing.close()
+            except OSError as exc:  # the buffered rest on a full disk: already failed and counted
+                self._fail(f"{exc}")
 
     def _rotate(self, stream):
         part = self._parts[stream]
@@ -266,9 +268,9 @@ class _Part:
         self.size += len(data)
 
     def close(self):
-        if self.file is not None:
-            self.file.close()
-            self.file = None
+        file, self.file = self.file, None
+        if file is not None:
+            file.close()
 
 
 class Framer:

@@ -105,10 +105,6 @@ def test_navigation_and_vision_go_on_after_the_disk_is_full(disk_full):
     assert logged_counters(disk_full["log"]).get("handler_errors", 0) == 0
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: the recorder's writer thread closes its parts "
-                   "unguarded at stop; on a full disk the buffered rest fails again (EFBIG/ENOSPC), "
-                   "the OSError escapes the thread (a traceback in the journal) and the later parts "
-                   "(the tlog) are left unclosed; see docs/reliability.md")
 def test_a_full_disk_stops_cleanly(disk_full):
     # SIGTERM after the failure: the recorder's close must not raise out of its thread
     assert disk_full["rc"] == 0, disk_full["log"][-2000:]

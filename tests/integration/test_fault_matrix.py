@@ -353,10 +353,6 @@ def test_one_landmark_occluded_gives_no_fix_and_no_wrong_position():
         "companion: vision output stopped")
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: a frame that gives no fix (landmark_missing, and "
-                   "likewise out_of_frame, too_small, bad_image, stale) counts in the rejected streak, "
-                   "so 0.5 s of occlusion stops the output (rejected_streak) where no frames at all "
-                   "coast for coast_limit_s; see docs/reliability.md")
 @pytest.mark.parametrize("which", [(1,), (0, 1, 2)], ids=["one_landmark", "all_landmarks"])
 def test_frames_without_a_fix_coast_like_no_frames(which):
     # an occlusion shorter than coast_limit_s is a coast: the output goes on through it
@@ -454,10 +450,6 @@ def test_imu_huge_values_are_refused_and_counted():
     assert not flown.said("companion: vision output stopped")
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: a refused IMU sample (out_of_range) still triggers "
-                   "an output instant, so while samples are refused the SINS state frozen at the last good "
-                   "one is sent again and again, 30 times a second with the same usec; see "
-                   "docs/reliability.md")
 def test_a_run_of_out_of_range_imu_samples_sends_nothing_stale():
     # Given 1 s of samples with a 3e38 m/s^2 accelerometer (a stuck sensor word)
     def stuck(t, msg):
@@ -516,12 +508,6 @@ def test_the_imu_clock_jumping_ahead_is_counted():
     assert c.get("imu_imu_gap", 0) + c.get("resets", 0) == 1  # coasted over as a gap, or reset
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: a forward jump of the autopilot's IMU clock is "
-                   "taken as an IMU gap: the SINS coasts motion that did not happen (the fixes, stamped on "
-                   "the same clock, then pull it back) and the output goes on stamped ahead by the jump "
-                   "through the old TIMESYNC offset: wrong positions for the autopilot (2 s: d2 ~350 for "
-                   "3 s; 30 s: from 10.07 s on); it must be seen as a clock jump (against our clock) and "
-                   "reset like a reboot, TIMESYNC included; see docs/reliability.md")
 @pytest.mark.parametrize("jump_s", [2.0, 30.0])
 def test_the_imu_clock_jumping_ahead_sends_nothing_wrong(jump_s):
     jump_us = int(jump_s * 1e6)
@@ -561,20 +547,12 @@ def test_a_frozen_imu_clock_is_refused_counted_and_sends_nothing():
     assert not flown.sent_between(10.01, 99.0)  # the output follows the IMU time: it stopped
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: the estimator appends every IMU sample to its "
-                   "delayed-fusion history before checking it, and prunes only at a covariance step; a "
-                   "clock that does not move makes none, so the history grows by 200 samples a second "
-                   "without bound (and each late fix scans it); see docs/reliability.md")
 def test_a_frozen_imu_clock_keeps_the_imu_history_bounded():
     _, lengths = frozen_clock()
     # the horizon (0.5 s) at 200 Hz is 100 samples; twice that is the bound
     assert max(lengths) <= 200, max(lengths)
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: a frozen IMU clock stops the output without a word: "
-                   "the output instants follow the IMU time, and no STATUSTEXT says it stopped (the IMU "
-                   "messages still come, so 'IMU messages stopped' is not said either); see "
-                   "docs/reliability.md")
 def test_a_frozen_imu_clock_is_said():
     flown, _ = frozen_clock()
     assert [t for t in flown.said("companion: vision output stopped") if 10.0 <= t < 11.5], flown.texts
@@ -610,19 +588,11 @@ def test_duplicated_messages_are_refused_and_counted():
     assert not flown.said("companion: vision output stopped")
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: the next output instant is floor(t * rate + 1) / "
-                   "rate; where t * rate falls just below a whole number (6.4 s * 30 = 191.99999999999997) "
-                   "it is t itself, so the copy of that IMU message (and the next sample, 5 ms on) send the "
-                   "output again: a VPE repeated with the same usec; see docs/reliability.md")
 def test_duplicated_imu_messages_never_repeat_an_output():
     _, flown = twice()
     assert not flown.stale(), flown.stale()[:5]
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: a stale frame (a copy of one already fused) counts "
-                   "in the rejected streak; with ten copies of each frame the streak reaches 5 after every "
-                   "accepted fix and the output stops (rejected_streak) for as long as it lasts; see "
-                   "docs/reliability.md")
 def test_ten_copies_of_everything_do_not_stop_the_output():
     flown = fly(Session(settings()), duplicated(events(12.0), 10))
     assert_safe(flown)

@@ -227,9 +227,6 @@ def test_no_wrong_position(flood):
     assert not [(a, t) for a, t, m in vpe if is_wrong(m, truth_ned(t)[0])]
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: a stale frame (here a duplicate of a fused one) "
-                   "counts in the rejected streak, so 5 duplicates stop the output (rejected_streak) "
-                   "though every original is accepted; see docs/reliability.md")
 def test_the_output_goes_on_through_a_flood_of_duplicates(flood):
     during = [a for a, _, _ in vpe_of(flood) if flood["flood_start"] < a < flood["flood_end"]]
     assert len(during) > 0.8 * 30 * FLOOD_S, len(during)
@@ -271,10 +268,6 @@ def test_the_recorders_queue_is_bounded_and_counts_what_it_drops(tmp_path, monke
     assert json.loads(lines[-1])["n"] == recording.QUEUE_RECORDS - 1  # the oldest kept, newest dropped
 
 
-@pytest.mark.xfail(strict=True, reason="service defect: every COMMAND_ACK makes a counter named after its "
-                   "command and result (ack_<command>_<result>), 16.7 million possible keys: a peer that "
-                   "acks what we never sent grows the counters (and every status reply and counters log "
-                   "line) without bound; see docs/reliability.md")
 def test_the_counters_stay_bounded_under_a_flood_of_acks():
     session, ap = Session(session_settings()), autopilot_packer()
     for command in range(5000):

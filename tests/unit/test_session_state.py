@@ -77,7 +77,7 @@ def test_baro_aiding_stops_when_the_pressure_stops(rng):
     for k in range(1, 301):  # 1.5 s of IMU alone
         t_us = BOOT_US + 2_000_000 + k * 5000
         session.on_bytes(ap.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1000, 0, 0, 20, 0x3F)
-                         .pack(ap), LOCAL_NS)
+                         .pack(ap), LOCAL_NS + (t_us - BOOT_US) * 1000)  # our clock moves with it
     assert session.estimator.sins.h_aid is None and session.counters["baro_stale"] == 1
     assert not session.status()["baro"]["aiding"]
     pressure(session, 990.0, 3.6)  # it comes back: aiding again, with the offset kept
@@ -94,7 +94,7 @@ def test_with_height_fixes_the_barometer_waits_for_them_to_end(rng):
     for k in range(1, 241):  # 1.2 s of IMU and barometer, no fixes
         t_us = BOOT_US + 3_000_000 + k * 5000
         session.on_bytes(ap.highres_imu_encode(t_us, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1000, 0, 0, 20, 0x3F)
-                         .pack(ap), LOCAL_NS)
+                         .pack(ap), LOCAL_NS + (t_us - BOOT_US) * 1000)  # our clock moves with it
         if k % 20 == 0:
             pressure(session, 995.0, 3.0 + k * 0.005)
     st = session.status()["baro"]
