@@ -64,6 +64,21 @@ def build_parser():
     land.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
     land.add_argument("--frame-rate-hz", type=positive_number, default=10.0, help="camera frames, Hz")
     land.set_defaults(handler=_cmd_landing)
+    soak = commands.add_parser(
+        "soak", help="approaches back to back against one companion run, with random faults",
+        description="One companion run serves approach after approach (images and detections "
+                    "alternating, 200 Hz IMU, 30 Hz camera), each with random faults of the matrix "
+                    "and now and then a SIGKILL of the daemon, restarted at once as systemd would. "
+                    "Prints the totals: approaches, faults, wrong positions (must be 0), restarts, "
+                    "the daemon's RSS after warm-up and at the end, its CPU. Exit 0 when no wrong "
+                    "position was sent and every approach flew.")
+    soak.add_argument("--minutes", type=positive_number, required=True,
+                      help="wall time; the approach under way at the end is finished")
+    soak.add_argument("--segment-s", type=positive_number, default=None, metavar="S",
+                      help="fly this long of each approach instead of all of it (short soaks, tests)")
+    soak.add_argument("--seed", type=int, default=1)
+    soak.add_argument("--json", default=None, metavar="OUT.json", help="write the totals as JSON")
+    soak.set_defaults(handler=_cmd_soak)
     for name, what in (("autopilot", "the emulated autopilot"), ("camera", "the emulated camera")):
         sub = commands.add_parser(name, help=f"{what} on its own (landing starts it)")
         sub.add_argument("--profile", choices=("paper", "fixed-wing"), default="fixed-wing")
@@ -275,6 +290,13 @@ def _cmd_camera(args):
         with open(args.report, "w", encoding="utf-8") as f:
             json.dump(report, f, indent=1)
     return EXIT_OK
+
+
+def _cmd_soak(args):
+    from sitl import soak
+
+    rc, _ = soak.run(args.minutes, json_out=args.json, seed=args.seed, duration_s=args.segment_s)
+    return rc
 
 
 def _cmd_reproduce(args):

@@ -117,7 +117,11 @@ def encode_frame(time_usec, image, encoding=JPEG, quality=90):
     """Header + payload (bytes) of one BGR8 frame (H, W, 3) uint8."""
     h, w = image.shape[:2]
     if encoding == JPEG:
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        # full-resolution colour (4:4:4): OpenCV's default 4:2:0 costs the centroids 0.4-1.1 px
+        # (docs/photogrammetry.md, the JPEG study), 4:4:4 0.09 px at quality 90
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality),
+                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
         if not ok:
             raise ValueError("image: JPEG encoding failed")
         payload = buf.tobytes()

@@ -12,6 +12,7 @@ Exit status: 0 when vision came, no wrong position was sent and the daemon stopp
 otherwise; 2 for bad arguments.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -144,6 +145,69 @@ class _Proc:
         return rc
 
 
+@dataclasses.dataclass(frozen=True)
+class Ports:
+    """The loopback ports: the daemon's MAVLink (UDP), detections (UDP) and camera frames (TCP)."""
+
+    mav: int
+    det: int
+    cam: int
+
+    @classmethod
+    def free(cls):
+        return cls(free_port(), free_port(), free_port(socket.SOCK_STREAM))
+
+
+def start_daemon(cfg, env, timeout_s=20.0):
+    """``companion run --config cfg`` as a _Proc, once it logs that it runs (or has exited)."""
+    daemon = _Proc([sys.executable, "-m", "companion", "run", "--config", str(cfg)], env)
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and not any("companion running" in line for line in daemon.lines):
+        if daemon.proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    return daemon
+
+
+def fly_children(folder, ports, *, vehicle, profile, scenario, seed, env, speed=1.0, imu="highres",
+                 gnss_lost_s=5.0, camera="detections", frame_rate_hz=10.0, encoding="jpeg", faults=(),
+                 start_s=0.0, duration_s=None, ap_port=None, during=None):
+    """Fly one approach (or segment): the emulated autopilot (to ap_port, default the daemon's)
+    and camera start, build their truth, and are released together on one simulated clock;
+    during() is called every 0.1 s while they fly. Returns (autopilot exit code, camera exit code,
+    autopilot report, camera report); a report is None when its process wrote none."""
+    work = pathlib.Path(tempfile.mkdtemp(prefix="approach-", dir=folder))
+    start_file = work / "start"
+    common = ["--profile", profile, "--scenario", scenario, "--seed", str(seed), "--speed", str(speed),
+              "--start-file", str(start_file), "--start-s", repr(float(start_s))]
+    if duration_s is not None:
+        common += ["--duration-s", repr(float(duration_s))]
+    for f in faults:
+        common += ["--fault", str(f)]
+    ap_report, cam_report = work / "autopilot.json", work / "camera.json"
+    if camera == "images":
+        cam_args = ["--images", f"127.0.0.1:{ports.cam}", "--frame-rate-hz", str(frame_rate_hz),
+                    "--encoding", encoding]
+    else:
+        cam_args = ["--detections", f"127.0.0.1:{ports.det}", "--frame-rate-hz", str(frame_rate_hz)]
+    # the renderer stands in for a separate camera: on a shared machine it yields to the
+    # autopilot's clock and the daemon
+    nice = ["nice", "-n", "10"] if camera == "images" and shutil.which("nice") else []
+    cam = subprocess.Popen([*nice, sys.executable, "-m", "sitl", "camera", *cam_args, "--report",
+                            str(cam_report), *common], env=env)
+    autopilot = subprocess.Popen([sys.executable, "-m", "sitl", "autopilot", "--companion",
+                                  f"127.0.0.1:{ap_port or ports.mav}", "--vehicle", vehicle, "--imu", imu,
+                                  "--gnss-lost-s", str(gnss_lost_s), "--report", str(ap_report), *common],
+                                 env=env)
+    release_start(start_file, ("camera", "autopilot"),
+                  alive=lambda: autopilot.poll() is None and cam.poll() is None)
+    while autopilot.poll() is None or cam.poll() is None:
+        if during is not None:
+            during()
+        time.sleep(0.1)
+    return autopilot.wait(), cam.wait(), _read_report(ap_report), _read_report(cam_report)
+
+
 def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, seed=1, imu="highres",
         gnss_lost_s=5.0, json_out=None, stream=sys.stdout, camera="detections", record_dir=None,
         router=None, faults=(), start_s=0.0, duration_s=None, frame_rate_hz=10.0, encoding="jpeg"):
@@ -153,19 +217,13 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
     profile = profile or ("fixed-wing" if vehicle == "plane" else "paper")
     faults = [str(f) for f in faults]
     with tempfile.TemporaryDirectory(prefix="companion-sitl-") as folder:
-        mav_port, det_port = free_port(), free_port()
-        cam_port = free_port(socket.SOCK_STREAM)
-        cfg = service_config(folder, mav_port, det_port, scenario,
-                             camera_source=f"sitl:127.0.0.1:{cam_port}" if camera == "images" else None,
+        ports = Ports.free()
+        cfg = service_config(folder, ports.mav, ports.det, scenario,
+                             camera_source=f"sitl:127.0.0.1:{ports.cam}" if camera == "images" else None,
                              record_dir=record_dir)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
         wall0 = time.time()
-        daemon = _Proc([sys.executable, "-m", "companion", "run", "--config", str(cfg)], env)
-        deadline = time.time() + 20.0
-        while time.time() < deadline and not any("companion running" in line for line in daemon.lines):
-            if daemon.proc.poll() is not None:
-                break
-            time.sleep(0.05)
+        daemon = start_daemon(cfg, env)
         result = {"vehicle": vehicle, "profile": profile, "scenario": scenario, "speed": speed,
                   "camera_mode": camera, "router": router, "faults": faults, "start_s": start_s,
                   "duration_s": duration_s, "record_dir": str(record_dir) if record_dir else None}
@@ -178,10 +236,10 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
             if json_out:
                 pathlib.Path(json_out).write_text(json.dumps(result, indent=1) + "\n")
             return 1, result
-        router_proc, ap_port = None, mav_port
+        router_proc, ap_port = None, ports.mav
         if router == "mavproxy":
             ap_port = free_port()
-            cmd = mavproxy_command(ap_port, mav_port, folder)
+            cmd = mavproxy_command(ap_port, ports.mav, folder)
             if cmd is None:
                 daemon.stop()
                 print("companion-sitl landing: MAVProxy is not installed (pip install -e '.[test]')",
@@ -191,39 +249,15 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
             deadline = time.time() + 20.0
             while time.time() < deadline and not udp_bound(ap_port) and router_proc.proc.poll() is None:
                 time.sleep(0.05)
-        # the children import, build their truth (and the renderer) first, then start together
-        start_file = pathlib.Path(folder) / "start"
-        common = ["--profile", profile, "--scenario", scenario, "--seed", str(seed), "--speed", str(speed),
-                  "--start-file", str(start_file), "--start-s", repr(float(start_s))]
-        if duration_s is not None:
-            common += ["--duration-s", repr(float(duration_s))]
-        for f in faults:
-            common += ["--fault", f]
-        ap_report = pathlib.Path(folder) / "autopilot.json"
-        cam_report = pathlib.Path(folder) / "camera.json"
-        if camera == "images":
-            cam_args = ["--images", f"127.0.0.1:{cam_port}", "--frame-rate-hz", str(frame_rate_hz),
-                        "--encoding", encoding]
-        else:
-            cam_args = ["--detections", f"127.0.0.1:{det_port}", "--frame-rate-hz", str(frame_rate_hz)]
-        # the renderer stands in for a separate camera: on a shared machine it yields to the
-        # autopilot's clock and the daemon
-        nice = ["nice", "-n", "10"] if camera == "images" and shutil.which("nice") else []
-        cam = subprocess.Popen([*nice, sys.executable, "-m", "sitl", "camera", *cam_args, "--report",
-                                str(cam_report), *common], env=env)
-        autopilot = subprocess.Popen([sys.executable, "-m", "sitl", "autopilot", "--companion",
-                                      f"127.0.0.1:{ap_port}", "--vehicle", vehicle, "--imu", imu,
-                                      "--gnss-lost-s", str(gnss_lost_s), "--report", str(ap_report),
-                                      *common], env=env)
-        release_start(start_file, ("camera", "autopilot"),
-                      alive=lambda: autopilot.poll() is None and cam.poll() is None)
-        autopilot_rc = autopilot.wait()
-        camera_rc = cam.wait()
+        autopilot_rc, camera_rc, ap_result, cam_result = fly_children(
+            folder, ports, vehicle=vehicle, profile=profile, scenario=scenario, seed=seed, env=env,
+            speed=speed, imu=imu, gnss_lost_s=gnss_lost_s, camera=camera, frame_rate_hz=frame_rate_hz,
+            encoding=encoding, faults=faults, start_s=start_s, duration_s=duration_s, ap_port=ap_port)
         daemon_alive = daemon.proc.poll() is None
         daemon_rc = daemon.stop()
         router_rc = router_proc.stop(timeout=5.0) if router_proc is not None else None
-        result.update(_read_report(ap_report) or {})
-        result["camera"] = _read_report(cam_report)
+        result.update(ap_result or {})
+        result["camera"] = cam_result
     truth = result.pop("vpe_truth", [])
     if record_dir is not None:
         # for companion analyze: the truth of every VPE, at its usec, in its frame
