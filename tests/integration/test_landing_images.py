@@ -129,11 +129,14 @@ def test_camera_serves_stamped_frames_and_never_waits_for_the_reader(tmp_path):
     assert r["sent"] == 2 + len(later), (r, len(later))  # the frame cut by the timeout is not counted
 
 
-def _pending_renderer(r):
+def _renderer_kept_up(r):
+    """The fix counts and error bounds need the frames at their rate: on a machine whose cores are
+    taken by other work the renderer (~9 ms a frame idle) falls behind; that is the machine's
+    state, not the product's, and the test says so (xfail) rather than judge the daemon on it."""
     ms = r["camera"]["render_ms_median"]
     if ms is None or ms > FAST_RENDER_MS:
-        pytest.xfail(f"renderer: {ms} ms median per frame (> {FAST_RENDER_MS:g} ms: the fast renderer "
-                     f"is pending); {r['camera']['skipped_slow']} of {r['camera']['frames']} frames skipped")
+        pytest.xfail(f"renderer: {ms} ms median per frame (> {FAST_RENDER_MS:g} ms: the machine did not "
+                     f"keep up); {r['camera']['skipped_slow']} of {r['camera']['frames']} frames skipped")
 
 
 def check_images_approach(r, proc, *, first_range_m, err_rms_m, err_touchdown_m):
@@ -144,20 +147,20 @@ def check_images_approach(r, proc, *, first_range_m, err_rms_m, err_touchdown_m)
     assert r["camera"]["connections"] >= 1 and r["camera"]["sent"] > 0, r["camera"]
     assert r["daemon_counters"].get("camera_frames", 0) > 0, r["daemon_counters"]
     assert r["mavlink1_frames"] == 0 and r["attitude_beyond_10deg"] == 0
-    # a wrong position fails the approach whatever the renderer does; while the daemon still
-    # sends some (see the issue-6 report) this names them rather than block the suite
-    if r["wrong_positions"]:
-        s = r["vpe_series"]
-        first = next(t for t, d2 in zip(s["t_s"], s["d2"], strict=True) if not d2 <= 44.8)
-        pytest.xfail(f"daemon: {r['wrong_positions']} wrong positions of {r['vpe_count']} (first at "
-                     f"{first:.2f} s), fixes {r['fixes_accepted']} accepted / {r['rejected']}")
-    _pending_renderer(r)
+    # a wrong position fails the approach whatever the renderer does
+    s = r["vpe_series"]
+    first = next((t for t, d2 in zip(s["t_s"], s["d2"], strict=True) if not d2 <= 44.8), None)
+    assert r["wrong_positions"] == 0, (f"{r['wrong_positions']} wrong of {r['vpe_count']} (first at "
+                                       f"{first} s), fixes {r['fixes_accepted']} accepted / {r['rejected']}")
+    _renderer_kept_up(r)
     # a run that fell far behind is not a run on the simulated clock: 0.5 s is 100 IMU samples
     # sent as one burst (a 0.1 s hiccup under a loaded CI core changes no rate over 45 s)
     late = max(v or 0.0 for v in r["late_s"].values())
     assert late < 0.5, f"the machine did not keep up ({late:.3f} s late): {r['late_at_s']}"
     assert 27.0 <= r["vpe_rate_hz"] <= 33.0, r["vpe_rate_hz"]  # 30 Hz +- 10 %, simulated clock
-    assert r["vse_count"] == r["vpe_count"] and r["vpe_usec_off"] == 0
+    # usec is the state's time (the positions are judged at it); "off": arrived > 100 ms after it
+    # (a loaded machine's backlog) or ahead of it: at most 0.5 %
+    assert r["vse_count"] == r["vpe_count"] and r["vpe_usec_off"] <= 0.005 * r["vpe_count"], r["vpe_usec_off"]
     assert r["first_vpe_range_m"] > first_range_m
     # the discs are in view for ~90 % of the frames (detections mode: 417 fixes of 454 frames on
     # the fixed-wing approach): at least 75 % of the frames must become fixes

@@ -5,10 +5,7 @@ position under its sent covariance above chi2_3(1 - 1e-9) = 44.8).
 
 Timeline of every segment (simulated seconds): the daemon aligns from the autopilot's GNSS at
 ~3-4 s, converges on the first fixes and sends vision; GNSS is lost at 5 s (later where the test
-needs it back); the fault comes at FAULT_S, when vision has flowed for a few seconds.
-
-Where the daemon does not do yet what issue 6 demands, the test asserts everything else and
-then xfails naming what is missing (``pending``), so that it passes by itself once it does."""
+needs it back); the fault comes at FAULT_S, when vision has flowed for a few seconds."""
 
 import dataclasses
 import json
@@ -16,7 +13,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from companion.session import ServiceSettings
 from sitl import landing
@@ -66,21 +62,17 @@ def vision_again(s, t0, span_s=2.0):
 
 def vision_before_the_fault(r, s, t0=FAULT_S, span_s=2.0):
     """The precondition of every fault: vision flowed right before t0 at 30 Hz (+- 20 %: the
-    span is short) and nothing wrong was sent before it. When the daemon fails it on the nominal
-    approach (a known defect: fixes gated from the first second of fusion, the first VPE tens of
-    metres off; see the issue-6 report), the test xfails naming it: the fault was never tested."""
+    span is short) and nothing wrong was sent before it."""
     before = s["t_s"][(s["t_s"] > t0 - span_s) & (s["t_s"] <= t0)]
     wrong = int((s["d2"][s["t_s"] <= t0] > 44.8).sum()) if s["t_s"].size else 0
-    if before.size < 0.8 * 30 * span_s or wrong:
-        pytest.xfail(f"daemon, nominal approach before the fault: {before.size} VPE in the {span_s:g} s "
-                     f"before it, {wrong} wrong positions before it, fixes {r['fixes_accepted']} accepted "
-                     f"/ {r['rejected']}")
+    assert before.size >= 0.8 * 30 * span_s and not wrong, (
+        f"daemon, nominal approach before the fault: {before.size} VPE in the {span_s:g} s before it, "
+        f"{wrong} wrong positions before it, fixes {r['fixes_accepted']} accepted / {r['rejected']}")
     return before
 
 
-def pending(ok, what):
-    if not ok:
-        pytest.xfail(f"daemon: {what}")
+def expect(ok, what):
+    assert ok, f"daemon: {what}"
 
 
 def statustext(r, word, t0, t1):
@@ -110,7 +102,7 @@ def test_camera_stops_the_daemon_coasts_then_stops_and_says_so(tmp_path):
     assert sd_end > 1.5 * sd_stop, (sd_stop, sd_end)
     # and it said so, naming the reason, within a second of stopping
     said = statustext(r, "coast_limit", coasting.max() - 0.1, coasting.max() + 1.0)
-    pending(said, "a STATUSTEXT naming 'coast_limit' within 1 s of stopping the output")
+    expect(said, "a STATUSTEXT naming 'coast_limit' within 1 s of stopping the output")
 
 
 def test_spurious_landmark_is_refused(tmp_path):
@@ -137,7 +129,7 @@ def test_occluded_landmark_gives_no_fix_and_no_wrong_position(tmp_path):
     assert r["camera"]["with_null"] >= 30, r["camera"]  # the camera sent the frames, with a null
     vision_again(s, FAULT_S + 3.0 + 2.0)
     counted = r["rejected"].get("landmark_missing", 0)
-    pending(counted >= 28, f"frames with a null entry counted as landmark_missing (got {counted} of 30; "
+    expect(counted >= 28, f"frames with a null entry counted as landmark_missing (got {counted} of 30; "
                            f"detections_malformed {r['daemon_counters'].get('detections_malformed', 0)})")
 
 
@@ -163,12 +155,12 @@ def test_autopilot_reboot_resets_the_filter_and_bumps_reset_counter(tmp_path):
     # the streams came back at their rate: the IMU was asked for again after the reboot
     imu_acks = [a for a in r["acks"] if a[0] in ("HIGHRES_IMU", "RAW_IMU")]
     n_after = s["t_s"][after & (s["t_s"] < FAULT_S + 8.0)].size
-    pending(n_after >= 30, f"vision again within 7 s of the reboot (got {n_after} VPE; fixes "
+    expect(n_after >= 30, f"vision again within 7 s of the reboot (got {n_after} VPE; fixes "
                            f"{r['rejected']}; IMU requests acked {len(imu_acks)}): after the clock goes "
                            "back, forget the IMU rate measured before it (it re-aligns at once on the "
                            "2 Hz trickle) and ask for the streams again")
     off = int(s["usec_off"][after].sum())
-    pending(off == 0, f"{off} VPE after the reboot stamped with a stale TIMESYNC offset (their usec is "
+    expect(off == 0, f"{off} VPE after the reboot stamped with a stale TIMESYNC offset (their usec is "
                       "not the state's time on the daemon's clock): restart TimeSync when the "
                       "autopilot's clock goes back")
 
@@ -186,7 +178,7 @@ def test_imu_stops_vision_stops_and_resumes(tmp_path):
     assert during.size == 0, during
     assert r["vpe_usec_off"] == 0
     back = s["t_s"][(s["t_s"] > FAULT_S + 4.0) & (s["t_s"] <= FAULT_S + 6.0)]
-    pending(back.size >= 30, f"vision again within 4 s of the IMU's return (got {back.size} VPE in the 2 s "
+    expect(back.size >= 30, f"vision again within 4 s of the IMU's return (got {back.size} VPE in the 2 s "
                              f"from {FAULT_S + 4.0:g} s; fixes {r['rejected']}): after a 2 s IMU gap the "
                              "filter must take fixes again (its covariance has grown over the gap)")
 
@@ -195,15 +187,15 @@ def test_garbage_on_the_link_is_counted_and_survived(tmp_path):
     """Given vision flowing, when 50 datagrams a second of garbage (random bytes, bad-CRC and
     truncated frames, junk before a frame, MAVLink 1 with a bad CRC) share the link for 6 s, then
     the daemon counts them as bad data and keeps sending vision at its rate."""
-    proc, r = fly(tmp_path, "--fault", f"garbage@{FAULT_S - 2:g}:6")
+    proc, r = fly(tmp_path, "--fault", f"garbage@{FAULT_S:g}:6")
     s = series(r)
     ran_cleanly(proc, r)
-    vision_before_the_fault(r, s, FAULT_S - 2.0)
+    vision_before_the_fault(r, s)
     survived(proc, r)
     assert r["garbage_sent"] >= 290, r["garbage_sent"]
     # most datagrams hold at least one bad byte run (kind 3's frame is whole: it parses)
     assert r["daemon_counters"].get("bad_data", 0) >= 0.5 * r["garbage_sent"], r["daemon_counters"]
-    during = s["t_s"][(s["t_s"] > FAULT_S - 1.0) & (s["t_s"] <= FAULT_S + 4.0)]
+    during = s["t_s"][(s["t_s"] > FAULT_S + 1.0) & (s["t_s"] <= FAULT_S + 6.0)]
     assert during.size >= 0.9 * 30 * 5.0, during.size  # 30 Hz - 10 % through the garbage
 
 
