@@ -37,7 +37,7 @@ import json
 import math
 import sys
 
-from companion.cli import positive_number
+from companion.cli import finite_number, positive_number
 from companion.errors import CompanionError, TransportError
 
 EXIT_OK = 0
@@ -86,7 +86,7 @@ def build_parser():
     ins.add_argument("--max-gap", type=positive_number, default=DEFAULT_MAX_GAP, metavar="S",
                      help="longest interval integrated, s; after a longer one the solution "
                           "restarts there without integrating the gap (default: %(default)s)")
-    ins.add_argument("--start", type=_log_time, metavar="T_S",
+    ins.add_argument("--start", type=finite_number, metavar="T_S",
                      help="with --log (required): seconds from the log's start; the SINS starts "
                           "at the first IMU sample from there")
     ins.add_argument("--duration", type=positive_number, metavar="S",
@@ -110,7 +110,7 @@ def build_parser():
                     "Exit 3 when the log was cut short (read up to its last whole record).")
     an.add_argument("path", metavar="LOG|SESSION")
     an.add_argument("--out", required=True, metavar="DIR", help="the report's folder (created)")
-    an.add_argument("--start", type=_log_time, default=None, metavar="T_S",
+    an.add_argument("--start", type=finite_number, default=None, metavar="T_S",
                     help="where the free-inertial run starts, s from the log's start (default: "
                          "the first IMU sample where the autopilot's solution is complete)")
     an.add_argument("--duration", type=positive_number, default=60.0, metavar="S",
@@ -260,17 +260,6 @@ def _truncation_status(command, path, truncated):
           f"{truncated.size} ({truncated.problem}); read up to the last whole record",
           file=sys.stderr)
     return EXIT_TRUNCATED
-
-
-def _log_time(text):
-    """A finite number of seconds (may be negative: some logs start their clock late)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
 
 
 def _log_origin(text):

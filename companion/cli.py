@@ -4,13 +4,21 @@ import argparse
 import math
 
 
-def positive_number(text):
-    """A finite float > 0, or an argparse error saying what is wrong."""
+def finite_number(text):
+    """A finite float, or an argparse error saying what is wrong."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0.0 and math.isfinite(value)):
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def positive_number(text):
+    """A finite float > 0, or an argparse error saying what is wrong."""
+    value = finite_number(text)
+    if not value > 0.0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
 

@@ -298,3 +298,17 @@ def session_settings(**kw):
     noise = ImuNoise(math.radians(0.15) / 60, 0.03 / 60, math.radians(5.0) / 3600, 0.02)
     return ServiceSettings(TOUCHDOWN, config.load_calibration(isolated=False), config.load_mount(),
                            config.load_landmarks(), FilterConfig(noise, pos_sd=5.0, vel_sd=0.2), **kw)
+
+
+def console_script(name, module):
+    """The console script from the running interpreter's environment (what a user runs), else
+    ``python -m module``; as an argv prefix."""
+    import shutil
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).parent / name
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which(name)
+    return [found] if found else [sys.executable, "-m", module]

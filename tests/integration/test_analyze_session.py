@@ -13,9 +13,7 @@ import json
 import shutil
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,22 +24,16 @@ from scipy.stats import chi2
 from companion import config
 from companion.logs import recording
 from sitl.landing import free_port
-from tests.scripted import BOOT_US, LoopbackAutopilot, approach_events, is_wrong, loopback_config, truth_ned
+from tests.scripted import (BOOT_US, LoopbackAutopilot, approach_events, console_script, is_wrong,
+                            loopback_config,
+                            truth_ned)
 
 FLIGHT_S = 10.0
 FIGURES = ("timeline.png", "nav.png", "sigma.png", "nis.png", "fixes.png", "imu.png", "output.png")
 MOVED_M = 30.0  # the truth moved north by this much over a window: every VPE there is wrong
 
 
-def _script(name, module):
-    exe = Path(sys.executable).parent / name
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which(name)
-    return [found] if found else [sys.executable, "-m", module]
-
-
-COMPANION = _script("companion", "companion")
+COMPANION = console_script("companion", "companion")
 
 
 def analyze(path, out):

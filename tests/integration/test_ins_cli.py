@@ -8,7 +8,6 @@ oscillation's plane at Omega sin(lat) (Foucault).
 
 import math
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,21 +20,13 @@ from companion import earth
 from sitl import __main__ as sitl_main
 from sitl import ideal_imu
 from sitl.trajectory import Motion
+from tests.scripted import console_script
 
 LAT0, LON0 = math.radians(55.0), math.radians(37.0)
 
 
-def _script(name, module):
-    """The console script from the running interpreter's environment, else ``python -m``."""
-    exe = Path(sys.executable).parent / name
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which(name)
-    return [found] if found else [sys.executable, "-m", module]
-
-
-COMPANION = _script("companion", "companion")
-SITL = _script("companion-sitl", "sitl")
+COMPANION = console_script("companion", "companion")
+SITL = console_script("companion-sitl", "sitl")
 
 
 def run(cmd, *args):

@@ -8,10 +8,7 @@ exit 3 after processing, never with a traceback.
 """
 
 import math
-import shutil
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +16,7 @@ import pytest
 from companion import __main__ as companion_main
 from companion import earth, ins
 from companion.logs import readers
+from tests.scripted import console_script
 from tests.unit.test_readers import (
     ANSFL_IMU,
     BENCH_ULOG,
@@ -31,15 +29,7 @@ from tests.unit.test_readers import (
 )
 
 
-def _script(name, module):
-    exe = Path(sys.executable).parent / name
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which(name)
-    return [found] if found else [sys.executable, "-m", module]
-
-
-COMPANION = _script("companion", "companion")
+COMPANION = console_script("companion", "companion")
 
 
 def run(*args):
