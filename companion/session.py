@@ -858,7 +858,11 @@ class Session:
         return []
 
     def _reset(self, why):
-        """The autopilot rebooted (its clock went back): a new clock, new streams, a new filter."""
+        """The autopilot rebooted (its clock went back): a new clock, new streams, a new filter,
+        and a new flight (the phases from idle: a landing done before the reboot is over)."""
+        if self.phases.phase.value != "idle":
+            self._event("phase", old=self.phases.phase.value, new="idle", why=why)
+        self.phases = PhaseMachine()
         self.estimator = None
         self.timesync = TimeSync()  # its offset is that of the old boot
         self.imu_rate_hz, self._imu_window, self._imu_used = None, None, 0

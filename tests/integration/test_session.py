@@ -26,10 +26,10 @@ def settings(**kw):
                            config.load_landmarks(), FilterConfig(noise, pos_sd=5.0, vel_sd=0.2), **kw)
 
 
-def fly(session, rng, camera=None, record=None, **kw):
+def fly(session, rng, camera=None, record=None, local_ns=LOCAL_NS, **kw):
     """Deliver the scripted approach; returns the VPE messages sent and the truth at their times.
     camera(t, uv_px list): the detections the session gets (None: not sent); record: a list
-    that gets every output's bytes."""
+    that gets every output's bytes; local_ns: our clock at the approach's t = 0."""
     ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     s = session.settings
     sent, truth = [], []
@@ -48,7 +48,7 @@ def fly(session, rng, camera=None, record=None, **kw):
 
     last_second = -1.0
     for t, kind, payload in approach_events(rng, s.camera, s.mount, s.landmark_map, **kw):
-        now_ns = LOCAL_NS + int(t * 1e9)
+        now_ns = local_ns + int(t * 1e9)
         if kind == "mavlink":
             deliver(session.on_bytes(payload.pack(ap), now_ns), now_ns, t)
         else:
@@ -349,4 +349,21 @@ def test_after_a_barometer_held_coast_the_fixes_are_taken_again(rng):
                       camera=lambda t, uv: None if 8.0 < t < 11.0 else uv)
     assert session.counters.get("fix_gated", 0) == 0 and session.counters["fix_accepted"] >= 140
     assert session.status()["output"]["blocked"] is None  # still sending at the end
+    assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
+
+
+def test_a_new_boot_after_a_landing_is_a_new_flight():
+    # a landing to ON_GROUND, then the autopilot reboots (its clock from zero) still armed and in
+    # a landing mode: the phases start again from idle, the filter too, and vision flows again
+    from tests.scripted import autopilot_packer as packer
+
+    session = Session(settings())
+    fly(session, np.random.default_rng(8), duration_s=12.0)
+    ap = packer()
+    session.on_bytes(ap.extended_sys_state_encode(0, 1).pack(ap), LOCAL_NS + 12_100_000_000)  # ON_GROUND
+    assert session.phases.phase.value == "landed"
+    sent, truth = fly(session, np.random.default_rng(9), duration_s=12.0, reboot_at_s=0.0,
+                      local_ns=LOCAL_NS + 13_000_000_000)
+    assert session.counters["resets"] == 1 and session.phases.phase.value == "fusing"
+    assert sum(m.reset_counter == 1 for m in sent) > 30 * 3  # fusing again after the camera alignment
     assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
