@@ -450,7 +450,8 @@ _SERVICE_SECTIONS = {
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
     "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
     "output": ("rate_hz", "mode", "messages", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m",
-               "min_fixes", "max_rejected_streak", "coast_limit_s", "decision_height_m", "go_around"),
+               "min_fixes", "max_rejected_streak", "coast_limit_s", "decision_height_m", "go_around",
+               "set_origin"),
     "service": ("state_dir", "log_interval_s", "status_socket"),
     "recording": ("dir", "max_part_mb", "max_total_mb", "frames_every"),
 }
@@ -594,9 +595,10 @@ def load_service(path=DEFAULT_SERVICE):
     shadow = out.get("shadow", False)
     if not isinstance(shadow, bool):
         raise ConfigError(path, "output.shadow", f"expected true or false, got {shadow!r}")
-    go_around = out.get("go_around", False)
-    if not isinstance(go_around, bool):
-        raise ConfigError(path, "output.go_around", f"expected true or false, got {go_around!r}")
+    go_around, set_origin = out.get("go_around", False), out.get("set_origin", False)
+    for key, value in (("go_around", go_around), ("set_origin", set_origin)):
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"output.{key}", f"expected true or false, got {value!r}")
     baro_aiding = flt.get("baro_aiding", True)
     if not isinstance(baro_aiding, bool):
         raise ConfigError(path, "filter.baro_aiding", f"expected true or false, got {baro_aiding!r}")
@@ -633,7 +635,7 @@ def load_service(path=DEFAULT_SERVICE):
         system_id=system_id, shadow=shadow, baro_aiding=baro_aiding,
         output_mode=_choice(out, "mode", path, "fused", "output", ("fused", "camera")),
         decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"),
-        messages=tuple(messages), signing_key=signing_key, go_around=go_around)
+        messages=tuple(messages), signing_key=signing_key, go_around=go_around, set_origin=set_origin)
     detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
     if detections.kind != "udpin":
         raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")

@@ -491,6 +491,13 @@ class Codec:
         values = [float(p) for p in params] + [0.0] * (7 - len(params))
         return self._pack(self._mav.command_long_encode(int(target_system), 1, int(command), 0, *values))
 
+    def set_gps_global_origin(self, target_system, lat, lon, alt_msl, time_usec=0):
+        """SET_GPS_GLOBAL_ORIGIN: lat, lon rad (sent in degE7), alt_msl m above mean sea level
+        (sent in mm), time_usec our clock (0: unknown)."""
+        return self._pack(self._mav.set_gps_global_origin_encode(
+            int(target_system), int(round(math.degrees(lat) * 1e7)), int(round(math.degrees(lon) * 1e7)),
+            int(round(alt_msl * 1000.0)), int(time_usec)))
+
     def set_message_interval(self, target_system, message_id, interval_us):
         """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (511) to the autopilot (component 1)."""
         return self.command_long(target_system, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval_us)

@@ -81,6 +81,7 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 0x80
 MAV_CMD_DO_GO_AROUND = 191
+ORIGIN_RETRY_S = 5  # seconds after the autopilot's first HEARTBEAT, and between, SET_GPS_GLOBAL_ORIGIN
 EKF_GOOD = 0x01 | 0x02 | 0x10  # attitude, horizontal velocity, absolute horizontal position
 CLOCK_JUMP_US = 1_000_000  # the IMU clock ahead of ours by more: a jump, reset like a reboot
 CLOCK_BACKSTEP_US = 50_000  # the IMU clock going back by more (10 samples): a clock fault, not a reorder
@@ -122,7 +123,8 @@ class ServiceSettings:
     reported as final for this landing; messages: what goes out at each output instant
     (OUTPUT_MESSAGES); signing_key: the 32-byte MAVLink 2 secret (None: no signing); go_around:
     ask for MAV_CMD_DO_GO_AROUND when the output stops below decision_height_m (once per
-    alignment).
+    alignment); set_origin: an autopilot without an EKF origin gets the touchdown point as its
+    origin (SET_GPS_GLOBAL_ORIGIN, every ORIGIN_RETRY_S until GPS_GLOBAL_ORIGIN comes).
     """
 
     touchdown_lla: tuple
@@ -149,6 +151,7 @@ class ServiceSettings:
     messages: tuple = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE")
     signing_key: bytes | None = dataclasses.field(default=None, repr=False)  # never in a log line
     go_around: bool = False
+    set_origin: bool = False
 
 
 @dataclasses.dataclass
@@ -351,6 +354,22 @@ class Session:
             out += self._output_transition("imu_stopped")
         if self.ap.system_id is not None:
             out += self._stream_requests()
+            out += self._origin_request(now_ns)
+        return out
+
+    def _origin_request(self, now_ns):
+        """SET_GPS_GLOBAL_ORIGIN to the touchdown point, when configured and the autopilot has none
+        after ORIGIN_RETRY_S (its MSL altitude through the undulation GPS_RAW_INT gave, else 0)."""
+        s = self.settings
+        if (not s.set_origin or s.output_frame != "ekf_origin" or self.ap.origin is not None
+                or self._ap_seconds < ORIGIN_RETRY_S or self._ap_seconds % ORIGIN_RETRY_S):
+            return []
+        lat, lon, h = s.touchdown_lla
+        alt_msl = h - (self.ap.undulation_m or 0.0)
+        out = [self.codec.set_gps_global_origin(self.ap.system_id, lat, lon, alt_msl, now_ns // 1000)]
+        if not self.counters.get("origin_set_requests"):
+            out += self.statustext("companion: no EKF origin: setting it to the touchdown point")
+        self._count("origin_set_requests")
         return out
 
     def timesync_request(self, now_ns):

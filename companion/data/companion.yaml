@@ -49,6 +49,8 @@ output:
   messages: [VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE]   # at each instant; also ODOMETRY,
                            # ATT_POS_MOCAP, GPS_INPUT, LANDING_TARGET (docs/service.md: who reads which)
   frame: ekf_origin        # NED about the autopilot's EKF origin (GPS_GLOBAL_ORIGIN) | touchdown
+  set_origin: false        # true: an autopilot without an EKF origin gets the touchdown point
+                           # (SET_GPS_GLOBAL_ORIGIN, MSL through its GPS undulation, every 5 s)
   shadow: false            # true: compute and log, send no vision (first flights)
   pos_sd_limit_m: 10.0     # no output while the position sigma is larger
   pos_sd_floor_m: 0.2      # added in quadrature to the sent position sigma: calibration, mount and

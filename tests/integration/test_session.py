@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion import config
@@ -367,3 +368,29 @@ def test_a_new_boot_after_a_landing_is_a_new_flight():
     assert session.counters["resets"] == 1 and session.phases.phase.value == "fusing"
     assert sum(m.reset_counter == 1 for m in sent) > 30 * 3  # fusing again after the camera alignment
     assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
+
+
+@pytest.mark.parametrize("set_origin", [True, False])
+def test_an_autopilot_without_an_origin_gets_the_touchdown_point_when_configured(monkeypatch, set_origin):
+    original = approach_events
+
+    def no_origin(*args, **kw):
+        for event in original(*args, **kw):
+            if not (event[1] == "mavlink" and event[2].get_type() == "GPS_GLOBAL_ORIGIN"):
+                yield event
+
+    monkeypatch.setitem(globals(), "approach_events", no_origin)
+    session = Session(settings(set_origin=set_origin))
+    outputs = []
+    sent, _ = fly(session, np.random.default_rng(2), duration_s=12.0, record=outputs)
+    msgs = [m for data in outputs for m in mavlink.MAVLink(None).parse_buffer(data) or []]
+    requests = [m for m in msgs if m.get_type() == "SET_GPS_GLOBAL_ORIGIN"]
+    assert sent == [] and session.output_blocked() == "no_origin"  # nothing without a frame
+    if not set_origin:
+        assert requests == []
+        return
+    # from 5 s after the first HEARTBEAT, every 5 s: at 5 and 10 s; the touchdown point, MSL
+    assert len(requests) == 2 and requests[0].target_system == 1
+    r = requests[0]
+    assert (r.latitude, r.longitude) == (550000000, 370000000)
+    assert r.altitude == round((TOUCHDOWN[2] - UNDULATION) * 1000)  # GPS_RAW_INT's undulation
