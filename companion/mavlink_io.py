@@ -491,6 +491,10 @@ class Codec:
         values = [float(p) for p in params] + [0.0] * (7 - len(params))
         return self._pack(self._mav.command_long_encode(int(target_system), 1, int(command), 0, *values))
 
+    def mission_request_int(self, target_system, seq):
+        """MISSION_REQUEST_INT for mission item seq (the mission, not fence or rally)."""
+        return self._pack(self._mav.mission_request_int_encode(int(target_system), 1, int(seq), 0))
+
     def set_gps_global_origin(self, target_system, lat, lon, alt_msl, time_usec=0):
         """SET_GPS_GLOBAL_ORIGIN: lat, lon rad (sent in degE7), alt_msl m above mean sea level
         (sent in mm), time_usec our clock (0: unknown)."""

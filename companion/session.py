@@ -103,7 +103,7 @@ OUTPUT_MESSAGES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETR
                    "GPS_INPUT", "LANDING_TARGET")
 GPS_INPUT_SATELLITES = 10  # what GPS_INPUT claims: ArduPilot's EKF wants >= 6 to use a GNSS
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-           "SCALED_PRESSURE", "EKF_STATUS_REPORT")
+           "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +168,8 @@ class _Autopilot:
     position: tuple | None = None  # (time_boot_ms, lat, lon, alt_msl_m, vn, ve, vd)
     q_nb: tuple | None = None
     origin: tuple | None = None  # (lat rad, lon rad, alt_msl_m)
+    mission_seq: int | None = None  # MISSION_CURRENT's item
+    mission_command: int | None = None  # that item's MAV_CMD (MISSION_ITEM_INT), None until known
 
 
 class Session:
@@ -355,6 +357,8 @@ class Session:
         if self.ap.system_id is not None:
             out += self._stream_requests()
             out += self._origin_request(now_ns)
+            if self.ap.mission_seq is not None and self.ap.mission_command is None:  # not answered yet
+                out.append(self.codec.mission_request_int(self.ap.system_id, self.ap.mission_seq))
         return out
 
     def _origin_request(self, now_ns):
@@ -683,6 +687,19 @@ class Session:
                           msg.altitude * 1e-3)
         return []
 
+    def _on_mission_current(self, msg, now_ns):
+        """The current mission item: its command (is it a NAV_LAND?) is asked for when it changes."""
+        if msg.seq == self.ap.mission_seq:
+            return []
+        self.ap.mission_seq, self.ap.mission_command = msg.seq, None
+        return [self.codec.mission_request_int(self.ap.system_id or msg.get_srcSystem(), msg.seq)]
+
+    def _on_mission_item_int(self, msg, now_ns):
+        if msg.seq != self.ap.mission_seq or msg.mission_type != 0:
+            return []
+        self.ap.mission_command = msg.command
+        return self._update_phase()
+
     def _on_extended_sys_state(self, msg, now_ns):
         self.ap.landed_state = msg.landed_state
         return self._update_phase()
@@ -913,7 +930,8 @@ class Session:
         ap = self.ap
         state = None
         if ap.system_id is not None:
-            state = AutopilotState(ap.autopilot, ap.vehicle_type, ap.custom_mode, ap.armed, ap.landed_state)
+            state = AutopilotState(ap.autopilot, ap.vehicle_type, ap.custom_mode, ap.armed, ap.landed_state,
+                                   ap.mission_command)
         recent = self._last_fix_t is not None and self._rejected_streak < self.settings.max_rejected_streak
         converged = self.estimator is not None and self._accepted >= self.settings.min_fixes
         transition = self.phases.update(state, landmarks_acquired=recent, converged=converged)

@@ -55,6 +55,7 @@ DEFAULT_INTERVALS_S = {"HEARTBEAT": 1.0, "EXTENDED_SYS_STATE": 1.0, "MISSION_CUR
                        "ATTITUDE": 0.1, "ATTITUDE_QUATERNION": 0.1, "GLOBAL_POSITION_INT": 0.1,
                        "LOCAL_POSITION_NED": 0.1, "GPS_RAW_INT": 0.2, "SCALED_PRESSURE": 0.1,
                        "GPS_GLOBAL_ORIGIN": 5.0, "TIMESYNC": 1.0}
+MISSION_LAND_SEQ = 3  # the mission: home, two waypoints, NAV_LAND (current through the approach)
 IMU_TRICKLE_S = 0.5  # the IMU before the companion asks (ArduPilot's SRx_RAW_SENS default, 2 Hz)
 
 
@@ -167,7 +168,7 @@ class Emulator:
         elif name == "EXTENDED_SYS_STATE":
             self.send(mav.extended_sys_state_encode(0, 1 if landed else 4))
         elif name == "MISSION_CURRENT":
-            self.send(mav.mission_current_encode(3))
+            self.send(mav.mission_current_encode(MISSION_LAND_SEQ))
         elif name == "HIGHRES_IMU":
             self._imu_sent.append((self.clock.now(), t))
             self.send(mav.highres_imu_encode(self.clock_us(t), *self.f[k], *self.omega[k], 0, 0, 0,
@@ -273,6 +274,15 @@ class Emulator:
                 self.next_due.setdefault(name, self.t_now)
             self.acks.append((name, result))
             self.send(self.mav.command_ack_encode(msg.command, result))
+        elif kind == "MISSION_REQUEST_INT" and msg.mission_type == 0:
+            # the mission flown: waypoints, and NAV_LAND last (the item MISSION_CURRENT reports)
+            land = msg.seq == MISSION_LAND_SEQ
+            command = mavlink.MAV_CMD_NAV_LAND if land else mavlink.MAV_CMD_NAV_WAYPOINT
+            lat, lon = (int(round(math.degrees(a) * 1e7)) for a in self.touchdown[:2])
+            self.send(self.mav.mission_item_int_encode(
+                msg.get_srcSystem(), msg.get_srcComponent(), msg.seq,
+                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, int(land), 1, 0, 0, 0, 0, lat, lon, 0.0,
+                0))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # the companion asks: answer on our clock
                 self.send(self.mav.timesync_encode(self.clock_us(self.t_now) * 1000, msg.ts1))

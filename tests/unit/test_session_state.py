@@ -118,3 +118,33 @@ def test_imu_rate_is_measured_on_the_autopilot_clock():
             assert session.imu_rate_hz == 50.0
     session.tick_second(LOCAL_NS)
     assert session.imu_rate_hz == 0.0
+
+
+def test_arduplane_auto_at_a_nav_land_item_starts_the_approach():
+    # ArduPlane in AUTO, in the air (landed_state IN_AIR, not LANDING): only the current mission
+    # item says it is landing. MISSION_CURRENT -> MISSION_REQUEST_INT -> MISSION_ITEM_INT
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    session = Session(settings())
+    ap, ground = autopilot_packer(), mavlink.MAVLink(None)
+
+    def feed(msg, t_s):
+        out = session.on_bytes(msg.pack(ap), LOCAL_NS + int(t_s * 1e9))
+        return [m for data in out for m in ground.parse_buffer(data) or []]
+
+    feed(ap.heartbeat_encode(1, 3, 0x80 | 1, 10, 4), 0.0)  # ArduPlane AUTO, armed
+    feed(ap.extended_sys_state_encode(0, 2), 0.0)  # IN_AIR
+    asked = feed(ap.mission_current_encode(2), 0.1)
+    assert [(m.get_type(), m.seq, m.target_system) for m in asked] == [("MISSION_REQUEST_INT", 2, 1)]
+    waypoint = ap.mission_item_int_encode(255, 197, 2, 6, mavlink.MAV_CMD_NAV_WAYPOINT, 1, 1,
+                                          0, 0, 0, 0, 0, 0, 100.0, 0)
+    feed(waypoint, 0.2)
+    assert session.phases.phase.value == "idle"  # a waypoint: not landing
+    assert feed(ap.mission_current_encode(2), 0.3) == []  # the same item: not asked again
+    feed(ap.mission_current_encode(3), 0.4)
+    land = ap.mission_item_int_encode(255, 197, 3, 6, mavlink.MAV_CMD_NAV_LAND, 1, 1,
+                                      0, 0, 0, 0, 0, 0, 0.0, 0)
+    said = feed(land, 0.5)
+    assert session.phases.phase.value == "approach"
+    text = "".join(m.text for m in said if m.get_type() == "STATUSTEXT")  # MAVLink 2 chunks joined
+    assert "idle -> approach: ArduPlane AUTO at a NAV_LAND item" in text, text
