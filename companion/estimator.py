@@ -133,7 +133,7 @@ class Estimator:
     def on_imu(self, t, a, b, c, d, e, f):
         """One IMU sample (rates or increments, as configured). Returns its Reason."""
         if self.config.fusion_horizon > 0.0 and t > self.sins.t:  # others are refused, replayed or not
-            self._history.append((t, a, b, c, d, e, f))
+            self._history.append((t, a, b, c, d, e, f, self.sins.h_aid))  # with the aiding it had
         return self._step(t, a, b, c, d, e, f)
 
     def _step(self, t, a, b, c, d, e, f):
@@ -187,13 +187,14 @@ class Estimator:
         i = bisect.bisect_right(times, fix.t) - 1
         if i < 0:
             return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
+        h_aid_now = self.sins.h_aid
         self._restore(self._checkpoints[i])
         while len(self._checkpoints) > i + 1:
             self._checkpoints.pop()
         samples = [s for s in self._history if s[0] > self.sins.t]
         k = 0
         while k < len(samples) and samples[k][0] <= fix.t + self.config.max_fix_age:
-            self._step(*samples[k])
+            self._replay(samples[k])
             k += 1
         if fix.t - self.sins.t > self.config.max_fix_age:
             # captured inside an IMU gap: there is no state at its time to compare it with
@@ -201,8 +202,16 @@ class Estimator:
         else:
             result = self._fuse_now(fix)
         for sample in samples[k:]:
-            self._step(*sample)
+            self._replay(sample)
+        self.sins.h_aid = h_aid_now
         return result
+
+    def _replay(self, sample):
+        """A sample of the history again, with the external height it had (the loop's target then,
+        not now: a stale one carried through the checkpoints once held the vertical errors at the
+        loop's for the rest of the approach, and the vertical velocity drifted unseen)."""
+        self.sins.h_aid = sample[7]
+        self._step(*sample[:7])
 
     def _checkpoint(self):
         s = self.sins

@@ -233,8 +233,10 @@ class Strapdown:
         self.gyro_bias_b = tuple(float(b + d) for b, d in zip(self.gyro_bias_b, dgyro_bias_b, strict=True))
         self.accel_bias_b = tuple(float(b + d) for b, d in zip(self.accel_bias_b, daccel_bias_b, strict=True))
 
+    # h_aid is not state: it is an input, set before each sample by whoever aids (a restore must
+    # not bring back an old one; the estimator's replay sets each sample's own)
     _SNAPSHOT_FIELDS = ("t", "lat", "lon", "h", "vn", "ve", "vd", "q0", "q1", "q2", "q3",
-                        "gyro_bias_b", "accel_bias_b", "h_aid", "_prev")
+                        "gyro_bias_b", "accel_bias_b", "_prev")
 
     def snapshot(self):
         """Everything the next steps depend on, for :meth:`restore_inplace` (a tuple)."""

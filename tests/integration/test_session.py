@@ -351,6 +351,14 @@ def test_after_a_barometer_held_coast_the_fixes_are_taken_again(rng):
     assert session.counters.get("fix_gated", 0) == 0 and session.counters["fix_accepted"] >= 140
     assert session.status()["output"]["blocked"] is None  # still sending at the end
     assert not any(is_wrong(m, r) for m, r in zip(sent, truth, strict=True))
+    # and once the fixes are back the vertical channel is the filter's again: its velocity error
+    # correlated with the height and shrinking (every fix is late, fused through a checkpoint:
+    # a checkpoint that carried the loop's target brought the loop back at every restore, held
+    # the vertical velocity at the loop's 0.5 m/s uncorrelated, and let it drift 14 m/s unseen in
+    # the SITL landing)
+    P = session.estimator.P
+    assert session.estimator.sins.h_aid is None and P[2, 5] != 0.0
+    assert math.sqrt(P[5, 5]) < 0.5 * session.settings.filter.aided_vd_sd, math.sqrt(P[5, 5])
 
 
 def test_a_new_boot_after_a_landing_is_a_new_flight():
