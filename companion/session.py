@@ -707,6 +707,9 @@ class Session:
     def _on_raw_imu(self, msg, now_ns):
         return self._imu(msg, now_ns)
 
+    def _on_scaled_imu(self, msg, now_ns):
+        return self._imu(msg, now_ns)
+
     def _on_highres_imu(self, msg, now_ns):
         out = self._imu(msg, now_ns)
         # its static pressure is the barometer where SCALED_PRESSURE is not streamed
@@ -722,6 +725,11 @@ class Session:
             return []
         if kind != self._imu_kind:
             self._imu_kind, self._imu_used, self._imu_window = kind, 0, None
+            if kind == "SCALED_IMU":
+                # its time is time_boot_ms: 1 ms steps on a 5 ms interval, 20 % jitter of dt
+                log.warning("IMU from SCALED_IMU: millisecond time stamps (a 200 Hz stream's intervals "
+                            "jitter by 1 ms); prefer HIGHRES_IMU or RAW_IMU")
+                self._count("imu_scaled_imu_warning")
         sample = mavlink_io.imu_sample(msg)
         if isinstance(sample, Reason):
             self._count(f"imu_{sample.value}")

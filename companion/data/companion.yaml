@@ -5,7 +5,8 @@ mavlink:
   # termios speed)
   connection: udpin:0.0.0.0:14550
   system_id: null          # our MAVLink system id; null: the autopilot's (component is 197, VIO)
-  imu_message: auto        # auto (HIGHRES_IMU when it comes, else RAW_IMU) | HIGHRES_IMU | RAW_IMU
+  imu_message: auto        # auto (HIGHRES_IMU when it comes, else RAW_IMU) | HIGHRES_IMU | RAW_IMU |
+                           # SCALED_IMU (millisecond time stamps: accepted with a warning)
   imu_rate_hz: 200         # asked for with MAV_CMD_SET_MESSAGE_INTERVAL
   signing_key: null        # MAVLink 2 signing key file (64 hex digits, or a passphrase as MAVProxy's
                            # `signing setup` takes; mode 0600): we sign all we send and drop every

@@ -148,3 +148,19 @@ def test_arduplane_auto_at_a_nav_land_item_starts_the_approach():
     assert session.phases.phase.value == "approach"
     text = "".join(m.text for m in said if m.get_type() == "STATUSTEXT")  # MAVLink 2 chunks joined
     assert "idle -> approach: ArduPlane AUTO at a NAV_LAND item" in text, text
+
+
+def test_scaled_imu_is_taken_when_configured_with_a_warning():
+    session = Session(settings(imu_message="SCALED_IMU"))
+    ap = autopilot_packer()
+    session.on_bytes(ap.heartbeat_encode(1, 3, 0x80 | 1, 10, 4).pack(ap), LOCAL_NS)
+    for k in range(1, 601):  # 3 s at 200 Hz, millisecond time; 1 g down in mG
+        t_ms = 10_000 + k * 5
+        session.on_bytes(ap.scaled_imu_encode(t_ms, 0, 0, -1000, 0, 0, 0, 0, 0, 0).pack(ap),
+                         LOCAL_NS + k * 5_000_000)
+        if k % 200 == 0:
+            session.tick_second(LOCAL_NS + k * 5_000_000)
+    st = session.status()
+    assert st["imu"]["message"] == "SCALED_IMU" and st["imu"]["samples"] == 600
+    assert st["imu"]["rate_hz"] == 200.0  # on the autopilot's clock: whole ms here
+    assert session.counters["imu_scaled_imu_warning"] == 1
