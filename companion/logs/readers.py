@@ -353,12 +353,19 @@ def read_dataflash(path, data):
             tmp.flush()
             name = tmp.name
         stack.enter_context(_quiet(notes, "DFReader"))
-        reader = DFReader.DFReader_binary(name)
+        try:
+            reader = DFReader.DFReader_binary(name)
+        except Exception as exc:  # pymavlink raises bare Exception (a bad FMT): the file's fault
+            raise _bad(path, 0, f"pymavlink cannot read its formats: {exc}") from None
         stack.callback(reader.filehandle.close)
         rows = {k: [] for k in ("IMU", "IMT", "ATT", "POS", "XKF1", "NKF1", "MODE", "GPS", "ARM")}
         mode_names = None
         while True:
-            m = reader.recv_match(type=list(rows))
+            try:
+                m = reader.recv_match(type=list(rows))
+            except Exception as exc:  # a record its own FMT cannot unpack (found by fuzzing)
+                offset = getattr(reader, "offset", 0)
+                raise _bad(path, offset, f"pymavlink cannot read a record: {exc}") from None
             if m is None:
                 break
             kind = m.get_type()
