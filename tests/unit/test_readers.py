@@ -239,6 +239,11 @@ def test_dataflash_ekf2_velocity_missing_imu_and_unknown_layouts(tmp_path):
     write_dataflash(path, fmts + [bad_fmt] + imu * 3)
     with pytest.raises(InputFileError, match="an FMT record with length 2"):
         readers.read_log(path)
+    # a format character pymavlink does not know (the fuzz campaign's find: its bare Exception)
+    odd_char = b"\xa3\x95\x80" + struct.pack("<BB4s16s64s", 78, 3 + 8, b"ODD", b"QY", b"TimeUS,X")
+    write_dataflash(path, fmts + [odd_char] + imu * 3)
+    with pytest.raises(InputFileError, match="pymavlink cannot read its formats"):
+        readers.read_log(path)
 
 
 def test_track_keeps_increasing_finite_samples_only():
