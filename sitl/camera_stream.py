@@ -29,7 +29,6 @@ daemon inverts; the independent check of that model is the renderer + detector p
 
 import json
 import socket
-import struct
 import threading
 import time
 
@@ -37,13 +36,12 @@ import cv2
 import numpy as np
 
 from companion import earth
+from companion.camera_sources import HEADER, JPEG, MAGIC, StreamParser, decode
+from companion.camera_sources import RAW_BGR8 as RAW
 from companion.photogrammetry.camera import camera_pose_from_body
 from companion.photogrammetry.pose import centroid_bias_px
 from sitl.clock import LANDMARKS, SPURIOUS_OFFSET_M, active
 
-HEADER = struct.Struct("<4sqIHHB3x")
-MAGIC = b"CMF1"
-RAW, JPEG = 0, 1
 SNDBUF_BYTES = 1 << 20  # the kernel holds at most ~1 MB (a few JPEG frames) behind a slow reader
 SEND_TIMEOUT_S = 2.0  # a reader that takes nothing for this long is dropped (it may reconnect)
 
@@ -134,22 +132,17 @@ def encode_frame(time_usec, image, encoding=JPEG, quality=90):
 
 def read_frame(sock_file):
     """(time_usec, image (H, W, 3) uint8, encoding) of the next frame from a binary file-like
-    stream, or None at the end of the stream. Raises ValueError on a bad header. (The daemon has
-    its own reader; this one is for tests and tools.)"""
+    stream, or None at the end of the stream, through the daemon's own parser and decoder (for
+    tests and tools). Raises ValueError on a bad header."""
     head = sock_file.read(HEADER.size)
     if len(head) < HEADER.size:
         return None
-    magic, time_usec, n, w, h, encoding = HEADER.unpack(head)
-    if magic != MAGIC:
-        raise ValueError(f"bad frame magic {magic!r}")
+    n = HEADER.unpack(head)[2]
     payload = sock_file.read(n)
     if len(payload) < n:
         return None
-    if encoding == JPEG:
-        image = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
-    else:
-        image = np.frombuffer(payload, np.uint8).reshape(h, w, 3)
-    return time_usec, image, encoding
+    (time_usec, w, h, encoding, payload), = StreamParser().feed(head + payload)
+    return time_usec, decode(w, h, encoding, payload), encoding
 
 
 class FrameServer:
