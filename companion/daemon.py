@@ -575,7 +575,7 @@ class Daemon:
     def _frame(self, time_usec, load, jpeg):
         """Hand a frame to the worker: load() gives its BGR image (or None) in the worker;
         jpeg: its JPEG bytes if it came as JPEG (for the recording)."""
-        prior = self.session.frame_prior(time_usec)
+        prior = self.session.frame_prior()
         if prior is None:
             self.count("camera_frames_not_aligned")
             return

@@ -266,10 +266,10 @@ class Session:
             return self._frame(time_usec, None, None, Reason.LANDMARK_MISSING, now_ns)
         return self._frame(time_usec, uv, np.full((3, 2), self.settings.detection_sigma_px), None, now_ns)
 
-    def frame_prior(self, time_usec):
-        """The SINS's pose prediction for a frame captured at time_usec, for the detector's
-        windows (a photogrammetry Prior; the latest solution, the camera being at most the
-        fusion horizon behind it); None before alignment (the frame cannot be used)."""
+    def frame_prior(self):
+        """The SINS's pose prediction for the detector's windows on a frame just received (a
+        photogrammetry Prior: the latest solution, the frame being at most the fusion horizon
+        behind it); None before alignment (the frame cannot be used)."""
         if self.estimator is None:
             return None
         return self._prior()
