@@ -103,7 +103,7 @@ OUTPUT_MESSAGES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETR
                    "GPS_INPUT", "LANDING_TARGET")
 GPS_INPUT_SATELLITES = 10  # what GPS_INPUT claims: ArduPilot's EKF wants >= 6 to use a GNSS
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-           "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT")
+           "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -908,6 +908,11 @@ class Session:
             self._event("phase", old=self.phases.phase.value, new="idle", why=why)
         self.phases = PhaseMachine()
         self.estimator = None
+        # what the autopilot said of its solution and origin belongs to the old boot: its EKF
+        # starts again (a new origin, perhaps): nothing is sent until it says them again
+        ap = self.ap
+        self.ap = _Autopilot(ap.system_id, ap.autopilot, ap.vehicle_type, ap.custom_mode, ap.armed,
+                             undulation_m=ap.undulation_m)
         self.timesync = TimeSync()  # its offset is that of the old boot
         self.imu_rate_hz, self._imu_window, self._imu_used = None, None, 0
         self._seen.clear()
@@ -969,7 +974,9 @@ class Session:
         imu_short = self.imu_rate_hz is None or self.imu_rate_hz < 0.8 * self.settings.imu_rate_hz
         every = self._rerequest  # after an autopilot reboot: its streams are back at their defaults
         self._rerequest = False
-        for name, interval in [(imu, imu_interval)] + [(name, 100_000) for name in STREAMS]:
+        # GPS_GLOBAL_ORIGIN once a second: it changes only when the EKF sets a new origin
+        streams = [(name, 1_000_000 if name == "GPS_GLOBAL_ORIGIN" else 100_000) for name in STREAMS]
+        for name, interval in [(imu, imu_interval)] + streams:
             if every or (name == imu and imu_short) or name not in self._seen:
                 msg_id = getattr(mavlink_io.mavlink, f"MAVLINK_MSG_ID_{name}")
                 out.append(self.codec.set_message_interval(self.ap.system_id, msg_id, interval))

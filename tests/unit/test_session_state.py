@@ -164,3 +164,23 @@ def test_scaled_imu_is_taken_when_configured_with_a_warning():
     assert st["imu"]["message"] == "SCALED_IMU" and st["imu"]["samples"] == 600
     assert st["imu"]["rate_hz"] == 200.0  # on the autopilot's clock: whole ms here
     assert session.counters["imu_scaled_imu_warning"] == 1
+
+
+def test_an_autopilot_reboot_forgets_its_origin_and_solution(rng):
+    # the EKF of the new boot may set a new origin: our output (NED about it) waits for it
+    session = flown(rng)
+    assert session.ap.origin is not None and session.ap.position is not None
+    ap = autopilot_packer()
+    session.on_bytes(ap.highres_imu_encode(1000, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 1000, 0, 0, 20, 0x3F).pack(ap),
+                     LOCAL_NS + 6_100_000_000)  # its clock from zero: a reboot
+    assert session.counters["resets"] == 1
+    assert session.ap.origin is None and session.ap.position is None and session.ap.system_id == 1
+    assert session.output_blocked() == "not_aligned"
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    peer = mavlink.MAVLink(None)
+    out = session.tick_second(LOCAL_NS + 6_200_000_000)
+    asked = [m for data in out for m in peer.parse_buffer(data) or []
+             if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
+    # every stream asked for again (its rates are the new boot's defaults), the origin among them
+    assert mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN in {int(m.param1) for m in asked}
