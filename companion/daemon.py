@@ -258,6 +258,7 @@ class Daemon:
         self._status_inode = None
         self.recorder = None
         self._seconds = 0
+        self._udp_ports = [("detections", service.detections.port)]  # and the link's, if UDP in
         self._worker = None  # the camera frames' thread
         self._frame_busy = False
         self._frame_waiting = None  # (time_usec, prior, load): the next frame to process
@@ -419,6 +420,7 @@ class Daemon:
         if ep.kind == "udpin":
             transport, self._link = await loop.create_datagram_endpoint(
                 lambda: _MavlinkLink(self, None), local_addr=(ep.host, ep.port))
+            self._udp_ports.append(("link", ep.port))
             return transport
         if ep.kind == "udpout":
             family = socket.AF_INET6 if ":" in ep.host else socket.AF_INET
@@ -471,6 +473,11 @@ class Daemon:
         if not self.check_mode and self.session.reset_counter != self._saved_reset_counter:
             self._save_reset_counter(self.session.reset_counter)
         self._seconds += 1
+        # what the kernel dropped before we could read it: a flood, or a loop that stalled
+        for name, port in self._udp_ports:
+            drops = udp_kernel_drops(port)
+            if drops:
+                self.counters[f"{name}_kernel_drops"] = drops
         if not self.check_mode and self.session.codec.signing and self._seconds % 10 == 0:
             # MAVLink 2 signing: a restart must not reuse timestamps (a board may have no RTC)
             # 10 s ahead of what was sent: a kill before the next write still restarts past it
@@ -666,6 +673,22 @@ class Daemon:
 
 class _Stop(Exception):
     pass
+
+
+def udp_kernel_drops(port):
+    """Datagrams the kernel dropped for the UDP socket bound to port (its receive buffer was full:
+    we never saw them), from the last column of /proc/net/udp and udp6; None if there is none."""
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as f:
+                next(f)
+                for line in f:
+                    fields = line.split()
+                    if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                        return int(fields[-1])
+        except (OSError, ValueError, IndexError, StopIteration):
+            continue
+    return None
 
 
 def _finite(value):

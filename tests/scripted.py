@@ -248,15 +248,10 @@ def vm_rss_kb(pid):
 
 
 def udp_drops(port):
-    """Datagrams the kernel dropped for the IPv4 UDP socket bound to port (its receive buffer
-    was full), from the last column of /proc/net/udp; None if no such socket."""
-    with open("/proc/net/udp") as f:
-        next(f)
-        for line in f:
-            fields = line.split()
-            if int(fields[1].split(":")[1], 16) == port:
-                return int(fields[-1])
-    return None
+    """Datagrams the kernel dropped for the UDP socket bound to port (the daemon's own reading)."""
+    from companion.daemon import udp_kernel_drops
+
+    return udp_kernel_drops(port)
 
 
 def fly_while(link, events, step, send=None):

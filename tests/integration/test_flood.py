@@ -178,6 +178,9 @@ def test_every_mavlink_datagram_is_read_and_counted_or_dropped_by_the_kernel(flo
     # the socket or, in a burst, before it (the loopback's input backlog, machine-wide)
     missing = flood["sent"] - (read + drops)
     assert 0 <= missing <= backlog, (flood["sent"], read, drops, backlog)
+    # and the daemon says so itself (once a second, from the same kernel counter)
+    said = flood["status"]["daemon"]["counters"].get("link_kernel_drops", 0)
+    assert 0 < said <= drops, (said, drops)
 
 
 def test_duplicates_and_oversized_datagrams_are_refused_and_counted(flood):
