@@ -581,11 +581,11 @@ class Daemon:
 
     def _frame(self, time_usec, load, jpeg):
         """Hand a frame to the worker: load() gives its BGR image (or None) in the worker;
-        jpeg: its JPEG bytes if it came as JPEG (for the recording)."""
+        jpeg: its JPEG bytes if it came as JPEG (for the recording). Before the SINS is aligned
+        there is no prediction: the whole frame is searched (the camera may be what aligns it)."""
         prior = self.session.frame_prior()
         if prior is None:
-            self.count("camera_frames_not_aligned")
-            return
+            self.count("camera_frames_acquisition")
         keep = self.recorder is not None and self.recorder.frame_due()
         item = (time_usec, prior, load, jpeg, keep)
         if self._frame_busy:

@@ -51,7 +51,7 @@ def frames(tmp_path_factory):
     return folder
 
 
-def fly(tmp_path, source):
+def fly(tmp_path, source, gnss_lost_s=5.0):
     mav_port, det_port = free_port(), free_port()
     cfg = loopback_config(tmp_path, f"udpin:127.0.0.1:{mav_port}", det_port,
                           "output: {rate_hz: 30, frame: ekf_origin}\n"
@@ -63,7 +63,7 @@ def fly(tmp_path, source):
     link = LoopbackAutopilot(mav_port, det_port)
     time.sleep(1.0)
     events = [e for e in approach_events(np.random.default_rng(2), settings.camera, settings.mount,
-                                         settings.landmark_map, duration_s=FLIGHT_S)
+                                         settings.landmark_map, duration_s=FLIGHT_S, gnss_lost_s=gnss_lost_s)
               if e[1] == "mavlink"]  # the camera is the frame source: no detections stream
     link.fly(events)
     proc.send_signal(signal.SIGTERM)
@@ -83,6 +83,15 @@ def test_a_frames_folder_is_fused_at_its_own_times(tmp_path, frames):
     # are counted as such; the rest detected in the windows of the prediction and fused
     assert c["camera_frames"] == int(FLIGHT_S * FRAME_HZ) - 1, c
     assert c["fix_accepted"] >= 0.7 * FRAME_HZ * (FLIGHT_S - 4.0), c
+    assert len(vpe) > 30 * 3 and wrong == 0, (len(vpe), wrong)
+
+
+def test_without_gnss_the_frames_themselves_align_the_sins(tmp_path, frames):
+    # no trusted GNSS at all: no prediction for the detector's windows, so the whole frame is
+    # searched, the fixes without a prior start the SINS (two unique ones 0.5-2 s apart)
+    rc, stderr, c, vpe, wrong = fly(tmp_path, f"frames:{frames}", gnss_lost_s=-1.0)
+    assert rc == 0 and "Traceback" not in stderr, stderr[-3000:]
+    assert c.get("aligned_camera") == 1 and c["camera_frames_acquisition"] >= 5, c
     assert len(vpe) > 30 * 3 and wrong == 0, (len(vpe), wrong)
 
 
