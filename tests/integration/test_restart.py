@@ -45,7 +45,8 @@ def restarts(tmp_path_factory):
     """Daemon 1 fuses and sends, is killed and restarted at once (same config, ports and state
     folder: what systemd's Restart=on-failure does); daemon 2 re-initialises from the autopilot's
     GNSS solution and sends; the GNSS is lost (as in a GNSS-denied landing), daemon 2 is killed
-    and restarted; daemon 3 has nothing to align on. The steps wait for what the daemons do, not
+    and restarted; daemon 3 has no GNSS to align on (only the camera: it may start from two
+    unique fixes). The steps wait for what the daemons do, not
     for fixed times, so a loaded machine makes the test slower, not wrong."""
     tmp = tmp_path_factory.mktemp("restart")
     mav_port, det_port = free_port(), free_port()
@@ -123,10 +124,13 @@ def test_after_a_restart_nothing_stale_is_sent(restarts):
     by_counter = {}
     for arrival, t_state, m in vpe:
         by_counter.setdefault(m.reset_counter, []).append((arrival, t_state))
-    # the counter says which daemon sent: 0 the first, 1 the second, 2 (the third) sent nothing
-    # — it had no GNSS solution to start from, and it has no state from before to send
-    assert set(by_counter) == {0, 1}, sorted(by_counter)
+    # the counter says which daemon sent: 0 the first, 1 the second, 2 the third — which had no
+    # GNSS solution to start from: if it sent, it started from the camera's own fixes, after its
+    # kill, and never a state from before it
+    assert {0, 1} <= set(by_counter) <= {0, 1, 2}, sorted(by_counter)
     assert max(t for _, t in by_counter[0]) < kill_1
+    if 2 in by_counter:
+        assert min(t for _, t in by_counter[2]) > restarts["times"]["kill_2"]
     # the second re-initialised from the autopilot: every state it sends is one of its own (none
     # from before the kill), with the counter bumped so the autopilot's EKF re-anchors on it
     assert min(t for _, t in by_counter[1]) > kill_1
