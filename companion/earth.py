@@ -92,6 +92,8 @@ def C_en(lat, lon):
 
     Scalars -> (3, 3); arrays (n,) -> (n, 3, 3).
     """
+    if np.ndim(lat) == 0 and np.ndim(lon) == 0:
+        return np.array(_C_en_rows(float(lat), float(lon)))
     sl, cl = np.sin(lat), np.cos(lat)
     so, co = np.sin(lon), np.cos(lon)
     z = np.zeros_like(sl)
@@ -100,9 +102,26 @@ def C_en(lat, lon):
                      np.stack([cl, z, -sl], -1)], -2)
 
 
+# single points in float math: numpy costs about 1 us an operation, and the service converts a
+# point at every output (these paths are 5-10x faster; the tests hold them to the array paths)
+
+def _C_en_rows(lat, lon):
+    sl, cl = math.sin(lat), math.cos(lat)
+    so, co = math.sin(lon), math.cos(lon)
+    return ((-sl * co, -so, -cl * co), (-sl * so, co, -cl * so), (cl, 0.0, -sl))
+
+
+def _ecef_point(lat, lon, h):
+    sl, cl = math.sin(lat), math.cos(lat)
+    R_E = A / math.sqrt(1.0 - E2 * sl * sl)
+    return ((R_E + h) * cl * math.cos(lon), (R_E + h) * cl * math.sin(lon), ((1.0 - E2) * R_E + h) * sl)
+
+
 def ecef_from_lla(lla):
     """ECEF position (m) from (lat rad, lon rad, ellipsoidal h m). (3,) or (n, 3) -> same shape."""
     lla = np.asarray(lla, dtype=float)
+    if lla.shape == (3,):
+        return np.array(_ecef_point(*lla.tolist()))
     lat, lon, h = lla[..., 0], lla[..., 1], lla[..., 2]
     _, R_E = radii(lat)
     return np.stack([(R_E + h) * np.cos(lat) * np.cos(lon),
@@ -117,6 +136,8 @@ def lla_from_ecef(r_eb_e):
     for heights from -10 km to 100 km (round trip is tested).
     """
     r = np.asarray(r_eb_e, dtype=float)
+    if r.shape == (3,):
+        return np.array(_lla_point(*r.tolist()))
     x, y, z = r[..., 0], r[..., 1], r[..., 2]
     lon = np.arctan2(y, x)
     p = np.hypot(x, y)
@@ -132,15 +153,43 @@ def lla_from_ecef(r_eb_e):
     return np.stack([lat, lon, h], -1)
 
 
+def _lla_point(x, y, z):
+    """:func:`lla_from_ecef` of one point, in float math (the same steps)."""
+    lon = math.atan2(y, x)
+    p = math.hypot(x, y)
+    ep2 = E2 / (1.0 - E2)
+    beta = math.atan2(z * A, p * B)
+    lat = math.atan2(z + ep2 * B * math.sin(beta) ** 3, p - E2 * A * math.cos(beta) ** 3)
+    for _ in range(2):
+        sl = math.sin(lat)
+        R_E = A / math.sqrt(1.0 - E2 * sl * sl)
+        h = p * math.cos(lat) + z * sl - A * A / R_E
+        lat = math.atan2(z, p * (1.0 - E2 * R_E / (R_E + h)))
+    sl = math.sin(lat)
+    R_E = A / math.sqrt(1.0 - E2 * sl * sl)
+    h = p * math.cos(lat) + z * sl - A * A / R_E
+    return lat, lon, h
+
+
 def ned_from_lla(lla, lla_ref):
     """Local NED position (m) of lla about the reference point lla_ref (the touchdown point).
 
     lla: (3,) or (n, 3) rad, rad, ellipsoidal m; lla_ref: (3,). Returns the same shape as lla.
     The NED axes are those of the reference point (a tangent plane, not curvilinear).
     """
-    lla_ref = np.asarray(lla_ref, dtype=float)
-    d_e = ecef_from_lla(lla) - ecef_from_lla(lla_ref)
-    return d_e @ C_en(lla_ref[0], lla_ref[1])
+    lla = np.asarray(lla, dtype=float)
+    lat_r, lon_r, h_r = np.asarray(lla_ref, dtype=float).tolist()
+    if lla.shape == (3,):
+        x, y, z = _ecef_point(*lla.tolist())
+        x_r, y_r, z_r = _ecef_point(lat_r, lon_r, h_r)
+        dx, dy, dz = x - x_r, y - y_r, z - z_r
+        sl, cl = math.sin(lat_r), math.cos(lat_r)
+        so, co = math.sin(lon_r), math.cos(lon_r)
+        # C_en(lat_r, lon_r).T @ d_e
+        return np.array([-sl * co * dx - sl * so * dy + cl * dz, -so * dx + co * dy,
+                         -cl * co * dx - cl * so * dy - sl * dz])
+    d_e = ecef_from_lla(lla) - ecef_from_lla([lat_r, lon_r, h_r])
+    return d_e @ C_en(lat_r, lon_r)
 
 
 def lla_from_ned(r_n, lla_ref):

@@ -132,3 +132,13 @@ def theta_n_from_rpy_jacobian(pitch, yaw):
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
     return np.array([[cp * cy, -sy, 0.0], [cp * sy, cy, 0.0], [-sp, 0.0, 1.0]])
+
+
+def rpy_from_theta_n_jacobian(pitch, yaw):
+    """The inverse of :func:`theta_n_from_rpy_jacobian`, written out:
+    ``[d_roll, d_pitch, d_yaw] = J_inv @ delta_theta_n``; singular at pitch = +-90 deg.
+    Maps a rotation-vector covariance to roll/pitch/yaw: ``R_rpy = J_inv R_theta J_inv^T``.
+    Scalars (rad) -> (3, 3)."""
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array([[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [sp * cy / cp, sp * sy / cp, 1.0]])

@@ -57,6 +57,7 @@ import re
 import stat
 import time
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # a superset of common
 
 from companion.errors import ConfigError
@@ -237,10 +238,13 @@ def termios_speed(baud):
     return getattr(termios, f"B{int(baud)}", None)
 
 
+_UPPER_6 = np.triu_indices(6)  # row-major: (0, 0), (0, 1) ... (0, 5), (1, 1) ...
+
+
 def upper_triangle(cov):
     """The 21 elements of a 6 x 6 covariance's upper-right triangle, row-major, as MAVLink's
     pose covariance lays them out (diagonal at 0, 6, 11, 15, 18, 20). cov: (6, 6)."""
-    return [float(cov[i][j]) for i in range(6) for j in range(i, 6)]
+    return np.asarray(cov, dtype=float)[_UPPER_6].tolist()
 
 
 def covariance_from_upper_triangle(values):
@@ -379,7 +383,8 @@ class Codec:
         while msg is not None:
             if self._accept(msg):
                 good.append(msg)
-            msg = self._parse(b"")
+            # an empty buffer holds no frame: pymavlink would say so in a few microseconds
+            msg = self._parse(b"") if parser.buf_index < len(parser.buf) else None
         if parser.buf_index:
             # pymavlink frees its buffer only when it is emptied exactly; a stream whose reads
             # never end on a frame boundary would grow it for ever
@@ -522,7 +527,7 @@ class Codec:
     def vision_speed_estimate(self, usec, v_n, cov3, reset_counter):
         """VISION_SPEED_ESTIMATE bytes: v_n (3,) m/s NED, cov3 (3, 3) row-major."""
         return self._pack(self._mav.vision_speed_estimate_encode(
-            int(usec), *(float(c) for c in v_n), [float(cov3[i][j]) for i in range(3) for j in range(3)],
+            int(usec), *(float(c) for c in v_n), np.asarray(cov3, dtype=float).reshape(9).tolist(),
             int(reset_counter) & 0xFF))
 
     def timesync(self, tc1, ts1):

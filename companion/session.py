@@ -63,6 +63,7 @@ import collections
 import dataclasses
 import logging
 import math
+import operator
 
 import numpy as np
 
@@ -102,6 +103,10 @@ IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the r
 OUTPUT_MESSAGES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", "ATT_POS_MOCAP",
                    "GPS_INPUT", "LANDING_TARGET")
 GPS_INPUT_SATELLITES = 10  # what GPS_INPUT claims: ArduPilot's EKF wants >= 6 to use a GNSS
+CODEC_PROBLEMS = tuple(name for name in mavlink_io.COUNTERS if name != "received")  # as health counters
+_codec_problems = operator.attrgetter(*CODEC_PROBLEMS)
+_POS_ATT = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])  # P's position and attitude block
+_DIAG_3 = ([0, 1, 2], [0, 1, 2])  # the diagonal of a covariance's position block
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
            "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN")
 
@@ -191,6 +196,7 @@ class Session:
         self.estimator = None
         self.reset_counter = reset_counter
         self.counters = {}
+        self._codec_problems = None  # the codec's problem counters last copied into counters
         self.ap = _Autopilot()
         self._seconds = 0
         self._ap_seconds = 0  # tick_seconds since the autopilot's first HEARTBEAT
@@ -238,9 +244,12 @@ class Session:
         out = []
         for msg in self.codec.feed(data):
             out += self.on_message(msg, now_ns)
-        for name, value in self.codec.counters().items():
-            if name != "received" and (value or name == "bad_data"):
-                self.counters[name] = value
+        problems = _codec_problems(self.codec)
+        if problems != self._codec_problems:  # rare: compared in one C call, copied when changed
+            self._codec_problems = problems
+            for name, value in zip(CODEC_PROBLEMS, problems, strict=True):
+                if value or name == "bad_data":
+                    self.counters[name] = value
         return out
 
     def _unix_s(self):
@@ -395,17 +404,14 @@ class Session:
         nav = self.estimator.nav()
         origin = self._output_origin()
         r_n = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), origin)
-        rpy = nav.rpy
-        P = self.estimator.P
+        _, pitch, yaw = frames.rpy_from_q(nav.q_nb)
         # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian
-        J_inv = np.linalg.inv(frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2]))
         T = np.eye(6)
-        T[3:, 3:] = J_inv
-        idx = list(range(0, 3)) + list(range(6, 9))
-        cov6 = T @ P[np.ix_(idx, idx)] @ T.T
+        T[3:, 3:] = frames.rpy_from_theta_n_jacobian(pitch, yaw)
+        cov6 = T @ self.estimator.P[_POS_ATT] @ T.T
         # what the filter cannot know: camera calibration, mount and landmark survey errors, and
         # the correlated part of the fixes' errors (a P3P bias at short range), as a floor
-        cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
+        cov6[_DIAG_3] += self.settings.pos_sd_floor_m**2
         usec = self._local_usec(nav.t)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True

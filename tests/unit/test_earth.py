@@ -48,6 +48,24 @@ def test_lla_ecef_round_trip(rng):
     np.testing.assert_allclose(back[:, 2], lla[:, 2], rtol=0, atol=1e-6)
 
 
+def test_single_points_match_the_array_paths(rng):
+    # one point goes through float math (the service's per-output path), a stack through numpy:
+    # the same formulas, so they agree to the rounding of ECEF coordinates (ulp of 6.4e6 m is
+    # 0.9 nm; a difference of two such, 2 nm)
+    lla = np.column_stack([rng.uniform(-1.5, 1.5, 50), rng.uniform(-np.pi, np.pi, 50),
+                           rng.uniform(-1e4, 1e5, 50)])
+    ref = np.array([np.radians(55.0), np.radians(37.0), 150.0])
+    r_e, r_n = earth.ecef_from_lla(lla), earth.ned_from_lla(lla, ref)
+    back = earth.lla_from_ecef(r_e)
+    C = earth.C_en(lla[:, 0], lla[:, 1])
+    for k in range(len(lla)):
+        np.testing.assert_allclose(earth.ecef_from_lla(lla[k]), r_e[k], rtol=0, atol=2e-9)
+        np.testing.assert_allclose(earth.ned_from_lla(lla[k], ref), r_n[k], rtol=0, atol=5e-9)
+        np.testing.assert_allclose(earth.lla_from_ecef(r_e[k])[:2], back[k, :2], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(earth.lla_from_ecef(r_e[k])[2], back[k, 2], rtol=0, atol=2e-9)
+        np.testing.assert_allclose(earth.C_en(*lla[k, :2]), C[k], rtol=0, atol=1e-15)
+
+
 def test_ecef_known_point():
     np.testing.assert_allclose(earth.ecef_from_lla([0.0, 0.0, 0.0]), [earth.A, 0, 0], atol=1e-9)
     np.testing.assert_allclose(earth.ecef_from_lla([np.pi / 2, 0.0, 0.0]), [0, 0, earth.B], atol=1e-6)

@@ -68,3 +68,5 @@ def test_euler_jacobian_against_finite_differences(rng):
         Cp, Cm = frames.C_nb_from_euler(*(rpy + d)), frames.C_nb_from_euler(*(rpy - d))
         col = (frames.rotvec_from_C(Cp @ C.T) - frames.rotvec_from_C(Cm @ C.T)) / (2 * eps)
         np.testing.assert_allclose(J[:, i], col, atol=1e-9)  # central difference: O(eps^2)
+    # the inverse, written out: exact to rounding (the entries are O(1) at this pitch)
+    np.testing.assert_allclose(frames.rpy_from_theta_n_jacobian(rpy[1], rpy[2]) @ J, np.eye(3), atol=1e-15)
