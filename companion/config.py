@@ -31,6 +31,7 @@ Default files ship in ``companion/data/`` (:data:`DATA_DIR`).
 """
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -289,6 +290,7 @@ _CHILD = ("import json, sys\n"
 
 
 def _precheck_calibration(path):
+    """The file's bytes, once they pass the checks OpenCV's parser is not trusted with."""
     try:
         size = os.path.getsize(path)
         with open(path, "rb") as f:
@@ -317,6 +319,7 @@ def _precheck_calibration(path):
                     raise ConfigError(path, m.group(1),
                                       f"given twice (lines {seen[m.group(1)]} and {i})")
                 seen[m.group(1)] = i
+    return raw
 
 
 def _read_filestorage(path, keys, isolated):
@@ -340,7 +343,7 @@ def _read_filestorage(path, keys, isolated):
         raise ConfigError(path, None, f"OpenCV reader failed: {tail}") from None
 
 
-def load_calibration(path=DEFAULT_CALIBRATION, *, isolated=True):
+def load_calibration(path=DEFAULT_CALIBRATION, *, isolated=True, parsed_sha256=None):
     """Read an OpenCV calibration file into a :class:`~companion.photogrammetry.camera.Camera`.
 
     Parameters
@@ -349,6 +352,10 @@ def load_calibration(path=DEFAULT_CALIBRATION, *, isolated=True):
     isolated : bool
         Parse in a child process (default), so that a crash of OpenCV's parser is a
         ConfigError; False parses in this process (still pre-checked, ~100x faster).
+    parsed_sha256 : str or None
+        The hex SHA-256 of bytes OpenCV has parsed before without crashing: a file of exactly
+        those bytes is parsed in this process (its parser is deterministic). A replay saves
+        the child's ~0.2 s (most of it importing cv2) this way.
 
     Raises
     ------
@@ -357,7 +364,9 @@ def load_calibration(path=DEFAULT_CALIBRATION, *, isolated=True):
         shape, non-finite or out of range (focal lengths > 0, principal point inside the
         image, 4/5/8/12/14 distortion coefficients).
     """
-    _precheck_calibration(path)
+    raw = _precheck_calibration(path)
+    if parsed_sha256 is not None and hashlib.sha256(raw).hexdigest() == parsed_sha256:
+        isolated = False
     got = _read_filestorage(path, CALIBRATION_KEYS, isolated)
     if "__error__" in got:
         raise ConfigError(path, None, f"OpenCV cannot parse it: {got['__error__']}")
@@ -548,9 +557,11 @@ def _file(section, key, path, prefix, default):
     return (Path(path).parent / value).resolve()
 
 
-def load_service(path=DEFAULT_SERVICE):
+def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
     """Read and validate the service config (``companion.yaml``; the shipped one documents every
-    key). Every referenced file is loaded too, so a bad one stops start-up naming it."""
+    key). Every referenced file is loaded too, so a bad one stops start-up naming it.
+    parsed_sha256: passed to :func:`load_calibration` (replay: the digest of the copy the
+    recording made of a calibration the live service had parsed)."""
     from companion.eskf import ImuNoise
     from companion.estimator import FilterConfig
     from companion.session import ServiceSettings
@@ -618,7 +629,8 @@ def load_service(path=DEFAULT_SERVICE):
             raise ConfigError(path, "mavlink.signing_key", str(exc)) from None
     settings = ServiceSettings(
         touchdown,
-        load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION)),
+        load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION),
+                         parsed_sha256=parsed_sha256),
         parse_mount(cam.get("mount") or {}, path, "camera.mount"),
         load_landmarks(_file(cam, "landmarks", path, "camera", DEFAULT_LANDMARKS)),
         filter_config,

@@ -29,6 +29,7 @@ the recording while the service goes on.
 
 import base64
 import datetime
+import hashlib
 import json
 import logging
 import pathlib
@@ -39,6 +40,8 @@ import threading
 import time
 
 import yaml
+
+from companion import config
 
 log = logging.getLogger(__name__)
 
@@ -53,20 +56,28 @@ def _json_arg(value):
     return value
 
 
+def file_sha256(path):
+    """The hex SHA-256 of a file's bytes."""
+    return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
+
+
 def session_config(service, folder):
     """Write ``folder/config/companion.yaml`` (and copies of the files it names) for replay:
-    the run's config with the calibration and landmark files copied beside it, recording off, and
-    the signing key file (if any) named by its absolute path. Returns the path."""
+    the run's config with the calibration and landmark files it used copied beside it (the
+    shipped defaults too: another install may ship others), recording off, and the signing key
+    file (if any) named by its absolute path. Returns (the path, the SHA-256 of the calibration
+    copy: bytes OpenCV parsed when the service started)."""
     cfg_dir = pathlib.Path(folder) / "config"
     cfg_dir.mkdir(parents=True, exist_ok=True)
     data = yaml.safe_load(service.path.read_text()) or {}
     camera = data.get("camera") or {}
-    for key in ("calibration", "landmarks"):
+    defaults = {"calibration": config.DEFAULT_CALIBRATION, "landmarks": config.DEFAULT_LANDMARKS}
+    for key, default in defaults.items():
         name = camera.get(key)
-        if name is not None:
-            source = (service.path.parent / name).resolve()
-            shutil.copyfile(source, cfg_dir / f"{key}{source.suffix}")
-            camera[key] = f"{key}{source.suffix}"
+        source = default if name is None else (service.path.parent / name).resolve()
+        shutil.copyfile(source, cfg_dir / f"{key}{source.suffix}")
+        camera[key] = f"{key}{source.suffix}"
+    calibration_sha256 = file_sha256(cfg_dir / camera["calibration"])
     data["camera"] = camera
     mav = data.get("mavlink") or {}
     if mav.get("signing_key") is not None:
@@ -78,7 +89,7 @@ def session_config(service, folder):
     data["service"] = {**(data.get("service") or {}), "state_dir": "state", "status_socket": "status.sock"}
     path = cfg_dir / "companion.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+    return path, calibration_sha256
 
 
 class Recorder:
@@ -110,7 +121,7 @@ class Recorder:
                 n += 1
                 folder = self.root / f"{stamp:%Y%m%dT%H%M%SZ}-r{reset_counter:03d}-{n}"
             folder.mkdir()
-            config_path = session_config(service, folder)
+            config_path, calibration_sha256 = session_config(service, folder)
         except (OSError, yaml.YAMLError) as exc:
             self._fail(f"cannot start the recording in {self.root}: {exc}")
             return
@@ -119,6 +130,7 @@ class Recorder:
         header = {"format": FORMAT, "unix_ns": self._unix0_ns, "monotonic_ns": self._mono0,
                   "reset_counter": reset_counter, "session_args": dict(session_args or {}),
                   "config": str(config_path.relative_to(folder)),
+                  "calibration_sha256": calibration_sha256,
                   "source_config": str(service.path)}
         self._put("core", (json.dumps({"h": header}) + "\n").encode())
         self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)

@@ -102,8 +102,11 @@ def _arg(value):
 
 
 def session_service(folder, header):
-    """The config the session ran with (its copy in the session folder)."""
-    return config.load_service(pathlib.Path(folder) / header["config"])
+    """The config the session ran with (its copy in the session folder). Its calibration is parsed
+    in this process when it has the digest the recording gave it (the bytes the live service
+    parsed), else in a child (see config.load_calibration)."""
+    return config.load_service(pathlib.Path(folder) / header["config"],
+                               parsed_sha256=header.get("calibration_sha256"))
 
 
 def replay(folder, progress=None, on_call=None):

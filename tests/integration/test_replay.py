@@ -58,8 +58,12 @@ def test_the_session_is_recorded_in_rotated_parts(session):
     assert len(cores) >= 2 and tlogs, (cores, tlogs)
     header = json.loads(cores[0].read_text().splitlines()[0])["h"]
     assert header["format"] == recording.FORMAT and header["reset_counter"] == 0
-    # the config copy loads on its own (replay needs nothing outside the session folder)
+    # the config copy loads on its own (replay needs nothing outside the session folder): with
+    # the calibration and landmarks the run used (the shipped defaults here), the calibration
+    # with the digest that lets replay parse it in its own process
     assert config.load_service(folder / header["config"]).recording is None
+    assert header["calibration_sha256"] == recording.file_sha256(folder / "config" / "calibration.yaml")
+    assert (folder / "config" / "landmarks.yaml").read_bytes() == config.DEFAULT_LANDMARKS.read_bytes()
     # the tlog is a MAVLink telemetry log pymavlink reads: our VPE among the autopilot's IMU
     from pymavlink import mavutil
 

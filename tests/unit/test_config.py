@@ -1,5 +1,6 @@
 """companion.config: landmark map, mount, prior (YAML) and the OpenCV calibration (FileStorage)."""
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -120,6 +121,20 @@ def test_calibration_written_by_filestorage_loads_both_ways(tmp_path):
     config.write_calibration(tmp_path / "b.yaml", cam)
     back = config.load_calibration(tmp_path / "b.yaml", isolated=False)
     assert np.array_equal(back.K, cam.K) and np.array_equal(back.dist, cam.dist)
+
+
+def test_calibration_with_the_digest_of_parsed_bytes_is_parsed_in_process(tmp_path, monkeypatch):
+    path = opencv_written(tmp_path)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    children = []
+    real_run = config.subprocess.run
+    monkeypatch.setattr(config.subprocess, "run", lambda *a, **k: children.append(a) or real_run(*a, **k))
+    assert config.load_calibration(path, parsed_sha256=digest).K[1, 1] == 1001.0
+    assert children == []
+    # one byte changed: not the bytes parsed before, so the child reads it
+    path.write_bytes(path.read_bytes().replace(b"1001.", b"1002."))
+    assert config.load_calibration(path, parsed_sha256=digest).K[1, 1] == 1002.0
+    assert len(children) == 1
 
 
 @pytest.mark.parametrize("override, key", [
