@@ -201,6 +201,7 @@ class Session:
         self._seconds = 0
         self._ap_seconds = 0  # tick_seconds since the autopilot's first HEARTBEAT
         self._seen = set()  # message types received since the start or the last autopilot reboot
+        self._routes = {}  # message type -> (its rx_ counter, its _on_ handler or None)
         self._raw_requested = False
         self._rerequest = False
         self._future = collections.deque(maxlen=FUTURE_FIXES)  # frames ahead of the IMU stream
@@ -257,9 +258,12 @@ class Session:
 
     def on_message(self, msg, now_ns):
         kind = msg.get_type()
-        self._count(f"rx_{kind.lower()}")
+        route = self._routes.get(kind)
+        if route is None:  # the first of its kind: its counter and handler, looked up once
+            route = self._routes[kind] = (f"rx_{kind.lower()}", getattr(self, f"_on_{kind.lower()}", None))
+        counter, handler = route
+        self.counters[counter] = self.counters.get(counter, 0) + 1
         self._seen.add(kind)
-        handler = getattr(self, f"_on_{kind.lower()}", None)
         return handler(msg, now_ns) if handler is not None else []
 
     def on_detections(self, time_usec, uv_px, now_ns):
@@ -756,7 +760,7 @@ class Session:
         idle = self.phases.phase.value == "idle"
         due = idle and t - self._last_align_t >= self.settings.realign_s
         # align only on a stream at its rate: a pre-request trickle (2 Hz) would be all gaps
-        if self._trusted() and self._imu_at_rate() and (self.estimator is None or due):
+        if (self.estimator is None or due) and self._trusted() and self._imu_at_rate():
             out += self._align(t)
         if self.estimator is not None:
             self._update_baro_aid(t)
