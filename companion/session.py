@@ -111,6 +111,22 @@ STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDE
            "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN")
 
 
+def largest_eigenvalue_sym3(M):
+    """The largest eigenvalue of a symmetric 3 x 3 matrix (nested lists or an array), in closed
+    form (the trigonometric solution of the characteristic cubic; Smith 1961). Float math:
+    numpy's eigvalsh costs ~5 us a call, and the output checks one at every instant."""
+    (a, b, c), (_, d, e), (_, _, f) = M
+    off2 = b * b + c * c + e * e
+    q = (a + d + f) / 3.0
+    p = math.sqrt(((a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2.0 * off2) / 6.0)
+    if p == 0.0:
+        return q  # a multiple of the identity
+    a, d, f = (a - q) / p, (d - q) / p, (f - q) / p
+    b, c, e = b / p, c / p, e / p
+    half_det = 0.5 * (a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c))
+    return q + 2.0 * p * math.cos(math.acos(min(1.0, max(-1.0, half_det))) / 3.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class ServiceSettings:
     """The service's settings (loaded and validated by companion.config).
@@ -522,7 +538,7 @@ class Session:
             return "rejected_streak"
         if self._last_fix_t is None or est.sins.t - self._last_fix_t > self.settings.coast_limit_s:
             return "coast_limit"
-        if math.sqrt(np.linalg.eigvalsh(est.P[0:3, 0:3]).max()) > self.settings.pos_sd_limit_m:
+        if largest_eigenvalue_sym3(est.P[0:3, 0:3].tolist()) > self.settings.pos_sd_limit_m**2:
             return "covariance_limit"
         if self.settings.output_frame == "ekf_origin" and self._output_origin() is None:
             return "no_origin"

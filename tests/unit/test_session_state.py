@@ -5,8 +5,9 @@ import json
 import math
 
 import numpy as np
+import pytest
 
-from companion import frames, mavlink_io
+from companion import frames, mavlink_io, session
 from companion.session import Session
 from tests.integration.test_session import LOCAL_NS, fly, settings, settings_xy
 from tests.scripted import BOOT_US, autopilot_packer
@@ -184,3 +185,15 @@ def test_an_autopilot_reboot_forgets_its_origin_and_solution(rng):
              if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
     # every stream asked for again (its rates are the new boot's defaults), the origin among them
     assert mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN in {int(m.param1) for m in asked}
+
+
+def test_largest_eigenvalue_in_closed_form_matches_numpy():
+    rng = np.random.default_rng(5)
+    for k in range(3000):
+        A = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-3, 3)
+        M = [A @ A.T, np.diag(rng.uniform(0.0, 5.0, 3)), np.diag([2.0, 2.0, 2.0 + 1e-12]),
+             np.full((3, 3), 1.0)][k % 4]  # general, diagonal, a near-triple root, rank one
+        expected = np.linalg.eigvalsh(M).max()
+        # the cubic's trigonometric root: measured worst 3e-13 relative over these cases
+        assert session.largest_eigenvalue_sym3(M.tolist()) == pytest.approx(expected, rel=1e-11, abs=1e-15)
+    assert session.largest_eigenvalue_sym3((4.0 * np.eye(3)).tolist()) == 4.0
