@@ -6,7 +6,10 @@ detections), then replays it ``--runs`` times in this process and prints the med
 replay (config and calibration load included) and the calls alone, each as a multiple of real
 time, with ``--check``'s verdict. Run from the repo root::
 
-    python benchmarks/bench_replay.py [--seconds 100] [--runs 3]
+    python benchmarks/bench_replay.py [--seconds 100] [--runs 3] [--session DIR]
+
+``--session DIR`` replays a session recorded before instead (``companion-sitl landing --record
+DIR``'s, say) and records nothing.
 
 Prints figures; asserts nothing. (The recording takes ``--seconds`` of wall time.)
 """
@@ -51,10 +54,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=100.0, help="length of the recorded session")
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--session", type=Path, help="a recorded session (or a recording folder) to replay")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as folder:
-        print(f"recording a {args.seconds:g} s session (real time)...", flush=True)
-        session = record(Path(folder), args.seconds)
+        if args.session is not None:
+            session = recording.session_folder(args.session)
+        else:
+            print(f"recording a {args.seconds:g} s session (real time)...", flush=True)
+            session = record(Path(folder), args.seconds)
         whole, setup, span = [], [], None
         for _ in range(args.runs):
             t0 = time.perf_counter()

@@ -438,6 +438,10 @@ def _cmd_replay(args):
         print(f"companion replay --check: {compared} navigation outputs compared, {differing} differ")
         for note in notes:
             print(f"  {note}")
+        recorded_by = result.header.get("code_sha256")
+        if differing and recorded_by != recording.code_sha256():
+            print(f"  the session was recorded by another build of companion (code {str(recorded_by)[:12]}, "
+                  f"this one {recording.code_sha256()[:12]}): replay it with that build to compare bits")
         if differing:
             status = EXIT_REJECTED
     if result.truncated is not None:

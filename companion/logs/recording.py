@@ -61,6 +61,17 @@ def file_sha256(path):
     return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
 
 
+def code_sha256():
+    """The hex SHA-256 of this build's core: every .py file of the companion package, by relative
+    path and content. A replay is bit-identical only on the build that recorded (--check says
+    which one that was when they differ)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
 def session_config(service, folder):
     """Write ``folder/config/companion.yaml`` (and copies of the files it names) for replay:
     the run's config with the calibration and landmark files it used copied beside it (the
@@ -131,6 +142,7 @@ class Recorder:
                   "reset_counter": reset_counter, "session_args": dict(session_args or {}),
                   "config": str(config_path.relative_to(folder)),
                   "calibration_sha256": calibration_sha256,
+                  "code_sha256": code_sha256(),
                   "source_config": str(service.path)}
         self._put("core", (json.dumps({"h": header}) + "\n").encode())
         self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)

@@ -113,6 +113,15 @@ def test_replay_check_fails_when_an_output_differs(session, tmp_path):
     r = companion("replay", copy, "--check")
     assert r.returncode == 1, r.stdout + r.stderr
     assert " 1 differ" in r.stdout and "fields differ: x" in r.stdout
+    assert "another build" not in r.stdout  # recorded by this very code
+    # the same, said to be recorded by another build: --check says why bits may differ
+    core = sorted(copy.glob("core-*.jsonl"))[0]
+    first, rest = core.read_bytes().split(b"\n", 1)
+    header = json.loads(first)
+    header["h"]["code_sha256"] = "0" * 64
+    core.write_bytes(json.dumps(header).encode() + b"\n" + rest)
+    r = companion("replay", copy, "--check")
+    assert r.returncode == 1 and "recorded by another build of companion (code 000000000000" in r.stdout, r.stdout
 
 
 def test_a_cut_recording_replays_to_its_last_record_and_a_corrupt_one_is_refused(session, tmp_path):
