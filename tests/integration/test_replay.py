@@ -121,7 +121,8 @@ def test_replay_check_fails_when_an_output_differs(session, tmp_path):
     header["h"]["code_sha256"] = "0" * 64
     core.write_bytes(json.dumps(header).encode() + b"\n" + rest)
     r = companion("replay", copy, "--check")
-    assert r.returncode == 1 and "recorded by another build of companion (code 000000000000" in r.stdout, r.stdout
+    assert r.returncode == 1, r.stdout
+    assert "recorded by another build of companion (code 000000000000" in r.stdout, r.stdout
 
 
 def test_a_cut_recording_replays_to_its_last_record_and_a_corrupt_one_is_refused(session, tmp_path):

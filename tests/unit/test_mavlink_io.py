@@ -370,3 +370,56 @@ def test_command_long_pads_its_params():
     msg = mavlink.MAVLink(None).parse_buffer(mavlink_io.Codec(1).command_long(7, 191, 25.0))[0]
     assert (msg.target_system, msg.target_component, msg.command) == (7, 1, 191)
     assert (msg.param1, msg.param7) == (25.0, 0.0)
+
+
+def _frame_v2(msgid, payload, seq=7, system=1, component=1):
+    """An unsigned MAVLink 2 frame of any payload bytes, with its right CRC."""
+    header = bytes([0xFD, len(payload), 0, 0, seq, system, component]) + msgid.to_bytes(3, "little")
+    crc = mavlink.x25crc(header[1:] + payload + bytes([mavlink.mavlink_map[msgid].crc_extra])).crc
+    return header + payload + crc.to_bytes(2, "little")
+
+
+def _same_value(a, b):
+    return a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
+
+
+def test_whole_frames_decode_as_pymavlink_decodes_them(rng):
+    # every message of the dialect, random payload bytes (NaNs, extremes), whole and with the
+    # trailing zeros MAVLink 2 trims: the fast path gives pymavlink's message, field for field
+    reference = mavlink.MAVLink(None)
+    fast = 0
+    for msgid, cls in sorted(mavlink.mavlink_map.items()):
+        for trim in (False, True):
+            payload = bytes(rng.integers(0, 256, cls.unpacker.size, dtype=np.uint8))
+            if trim:
+                payload = payload[:max(1, len(payload) // 2)].rstrip(b"\0") or b"\1"
+            data = _frame_v2(msgid, payload)
+            ours = mavlink_io._decode_whole_frame(data)
+            if ours is None:
+                continue
+            fast += 1
+            theirs = reference.decode(bytearray(data))
+            assert ours.get_type() == theirs.get_type()
+            assert ours.get_header().__dict__ == theirs.get_header().__dict__
+            assert (ours.get_msgbuf(), ours.get_payload(), ours.get_crc()) == (
+                theirs.get_msgbuf(), theirs.get_payload(), theirs.get_crc())
+            assert ours.get_signed() is theirs.get_signed() is False
+            for name in theirs.get_fieldnames():
+                assert _same_value(getattr(ours, name), getattr(theirs, name)), (cls.__name__, name)
+    assert fast > 100  # the plain messages (HIGHRES_IMU among them) took the fast path
+
+
+def test_whole_frames_the_fast_path_leaves_to_pymavlink():
+    imu = mavlink.MAVLink_highres_imu_message(1, *[0.5] * 13, 0x1FF, 0)
+    data = bytes(imu.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=1)))
+    assert mavlink_io._decode_whole_frame(data).xacc == 0.5
+    bad_crc = data[:-1] + bytes([data[-1] ^ 1])
+    two_frames = data + data
+    signed = data[:2] + b"\x01" + data[3:]
+    statustext = bytes(mavlink.MAVLink_statustext_message(6, b"hello").pack(mavlink.MAVLink(None)))
+    for frame in (bad_crc, two_frames, data[:-3], signed, statustext, b"\xfe" + data[1:]):
+        assert mavlink_io._decode_whole_frame(frame) is None
+    # and through the Codec: the bad CRC is bad data, the two frames two messages
+    codec = mavlink_io.Codec(255)
+    assert codec.feed(bad_crc) == [] and codec.bad_data == 1
+    assert [m.get_type() for m in codec.feed(two_frames)] == ["HIGHRES_IMU"] * 2
