@@ -63,9 +63,13 @@ def read_core(folder):
     files = _part_files(folder, "core", ".jsonl")
     if not files:
         raise InputFileError(folder, "not a recorded session (no core-0000.jsonl)")
-    records, header, truncated = [], None, None
+    records, truncated = [], None
     for k, path in enumerate(files):
         data = path.read_bytes()
+        whole = _whole_lines(data)
+        if whole is not None:
+            records += whole
+            continue
         offset = 0
         for line in data.splitlines(keepends=True):
             try:
@@ -80,23 +84,34 @@ def read_core(folder):
                     raise InputFileError(path, f"byte {offset}: corrupt record ({exc})") from None
                 truncated = f"{path} at byte {offset}"
                 break
-            if header is None:
-                if "h" not in record or not isinstance(record["h"], dict):
-                    raise InputFileError(path, "byte 0: no header record (not a companion recording)")
-                header = record["h"]
-                if header.get("format") != recording.FORMAT:
-                    raise InputFileError(path, f"byte 0: recording format {header.get('format')!r}, "
-                                               f"this companion reads {recording.FORMAT}")
-            else:
-                records.append(record)
+            records.append(record)
             offset += len(line)
-    if header is None:
+    if not records:
         raise InputFileError(files[0], "byte 0: empty recording")
-    return header, records, truncated
+    if "h" not in records[0] or not isinstance(records[0]["h"], dict):
+        raise InputFileError(files[0], "byte 0: no header record (not a companion recording)")
+    header = records[0]["h"]
+    if header.get("format") != recording.FORMAT:
+        raise InputFileError(files[0], f"byte 0: recording format {header.get('format')!r}, "
+                                       f"this companion reads {recording.FORMAT}")
+    return header, records[1:], truncated
+
+
+def _whole_lines(data):
+    """The records of a part whose every line is a whole JSON object, parsed in one call (a JSON
+    line holds no raw newline: joined by commas they are one array); None otherwise, for the
+    line-by-line reading to say where it breaks."""
+    if not data.endswith(b"\n"):
+        return None
+    try:
+        records = json.loads(b"[" + data[:-1].replace(b"\n", b",") + b"]")
+    except ValueError:
+        return None
+    return records if all(isinstance(r, dict) for r in records) else None
 
 
 def _arg(value):
-    if isinstance(value, dict) and set(value) == {"b64"}:
+    if isinstance(value, dict) and len(value) == 1 and "b64" in value:
         return base64.b64decode(value["b64"])
     return value
 
