@@ -424,7 +424,8 @@ class Session:
         nav = self.estimator.nav()
         origin = self._output_origin()
         r_n = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), origin)
-        _, pitch, yaw = frames.rpy_from_q(nav.q_nb)
+        rpy = frames.rpy_from_q(nav.q_nb)
+        _, pitch, yaw = rpy
         # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian
         T = np.eye(6)
         T[3:, 3:] = frames.rpy_from_theta_n_jacobian(pitch, yaw)
@@ -437,13 +438,14 @@ class Session:
         self._sent_vision = True
         if self.settings.shadow:
             return out
-        return out + [self._encode(name, usec, nav, r_n, cov6, origin) for name in self.settings.messages]
+        return out + [self._encode(name, usec, nav, rpy, r_n, cov6, origin) for name in self.settings.messages]
 
-    def _encode(self, name, usec, nav, r_n, cov6, origin):
-        """One output message of the fused solution (see docs/service.md for who reads which)."""
+    def _encode(self, name, usec, nav, rpy, r_n, cov6, origin):
+        """One output message of the fused solution (rpy: nav's roll, pitch, yaw; see docs/service.md for
+        who reads which)."""
         c, P, rc = self.codec, self.estimator.P, self.reset_counter
         if name == "VISION_POSITION_ESTIMATE":
-            return c.vision_position_estimate(usec, r_n, nav.rpy, cov6, rc)
+            return c.vision_position_estimate(usec, r_n, rpy, cov6, rc)
         if name == "VISION_SPEED_ESTIMATE":
             return c.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], rc)
         C_bn = nav.C_nb.T
@@ -462,7 +464,7 @@ class Session:
                 gps_time_s = mavlink_io.gps_time_from_unix(unix_s)
             return c.gps_input(usec, nav.lat, nav.lon, nav.h - (self.ap.undulation_m or 0.0), nav.v_eb_n,
                                h_sd, math.sqrt(cov6[2, 2]), math.sqrt(np.linalg.eigvalsh(P[3:6, 3:6]).max()),
-                               gps_time_s=gps_time_s, yaw=nav.rpy[2], satellites_visible=GPS_INPUT_SATELLITES)
+                               gps_time_s=gps_time_s, yaw=rpy[2], satellites_visible=GPS_INPUT_SATELLITES)
         # LANDING_TARGET: the touchdown point from the IMU point; PX4 takes it in local NED
         # (absolute), ArduPilot's precision landing relative, in body FRD
         r_tn = earth.ned_from_lla(np.array(self.settings.touchdown_lla), np.array([nav.lat, nav.lon, nav.h]))
