@@ -212,7 +212,9 @@ def imu_sample(msg):
         sample = ImuSample(int(msg.time_boot_ms) * 1000, _mrad(msg), _milli_g(msg), kind, instance)
     else:
         raise ValueError(f"not an IMU message: {kind}")
-    if not all(math.isfinite(v) for v in sample.omega_ib_b + sample.f_ib_b):
+    values = sample.omega_ib_b + sample.f_ib_b
+    # a finite sum has no NaN or inf in it (the one test a good sample needs)
+    if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
         return Reason.NON_FINITE
     return sample
 

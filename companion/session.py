@@ -438,7 +438,8 @@ class Session:
         self._sent_vision = True
         if self.settings.shadow:
             return out
-        return out + [self._encode(name, usec, nav, rpy, r_n, cov6, origin) for name in self.settings.messages]
+        return out + [self._encode(name, usec, nav, rpy, r_n, cov6, origin)
+                      for name in self.settings.messages]
 
     def _encode(self, name, usec, nav, rpy, r_n, cov6, origin):
         """One output message of the fused solution (rpy: nav's roll, pitch, yaw; see docs/service.md for

@@ -135,34 +135,38 @@ def replay(folder, progress=None, on_call=None):
     session = Session(service.settings, reset_counter=int(header["reset_counter"]),
                       **header.get("session_args", {}))
     result = Replay(header, [], [], truncated=truncated)
+    calls = {name: getattr(session, name) for name in CALLS}
     for i, record in enumerate(records):
         if progress is not None and i % 1000 == 0:
             progress(i)
         if "e" in record:
             continue  # the live run's events: replay makes its own
         name = record.get("c")
-        if name not in CALLS:
+        call = calls.get(name) if isinstance(name, str) else None
+        if call is None:
             raise InputFileError(folder, f"record {i + 1}: unknown call {name!r}")
         try:
             now_ns = int(record["n"])
-            args = [_arg(a) for a in record.get("a", [])]
+            args = [_arg(a) for a in record.get("a", ())]
         except (KeyError, TypeError, ValueError, binascii.Error) as exc:
             raise InputFileError(folder, f"record {i + 1}: a malformed call ({type(exc).__name__}: "
                                          f"{exc})") from None
         result.calls += 1
-        result.first_ns = now_ns if result.first_ns is None else result.first_ns
+        if result.first_ns is None:
+            result.first_ns = now_ns
         result.last_ns = now_ns
         try:
-            outputs = getattr(session, name)(*args, now_ns)
+            outputs = call(*args, now_ns)
         except Exception:  # the live daemon logged and counted it the same way (handler_errors)
             result.handler_errors += 1
             log.exception("replayed %s failed", name)
-            outputs = []
+            outputs = ()
         result.outputs += [(now_ns, data) for data in outputs]
         if on_call is not None:
             on_call(session, record)
-        result.events += session.events
-        session.events = []
+        if session.events:
+            result.events += session.events
+            session.events = []
     if progress is not None:
         progress(len(records))
     return result
