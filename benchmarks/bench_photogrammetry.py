@@ -22,16 +22,32 @@ reason, and the empirical sigma of position and attitude next to the pixel covar
 Table 1's. Frames carry read noise (2 DN, seeded).
 
 ``--jpeg`` measures the detection centroid error and the fix error versus JPEG quality along
-the approach (:func:`jpeg_study`). Run from the repo root::
+the approach (:func:`jpeg_study`).
 
-    python benchmarks/bench_photogrammetry.py [--study | --jpeg] [--frames N] [--step-s S]
+``--solve`` times the per-frame pose solve of the service's tracking path (what
+``Session._fuse_detection`` runs at 10 Hz): ``pose.solve`` with a prior on three given centroids
+(true area centroids along the approach plus 0.1 px noise, sigma 0.5 px; the prior 3 m / 0.3 deg
+off with sigma 5 m / 0.5 deg), then ``PsFix.to_pose_fix``, and prints the per-call medians and
+p99 (GC off). With ``--baseline REV`` the same timing also runs in child processes with
+``companion`` taken from git revision REV (``git archive``), alternating with the working tree's
+(``--rounds``), and prints both and the ratio baseline / current. Run from the repo root::
+
+    python benchmarks/bench_photogrammetry.py [--study | --jpeg | --solve [--baseline REV]]
+        [--frames N] [--step-s S] [--calls N]
 """
 
 import argparse
 import collections
 import gc
+import io
+import json
 import math
 import os
+import pathlib
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
 
 import cv2
@@ -44,6 +60,7 @@ from companion.photogrammetry.landmarks import disc_ellipse
 from sitl.camera_model import JPEG_CHROMA, Effects, Renderer, landmark_patches
 from sitl import trajectory
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 LLA0 = np.array([math.radians(55.0), math.radians(37.0), 150.0])
 STREAM_EFFECTS = Effects(noise_sd=1.5, blur_sd_px=0.6)  # what the SITL camera stream renders
 
@@ -132,6 +149,80 @@ def timing(n_frames):
     for name, med, p99, cpu_med in rows:
         print(f"{name:40s} {med:8.2f} {p99:8.2f} {cpu_med:11.2f}")
     print("targets: acquisition <= 15 ms, tracking <= 1 ms, render <= 15 ms")
+
+
+def solve_timing(n_calls, n_frames=50):
+    """Per-call (median, p99) us of ``pose.solve`` with a prior and of ``PsFix.to_pose_fix``,
+    over n_calls calls cycling through n_frames tracking frames along the approach."""
+    cam = config.load_calibration(isolated=False)
+    lm = config.load_landmarks()
+    mount = config.load_mount()
+    motion, t_td = approach()
+    rng = np.random.default_rng(2)
+    frames_in = []
+    for r_b, C_wb in truth_along(motion, np.linspace(0.1, 0.9, n_frames) * t_td):
+        r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+        uv = (cam.project((lm.positions_w - r_c) @ C_wc)
+              + pose.centroid_biases_px(cam, r_c, C_wc, lm.positions_w, lm.diameters_m)
+              + rng.normal(0.0, 0.1, (3, 2)))
+        prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
+            np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5))
+        frames_in.append((uv, np.full((3, 2), 0.5), prior))
+    solve_s, fix_s = [], []
+    gc.disable()
+    for i in range(n_calls + n_frames):  # the first n_frames calls warm up
+        uv, sigma, prior = frames_in[i % n_frames]
+        t0 = time.perf_counter()
+        ps = pose.solve(0.0, uv, sigma, cam, mount, lm, prior)
+        t1 = time.perf_counter()
+        ps.to_pose_fix(LLA0)
+        t2 = time.perf_counter()
+        if i >= n_frames:
+            solve_s.append(t1 - t0)
+            fix_s.append(t2 - t1)
+    gc.enable()
+    assert ps.reason == "accepted", ps.reason
+    us = [np.array(x) * 1e6 for x in (solve_s, fix_s, np.add(solve_s, fix_s))]
+    return {name: (float(np.median(x)), float(np.percentile(x, 99)))
+            for name, x in zip(("solve", "to_pose_fix", "both"), us, strict=True)}
+
+
+def _solve_timing_of(tree, n_calls):
+    """:func:`solve_timing` in a child process with ``companion`` from the directory tree."""
+    out = subprocess.run([sys.executable, __file__, "--solve", "--json", "--calls", str(n_calls)],
+                         env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True,
+                         text=True, check=True).stdout
+    result = json.loads(out.splitlines()[-1])
+    assert pathlib.Path(result.pop("companion")).is_relative_to(tree), "wrong companion imported"
+    return result
+
+
+def solve_report(n_calls, baseline=None, rounds=3):
+    """Print :func:`solve_timing`, with a baseline revision's alongside if one is given."""
+    print(f"pose.solve with a prior (tracking), then PsFix.to_pose_fix: {n_calls} calls, "
+          f"per-call median / p99 us; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} "
+          "cores")
+    if baseline is None:
+        rows = {"current": solve_timing(n_calls)}
+    else:
+        runs = collections.defaultdict(list)
+        with tempfile.TemporaryDirectory(prefix="bench_photogrammetry_") as tmp:
+            archive = subprocess.run(["git", "archive", baseline, "companion"], cwd=ROOT,
+                                     capture_output=True, check=True).stdout
+            with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+                tar.extractall(tmp, filter="data")
+            for _ in range(rounds):  # alternating: the machine's load drifts
+                runs[f"baseline {baseline}"].append(_solve_timing_of(pathlib.Path(tmp), n_calls))
+                runs["current"].append(_solve_timing_of(ROOT, n_calls))
+        rows = {label: {k: tuple(np.median([r[k] for r in rs], axis=0)) for k in rs[0]}
+                for label, rs in runs.items()}
+    print(f"{'':24s} {'solve':>15s} {'to_pose_fix':>15s} {'both':>15s}")
+    for label, r in rows.items():
+        print(f"{label:24s}" + "".join(f" {r[k][0]:7.1f} / {r[k][1]:5.0f}" for k in r))
+    if baseline is not None:
+        base, cur = rows[f"baseline {baseline}"], rows["current"]
+        print(f"{'ratio baseline / current':24s}"
+              + "".join(f" {base[k][0] / cur[k][0]:15.2f}" for k in cur))
 
 
 def study(step_s):
@@ -286,6 +377,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", action="store_true")
     ap.add_argument("--jpeg", action="store_true", help="centroid and fix errors versus JPEG quality")
+    ap.add_argument("--solve", action="store_true", help="per-call time of the tracking pose solve")
+    ap.add_argument("--baseline", metavar="REV", help="--solve: also time companion at git REV")
+    ap.add_argument("--rounds", type=int, default=3, help="--baseline: alternating runs of each")
+    ap.add_argument("--calls", type=int, default=2000, help="--solve: timed calls")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # --solve, one process
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--step-s", type=float, default=0.5, help="study: seconds between frames")
     ap.add_argument("--cv-threads", type=int, default=None,
@@ -293,7 +389,11 @@ def main():
     args = ap.parse_args()
     if args.cv_threads is not None:
         cv2.setNumThreads(args.cv_threads)
-    if args.study:
+    if args.solve and args.json:
+        print(json.dumps({**solve_timing(args.calls), "companion": pose.__file__}))
+    elif args.solve:
+        solve_report(args.calls, args.baseline, args.rounds)
+    elif args.study:
         study(args.step_s)
     elif args.jpeg:
         jpeg_study(args.step_s)

@@ -16,7 +16,6 @@ frame relative to the body, so ``rpy_deg = (0, -5, 0)`` tilts it 5 deg down. Hen
 """
 
 import dataclasses
-import functools
 import math
 
 import cv2
@@ -92,7 +91,7 @@ class Camera:
 
     def normalised_from_px(self, uv_px):
         """Undistorted normalised coordinates ``[X/Z, Y/Z]`` of raw pixels. (n, 2) px -> (n, 2)."""
-        uv = np.ascontiguousarray(np.atleast_2d(uv_px), dtype=float).reshape(-1, 1, 2)
+        uv = np.ascontiguousarray(uv_px, dtype=float).reshape(-1, 1, 2)
         xy = cv2.undistortPointsIter(uv, self.K, self.dist, None, None, _UNDISTORT_CRITERIA)
         return xy.reshape(-1, 2)
 
@@ -127,19 +126,26 @@ class Mount:
 
     rpy_deg: tuple = (0.0, 0.0, 0.0)
     r_cb_b: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    # built once (the per-frame pose chain asks for them a dozen times); read-only
+    _C_bc: np.ndarray = dataclasses.field(init=False, repr=False)
+    _r_cb_c: np.ndarray = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self):
+        C = frames.C_nb_from_euler(*(math.radians(float(a)) for a in self.rpy_deg)) @ C_FRD_C
+        r = C.T @ np.asarray(self.r_cb_b, dtype=float)
+        for name, value in (("_C_bc", C), ("_r_cb_c", r)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     @property
     def C_bc(self):
         """DCM (3, 3) taking camera-frame vectors to the body frame (read-only, shared)."""
-        return _C_bc(tuple(float(a) for a in self.rpy_deg))
+        return self._C_bc
 
-
-@functools.lru_cache(maxsize=16)
-def _C_bc(rpy_deg):
-    # the per-frame pose chain asks for it a dozen times: build it once per mount
-    C = frames.C_nb_from_euler(*(math.radians(a) for a in rpy_deg)) @ C_FRD_C
-    C.setflags(write=False)
-    return C
+    @property
+    def r_cb_c(self):
+        """(3,) m, r_cb_b in camera axes (read-only): the body is at ``r_cw_w - C_wc r_cb_c``."""
+        return self._r_cb_c
 
 
 def camera_pose_from_body(r_bw_w, C_wb, mount):

@@ -92,18 +92,30 @@ class LandmarkMap:
     # built once (every frame asks for them several times); read-only
     _positions_w: np.ndarray = dataclasses.field(init=False, repr=False)
     _diameters_m: np.ndarray = dataclasses.field(init=False, repr=False)
+    _centroid_w: np.ndarray = dataclasses.field(init=False, repr=False)
+    _up_w: np.ndarray = dataclasses.field(init=False, repr=False)
+    _names: tuple = dataclasses.field(init=False, repr=False)
 
     def __post_init__(self):
         P = np.array([lm.position_w for lm in self.landmarks], dtype=float).reshape(-1, 3)
         D = np.array([lm.diameter_m for lm in self.landmarks], dtype=float)
-        P.setflags(write=False)
-        D.setflags(write=False)
-        object.__setattr__(self, "_positions_w", P)
-        object.__setattr__(self, "_diameters_m", D)
+        centroid = P.sum(0) / len(P)
+        up = np.full(3, np.nan)
+        if len(P) >= 3:
+            normal = np.cross(P[1] - P[0], P[2] - P[0])
+            norm = math.sqrt(float(normal @ normal))
+            if norm > 0.0:
+                up = (-normal if normal[2] > 0.0 else normal) / norm  # up: negative down
+        for name, value in (("_positions_w", P), ("_diameters_m", D), ("_centroid_w", centroid),
+                            ("_up_w", up)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "_names", tuple(lm.name for lm in self.landmarks))
 
     @property
     def names(self):
-        return tuple(lm.name for lm in self.landmarks)
+        """The landmarks' names, in the map's order."""
+        return self._names
 
     @property
     def positions_w(self):
@@ -114,6 +126,18 @@ class LandmarkMap:
     def diameters_m(self):
         """(3,) m, one per landmark (read-only)."""
         return self._diameters_m
+
+    @property
+    def centroid_w(self):
+        """(3,) m, the mean of the landmarks' positions, map frame (read-only)."""
+        return self._centroid_w
+
+    @property
+    def up_w(self):
+        """(3,) unit normal of the plane through the first three landmarks, pointing up
+        (negative down), map frame (read-only); NaN if they are collinear or fewer (then no
+        camera is above the plane)."""
+        return self._up_w
 
     @property
     def circumcircle(self):
@@ -155,7 +179,29 @@ def disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m):
     positions_w: (n, 3) disc centres, m, map frame; diameters_m: (n,) m.
     Returns (centroid (n, 2), second moments (n, 2, 2), centre (n, 2), ok (n,) bool), in
     undistorted normalised coordinates; rows where ok is False (the disc crosses the camera's
-    plane or lies behind it) hold NaN.
+    plane or lies behind it) hold NaN. The arrays of :func:`disc_ellipse_tuples`.
+    """
+    rows = disc_ellipse_tuples(np.asarray(r_cw_w, dtype=float).tolist(),
+                               np.asarray(C_wc, dtype=float).tolist(),
+                               np.asarray(positions_w, dtype=float).reshape(-1, 3).tolist(),
+                               np.ravel(diameters_m).tolist())
+    n = len(rows)
+    c, M, ctr = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full((n, 2), np.nan)
+    ok = np.zeros(n, bool)
+    for i, row in enumerate(rows):
+        if row is not None:
+            ok[i] = True
+            c[i], (m00, m01, m11), ctr[i] = row
+            M[i] = ((m00, m01), (m01, m11))
+    return c, M, ctr, ok
+
+
+def disc_ellipse_tuples(r_cw_w, C_wc, positions_w, diameters_m):
+    """:func:`disc_ellipses` as floats, for the per-frame scalar code.
+
+    r_cw_w: 3 floats, m; C_wc: 3 rows of 3 floats; positions_w: n rows of 3 floats, m;
+    diameters_m: n floats, m. Returns a list of n: None where the disc does not image to an
+    ellipse, else ((centroid x, y), (second moments m00, m01, m11), (centre x, y)).
 
     The disc lies in the plane ``d = const`` through its centre; the plane-to-image homography
     ``H = C_cw [e_1, e_2, p - r_c]`` (the map's north and east axes and the disc's centre, in the
@@ -163,15 +209,12 @@ def disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m):
     sec. 2.2.3), whose centre is the area centroid - not the image of the disc's centre. The
     inverse is written out: ``H^-1 = [e_1, e_2, p - r_c]^-1 C_wc``.
     """
-    P = np.asarray(positions_w, dtype=float)
-    n = len(P)
-    c, M, ctr = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full((n, 2), np.nan)
-    ok = np.zeros(n, bool)
+    out = []
     # scalar code: three discs a frame, and numpy's per-call cost would be most of the time
-    (c10, c11, c12), (c20, c21, c22), (c30, c31, c32) = C_wc.tolist()
-    rn, re, rd = (float(v) for v in r_cw_w)
-    for i, ((pn, pe, pd), diam) in enumerate(zip(P.tolist(), np.ravel(diameters_m).tolist(),
-                                                 strict=True)):
+    (c10, c11, c12), (c20, c21, c22), (c30, c31, c32) = C_wc
+    rn, re, rd = r_cw_w
+    for (pn, pe, pd), diam in zip(positions_w, diameters_m, strict=True):
+        out.append(None)
         g1, g2, g3 = pn - rn, pe - re, pd - rd   # centre - camera, map axes
         tz = g1 * c12 + g2 * c22 + g3 * c32   # the centre's camera z, (C_wc^T g)_z
         if g3 == 0.0 or not tz > 0.0:
@@ -199,13 +242,11 @@ def disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m):
         if not k > 0.0:
             continue
         s = flip * k / (4.0 * det)   # inv(A / k) / 4 = k adj(A) / (4 det)
-        ok[i] = True
-        c[i] = ((a01 * b1 - a11 * b0) / det, (a01 * b0 - a00 * b1) / det)
-        M[i] = ((s * a11, -s * a01), (-s * a01, s * a00))
         tx = g1 * c10 + g2 * c20 + g3 * c30
         ty = g1 * c11 + g2 * c21 + g3 * c31
-        ctr[i] = (tx / tz, ty / tz)
-    return c, M, ctr, ok
+        out[-1] = (((a01 * b1 - a11 * b0) / det, (a01 * b0 - a00 * b1) / det),
+                   (s * a11, -s * a01, s * a00), (tx / tz, ty / tz))
+    return out
 
 
 @dataclasses.dataclass(frozen=True, slots=True, eq=False)

@@ -53,7 +53,7 @@ import numpy as np
 from companion import earth, frames
 from companion.photogrammetry.camera import body_pose_from_camera, camera_pose_from_body
 from companion.photogrammetry.landmarks import (DetectionResult, DetectorConfig, Prediction,
-                                                 detect, disc_ellipses)
+                                                 detect, disc_ellipse_tuples, disc_ellipses)
 from companion.reasons import Reason
 
 
@@ -148,22 +148,24 @@ class PsFix:
         if self.reason is not Reason.ACCEPTED:
             raise ValueError(f"to_pose_fix: the fix was rejected ({self.reason})")
         lla0 = np.asarray(touchdown_lla, dtype=float)
-        lla = earth.lla_from_ned(self.r_bw_w, lla0)
-        C_nw = earth.C_en(lla[0], lla[1]).T @ earth.C_en(lla0[0], lla0[1])
+        lat, lon, h = earth.lla_from_ned(self.r_bw_w, lla0).tolist()
+        lat0, lon0, _ = lla0.tolist()
+        C_nw = earth.C_en(lat, lon).T @ earth.C_en(lat0, lon0)
         T = np.eye(6)
         T[:3, :3] = C_nw
-        return PoseFix(float(self.t), float(lla[0]), float(lla[1]), float(lla[2]),
-                       frames.q_from_C(C_nw @ self.C_wb), T @ self.cov @ T.T)
+        return PoseFix(float(self.t), lat, lon, h, frames.q_from_C(C_nw @ self.C_wb),
+                       T @ self.cov @ T.T)
 
 
 def range_to_landmarks(r_cw_w, landmark_map):
     """Distance (m) from the camera (3,) m to the centroid of the landmarks."""
-    return _range(r_cw_w, landmark_map.positions_w)
+    return _range(np.asarray(r_cw_w, dtype=float).tolist(), landmark_map.centroid_w.tolist())
 
 
-def _range(r_cw_w, P_w):
-    d = P_w.sum(0) / len(P_w) - r_cw_w
-    return math.sqrt(float(d @ d))
+def _range(r_a, r_b):
+    """Distance (m) between two points, 3 floats each (m)."""
+    (an, ae, ad), (bn, be, bd) = r_a, r_b
+    return math.sqrt((an - bn) ** 2 + (ae - be) ** 2 + (ad - bd) ** 2)
 
 
 # -- prediction ----------------------------------------------------------------------------------
@@ -213,9 +215,13 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
 
 
 # -- P3P -----------------------------------------------------------------------------------------
+# The solution search is scalar code: it runs for each of P3P's up to four solutions, and numpy's
+# per-call cost (~1 us) would be most of its time. Its poses are (r_cw_w, C_wc) as 3 floats (m)
+# and 3 rows of 3 floats; only the chosen one becomes arrays.
 
 def _p3p(xy, P_w):
-    """All P3P poses (r_cw_w (3,), C_wc (3, 3)) for normalised xy (3, 2) of points P_w (3, 3)."""
+    """All P3P camera poses for normalised xy (3, 2) of points P_w (3, 3) m: a list of
+    (r_cw_w, C_wc), floats (see above)."""
     try:
         n, rvecs, tvecs = cv2.solveP3P(np.ascontiguousarray(P_w, dtype=np.float64).reshape(3, 1, 3),
                                        np.ascontiguousarray(xy, dtype=np.float64).reshape(3, 1, 2),
@@ -223,11 +229,15 @@ def _p3p(xy, P_w):
     except cv2.error:
         return []
     out = []
-    for r, t in zip(rvecs[:n], tvecs[:n], strict=True):
-        C_wc = cv2.Rodrigues(r)[0].T
-        r_c = -(C_wc @ t.reshape(3))
-        if math.isfinite(float(C_wc.sum())) and math.isfinite(float(r_c.sum())):
-            out.append((r_c, C_wc))
+    for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
+        # OpenCV's pose takes map points into the camera, x_c = C_cw x_w + t: the camera is at
+        # r_c = -C_wc t
+        (a, b, c), (d, e, f), (g, h, i) = cv2.Rodrigues(rvec)[0].tolist()  # C_cw
+        t0, t1, t2 = tvec.ravel().tolist()
+        r_c = (-(a * t0 + d * t1 + g * t2), -(b * t0 + e * t1 + h * t2), -(c * t0 + f * t1 + i * t2))
+        # a non-finite entry of C_cw or t makes r_c non-finite
+        if math.isfinite(r_c[0] + r_c[1] + r_c[2]):
+            out.append((r_c, ((a, d, g), (b, e, h), (c, f, i))))
     return out
 
 
@@ -236,45 +246,170 @@ _ZERO3 = np.zeros(3)
 
 
 def _angle(C_a, C_b):
-    """Rotation angle (rad) between two DCMs."""
-    c = (float(np.vdot(C_a, C_b)) - 1.0) / 2.0  # trace(C_a C_b^T) = sum of the products
+    """Rotation angle (rad) between two DCMs ((3, 3) arrays, or 3 rows of 3 floats)."""
+    (a0, a1, a2), (a3, a4, a5), (a6, a7, a8) = C_a
+    (b0, b1, b2), (b3, b4, b5), (b6, b7, b8) = C_b
+    # trace(C_a C_b^T) = the sum of the elementwise products
+    c = (a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3 + a4 * b4 + a5 * b5 + a6 * b6 + a7 * b7 + a8 * b8
+         - 1.0) / 2.0
     return math.acos(min(1.0, max(-1.0, c)))
 
 
-def _physical(r_c, C_wc, C_wb, P_w, limits):
-    # scalar code: it runs for each of P3P's up to four solutions
-    (rn, re, rd), C, P = r_c.tolist(), C_wc.tolist(), P_w.tolist()
-    for pn, pe, pd in P:  # landmarks in front: (C_cw (p - r_c))_z > 0
-        if not (pn - rn) * C[0][2] + (pe - re) * C[1][2] + (pd - rd) * C[2][2] > 0.0:
+def _physical(r_cw_w, C_wc, C_bc, P_w, up_w, limits):
+    """The physical checks of one camera pose (r_cw_w, C_wc): every landmark of P_w (rows of
+    3 floats, m) in front of the camera, the camera above their plane (up_w: its upward unit
+    normal, 3 floats) by more than limits.min_height_m, and the body (``C_wb = C_wc C_bc^T``,
+    C_bc the mount's, 3 rows of 3 floats) inside the flight envelope."""
+    rn, re, rd = r_cw_w
+    (_, _, z0), (_, _, z1), (_, _, z2) = C_wc  # the optical axis, map frame
+    for pn, pe, pd in P_w:  # landmarks in front: (C_cw (p - r_c))_z > 0
+        if not (pn - rn) * z0 + (pe - re) * z1 + (pd - rd) * z2 > 0.0:
             return False
-    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = P
-    u0, u1, u2 = b0 - a0, b1 - a1, b2 - a2
-    v0, v1, v2 = c0 - a0, c1 - a1, c2 - a2
-    n0, n1, n2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
-    if n2 > 0.0:
-        n0, n1, n2 = -n0, -n1, -n2  # point up (negative down)
-    height = (n0 * (rn - a0) + n1 * (re - a1) + n2 * (rd - a2)) / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    if not height > limits.min_height_m:
+    (an, ae, ad), (un, ue, ud) = P_w[0], up_w
+    if not un * (rn - an) + ue * (re - ae) + ud * (rd - ad) > limits.min_height_m:
         return False
-    roll = math.atan2(C_wb[2, 1], C_wb[2, 2])  # ZYX (frames.rpy_from_q), from the DCM
-    pitch = -math.asin(min(1.0, max(-1.0, C_wb[2, 0])))
+    w0, w1, w2 = C_wc[2]
+    s20, s21, s22 = (w0 * b0 + w1 * b1 + w2 * b2 for b0, b1, b2 in C_bc)  # C_wb's last row
+    roll = math.atan2(s21, s22)  # ZYX (frames.rpy_from_q), from the DCM
+    pitch = -math.asin(min(1.0, max(-1.0, s20)))
     return abs(math.degrees(roll)) <= limits.max_roll_deg and \
         abs(math.degrees(pitch)) <= limits.max_pitch_deg
 
 
+def _consistent(poses, prior, mount, centroid_w, limits):
+    """The camera poses (r_cw_w, C_wc) inside the prior's gate (module docstring), nearest
+    first. centroid_w: the landmarks' centroid, 3 floats, m."""
+    x, y, z = mount.r_cb_c.tolist()
+    pn, pe, pd = np.asarray(prior.r_bw_w, dtype=float).tolist()
+    # C_wb = C_wc C_bc^T: the angle between two body attitudes is that between the cameras'
+    C_wc_prior = (np.asarray(prior.C_wb, dtype=float) @ mount.C_bc).tolist()
+    kept = []
+    for pose in poses:
+        r_c, ((c00, c01, c02), (c10, c11, c12), (c20, c21, c22)) = pose
+        sd = table1_sd(_range(r_c, centroid_w))
+        s_r2 = prior.sigma_pos ** 2 + sd[0] ** 2
+        s_a2 = prior.sigma_att ** 2 + max(sd[2:]) ** 2
+        # the body (r_c - C_wc r_cb_c) minus the prior's
+        dn = r_c[0] - (c00 * x + c01 * y + c02 * z) - pn
+        de = r_c[1] - (c10 * x + c11 * y + c12 * z) - pe
+        dd = r_c[2] - (c20 * x + c21 * y + c22 * z) - pd
+        d2 = (dn * dn + de * de + dd * dd) / s_r2 + _angle(pose[1], C_wc_prior) ** 2 / s_a2
+        if d2 <= limits.gate_chi2:
+            kept.append((d2, pose))
+    kept.sort(key=lambda k: k[0])
+    return [pose for _, pose in kept]
+
+
 def _same(a, b, range_m, limits):
+    """Whether two camera poses (r_cw_w, C_wc) are one solution (module docstring)."""
+    (an, ae, ad), (bn, be, bd) = a[0], b[0]
     tol = max(limits.same_pos_m, limits.same_pos_frac * range_m)
-    return (np.linalg.norm(a[0] - b[0]) <= tol
+    return (math.sqrt((an - bn) ** 2 + (ae - be) ** 2 + (ad - bd) ** 2) <= tol
             and math.degrees(_angle(a[1], b[1])) <= limits.same_att_deg)
 
+
+# -- linearisation at the chosen pose: the centroid bias and the pose Jacobian --------------------
+# Both need the projection's Jacobian (OpenCV's, distortion included): one projectPoints call
+# serves them (:func:`_projection`), the landmarks' centres first, then the bias's samples.
 
 # Radon's 7-point rule for the unit disc (exact for polynomials to degree 5): the centre with
 # weight 1/4 and six points at radius sqrt(2/3) with 1/8 each. Over the approach it matches a
 # 4000-point sampling of the distorted ellipse to 4e-6 px (2e-5 px with k1 = -0.3), where the
 # 61-point sampling it replaced was 3e-4 px off, at a ninth of the projections.
-_DISC = np.vstack([[0.0, 0.0], math.sqrt(2.0 / 3.0) * np.column_stack(
-    [np.cos(np.arange(6) * math.pi / 3.0), np.sin(np.arange(6) * math.pi / 3.0)])])
-_DISC_W = np.array([0.25] + [0.125] * 6)
+_DISC = tuple(zip([0.0] + (math.sqrt(2.0 / 3.0) * np.cos(np.arange(6) * math.pi / 3.0)).tolist(),
+                  [0.0] + (math.sqrt(2.0 / 3.0) * np.sin(np.arange(6) * math.pi / 3.0)).tolist(),
+                  [0.25] + [0.125] * 6, strict=True))  # (x, y, weight)
+
+
+def _projection(camera, r_cw_w, C_wc, P_w, diameters_m=None):
+    """Raw pixels and their Jacobian of the landmarks P_w (n rows of 3 floats, m) seen from the
+    camera pose (r_cw_w: 3 floats, m; C_wc: 3 rows of 3 floats), followed, if diameters_m (n
+    floats, m) is given, by the quadrature samples of each disc that images to an ellipse.
+
+    Returns (d_w: the landmarks less the camera, rows of 3 floats, m, map frame; imaged: the
+    sampled discs' indices; uv (n + 7 len(imaged), 2) px; jac (2 (n + 7 len(imaged)), 3):
+    d (u, v) / d (camera-frame point), the translation columns of projectPoints).
+    """
+    rn, re, rd = r_cw_w
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C_wc
+    d_w = [(pn - rn, pe - re, pd - rd) for pn, pe, pd in P_w]
+    points = []  # camera frame, flat: C_wc^T d for the landmarks, then [x, y, 1] samples
+    for g0, g1, g2 in d_w:
+        points += (c00 * g0 + c10 * g1 + c20 * g2, c01 * g0 + c11 * g1 + c21 * g2,
+                   c02 * g0 + c12 * g1 + c22 * g2)
+    imaged = []
+    if diameters_m is not None:
+        for k, ellipse in enumerate(disc_ellipse_tuples(r_cw_w, C_wc, P_w, diameters_m)):
+            if ellipse is None:
+                continue
+            imaged.append(k)
+            (cx, cy), (m00, m01, m11), _ = ellipse
+            # the ellipse is c + L (unit disc) with L L^T = 4 M: its Cholesky factor, written out
+            l00 = math.sqrt(4.0 * m00)
+            l10 = 4.0 * m01 / l00
+            l11 = math.sqrt(max(4.0 * m11 - l10 * l10, 0.0))
+            for x, y, _ in _DISC:
+                points += (cx + x * l00, cy + x * l10 + y * l11, 1.0)
+    uv, jac = cv2.projectPoints(np.array(points, dtype=float).reshape(-1, 1, 3), _ZERO3, _ZERO3,
+                                camera.K, camera.dist)
+    return d_w, imaged, uv.reshape(-1, 2), jac[:, 3:6]
+
+
+def _biases(n, imaged, uv, jac):
+    """Centroid biases (n, 2) px from :func:`_projection`'s output for n landmarks: per sampled
+    disc the samples' pixels weighted by the quadrature weight times the distortion's area
+    change (the determinant of d (u, v) / d (x, y)), minus the pixel of the disc's centre."""
+    bias = [0.0, 0.0] * n
+    if imaged:
+        centres = uv[:n].tolist()
+        samples = iter(uv[n:].tolist())
+        rows = iter(jac[2 * n:, :2].tolist())  # per sample (du/dx, du/dy) then (dv/dx, dv/dy)
+        for k in imaged:
+            w_sum = u_sum = v_sum = 0.0
+            # the shared iterators move on to the next disc's samples (hence not strict)
+            for (_, _, weight), (a, b), (c, d), (u, v) in zip(_DISC, rows, rows, samples,
+                                                              strict=False):
+                w = abs(a * d - b * c) * weight
+                w_sum += w
+                u_sum += w * u
+                v_sum += w * v
+            u0, v0 = centres[k]
+            bias[2 * k:2 * k + 2] = u_sum / w_sum - u0, v_sum / w_sum - v0
+    return np.array(bias).reshape(n, 2)
+
+
+def _pose_matrix(d_w, jac, C_wc):
+    """A (6, 6) of :func:`camera_pose_jacobian`, px per (m, rad), from :func:`_projection`'s d_w
+    and jac (the first six rows: the three landmarks) at C_wc (3 rows of 3 floats).
+
+    A row ``g^T`` of the projection's Jacobian (px per m, camera frame) gives the row
+    ``[-a^T, (a x d)^T]`` of A, with ``a = C_wc g`` and ``d = p - r_c`` (``a^T [d x] = (a x d)^T``).
+    """
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C_wc
+    g = jac[:6].tolist()
+    A = []
+    for k, (d0, d1, d2) in enumerate(d_w):
+        for g0, g1, g2 in g[2 * k:2 * k + 2]:
+            a0 = c00 * g0 + c01 * g1 + c02 * g2
+            a1 = c10 * g0 + c11 * g1 + c12 * g2
+            a2 = c20 * g0 + c21 * g1 + c22 * g2
+            A += (-a0, -a1, -a2, a1 * d2 - a2 * d1, a2 * d0 - a0 * d2, a0 * d1 - a1 * d0)
+    return np.array(A, dtype=float).reshape(6, 6)
+
+
+_MAX_CONDITION = 1e12
+
+
+def _inverse(A):
+    """A^-1 (6, 6), or None if A is singular or numerically so: a 1-norm condition beyond 1e12
+    (the approach spans 1e3-3e5; on the danger cylinder itself it is ~1e18) leaves no digits
+    in the covariance."""
+    invertible, A_inv = cv2.invert(A, flags=cv2.DECOMP_LU)
+    if not invertible:
+        return None
+    if float(np.abs(A).sum(0).max()) * float(np.abs(A_inv).sum(0).max()) > _MAX_CONDITION:
+        return None
+    return A_inv
 
 
 def centroid_bias_px(camera, r_cw_w, C_wc, landmark):
@@ -285,39 +420,34 @@ def centroid_bias_px(camera, r_cw_w, C_wc, landmark):
 
 
 def centroid_biases_px(camera, r_cw_w, C_wc, positions_w, diameters_m):
-    """Centroid bias (n, 2) px of n discs (positions_w (n, 3) m, diameters_m (n,) m): the
-    area-weighted centroid of each image ellipse after distortion (a 7-point quadrature of the
-    distorted points, weighted by the distortion's area change, the determinant of its
-    Jacobian), minus the distorted image of the disc's centre; zeros where a disc does not image
-    to an ellipse. One projection call, with its Jacobian, for all discs (this runs every fix)."""
-    c, M, ctr, ok = disc_ellipses(r_cw_w, C_wc, positions_w, diameters_m)
-    n = len(c)
-    bias = np.zeros((n, 2))
-    if not ok.all():
-        if not ok.any():
-            return bias
-        bias[ok] = centroid_biases_px(camera, r_cw_w, C_wc, np.asarray(positions_w)[ok],
-                                      np.asarray(diameters_m)[ok])
-        return bias
-    # the ellipse is c + L (unit disc) with L L^T = 4 M: its Cholesky factor, written out
-    l00 = np.sqrt(4.0 * M[:, 0, 0])
-    l10 = 4.0 * M[:, 1, 0] / l00
-    l11 = np.sqrt(np.maximum(4.0 * M[:, 1, 1] - l10 * l10, 0.0))
-    k = len(_DISC)
-    pts = np.ones((n * k + n, 1, 3))  # camera-frame points [x, y, 1]: the samples, the centres
-    s = pts[:n * k, 0, :2].reshape(n, k, 2)
-    s[..., 0] = c[:, None, 0] + _DISC[None, :, 0] * l00[:, None]
-    s[..., 1] = c[:, None, 1] + _DISC[None, :, 0] * l10[:, None] + _DISC[None, :, 1] * l11[:, None]
-    pts[n * k:, 0, :2] = ctr
-    uv, jac = cv2.projectPoints(pts, _ZERO3, _ZERO3, camera.K, camera.dist)
-    uv = uv.reshape(-1, 2)
-    d = jac[:2 * n * k, 3:5].reshape(n * k, 2, 2)  # d uv / d (x, y): the translation columns
-    w = (np.abs(d[:, 0, 0] * d[:, 1, 1] - d[:, 0, 1] * d[:, 1, 0]).reshape(n, k) * _DISC_W)
-    cen = np.matmul(w[:, None, :], uv[:n * k].reshape(n, k, 2))[:, 0] / w.sum(1)[:, None]
-    return cen - uv[n * k:]
+    """Centroid bias (n, 2) px of n discs (positions_w (n, 3) m, diameters_m (n,) m) seen from
+    the camera pose (r_cw_w (3,) m, C_wc (3, 3)): the area-weighted centroid of each image
+    ellipse after distortion (a 7-point quadrature of the distorted points, weighted by the
+    distortion's area change, the determinant of its Jacobian), minus the distorted image of
+    the disc's centre; zeros where a disc does not image to an ellipse. One projection call,
+    with its Jacobian, for all discs (this runs every fix)."""
+    P = np.asarray(positions_w, dtype=float).reshape(-1, 3).tolist()
+    _, imaged, uv, jac = _projection(camera, np.asarray(r_cw_w, dtype=float).tolist(),
+                                     np.asarray(C_wc, dtype=float).tolist(), P,
+                                     np.ravel(diameters_m).tolist())
+    return _biases(len(P), imaged, uv, jac)
 
 
-_MAX_CONDITION = 1e12
+def camera_pose_jacobian(camera, r_cw_w, C_wc, P_w):
+    """d (dr, dtheta) / d uv (6, 6): the camera pose's change (position m, and the rotation
+    ``C_wc -> (I + [dtheta x]) C_wc``, rad, both in the map frame) per raw pixel of the three
+    centroids, at a pose (r_cw_w (3,) m, C_wc (3, 3)) that images P_w (3, 3) m exactly; None if
+    the projection is singular.
+
+    With that perturbation a point's camera coordinates change by
+    ``-C_cw dr + C_cw [(p - r_c) x] dtheta``; through the projection's Jacobian (OpenCV's,
+    distortion included) that is ``d uv = A (dr, dtheta)``, and P3P's solution moves by
+    ``A^-1 d uv`` (implicit function theorem: three points, six equations, six unknowns).
+    """
+    C = np.asarray(C_wc, dtype=float).tolist()
+    d_w, _, _, jac = _projection(camera, np.asarray(r_cw_w, dtype=float).tolist(), C,
+                                 np.asarray(P_w, dtype=float).tolist())
+    return _inverse(_pose_matrix(d_w, jac, C))
 
 
 def pixel_jacobian(camera, mount, r_cw_w, C_wc, P_w):
@@ -330,50 +460,27 @@ def pixel_jacobian(camera, mount, r_cw_w, C_wc, P_w):
     pitch, yaw change by ``J_E^-1 dtheta`` (:func:`camera_pose_jacobian` for dr, dtheta).
     """
     dpose = camera_pose_jacobian(camera, r_cw_w, C_wc, P_w)
-    return None if dpose is None else _body_state_jacobian(mount, C_wc) @ dpose
+    return None if dpose is None else _body_state_jacobian(C_wc @ mount.C_bc.T, mount) @ dpose
 
 
-def camera_pose_jacobian(camera, r_cw_w, C_wc, P_w):
-    """d (dr, dtheta) / d uv (6, 6): the camera pose's change (position m, and the rotation
-    ``C_wc -> (I + [dtheta x]) C_wc``, rad, both in the map frame) per raw pixel of the three
-    centroids, at a pose that images P_w (3, 3) m exactly; None if the projection is singular.
-
-    With that perturbation a point's camera coordinates change by
-    ``-C_cw dr + C_cw [(p - r_c) x] dtheta``; through the projection's Jacobian (OpenCV's,
-    distortion included) that is ``d uv = A (dr, dtheta)``, and P3P's solution moves by
-    ``A^-1 d uv`` (implicit function theorem: three points, six equations, six unknowns).
-    """
-    d_w = P_w - r_cw_w
-    C_cw = C_wc.T
-    _, G = camera.project_jacobian(d_w @ C_wc)           # (3, 2, 3) px per m, camera frame
-    GC = G @ C_cw                                         # (3, 2, 3) px per m, map frame
-    S = np.zeros((3, 3, 3))                               # [d x] per point
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -d_w[:, 2], d_w[:, 1], -d_w[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = d_w[:, 2], -d_w[:, 1], d_w[:, 0]
-    A = np.concatenate([-GC, GC @ S], axis=2).reshape(6, 6)
-    invertible, A_inv = cv2.invert(A, flags=cv2.DECOMP_LU)
-    if not invertible:
-        return None
-    # numerically singular: a 1-norm condition beyond 1e12 (the approach spans 1e3-3e5; on the
-    # danger cylinder itself it is ~1e18) leaves no digits in the covariance
-    if float(np.abs(A).sum(0).max()) * float(np.abs(A_inv).sum(0).max()) > _MAX_CONDITION:
-        return None
-    return A_inv
-
-
-def _body_state_jacobian(mount, C_wc):
-    """d (r_b, roll, pitch, yaw) / d (dr, dtheta) (6, 6) of the camera pose's perturbation."""
-    C_wb = C_wc @ mount.C_bc.T
-    sp = min(1.0, max(-1.0, -float(C_wb[2, 0])))
+def _body_state_jacobian(C_wb, mount):
+    """d (r_b, roll, pitch, yaw) / d (dr, dtheta) (6, 6) of the camera pose's perturbation, at
+    the body attitude C_wb (3, 3)."""
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C_wb.tolist()
+    x, y, z = np.asarray(mount.r_cb_b, dtype=float).tolist()
+    ln, le, ld = c00 * x + c01 * y + c02 * z, c10 * x + c11 * y + c12 * z, c20 * x + c21 * y + c22 * z
+    sp = min(1.0, max(-1.0, -c20))
     cp = math.sqrt(1.0 - sp * sp)
-    yaw = math.atan2(C_wb[1, 0], C_wb[0, 0])
+    yaw = math.atan2(c10, c00)
     cy, sy = math.cos(yaw), math.sin(yaw)
-    T = np.zeros((6, 6))
-    T[:3, :3] = _EYE3
-    T[:3, 3:] = frames.skew(C_wb @ mount.r_cb_b)
-    # the inverse of frames.theta_n_from_rpy_jacobian(pitch, yaw), written out
-    T[3:, 3:] = [[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [sp * cy / cp, sp * sy / cp, 1.0]]
-    return T
+    # the position rows: dr + [(C_wb r_cb_b) x] dtheta; the angle rows: the inverse of
+    # frames.theta_n_from_rpy_jacobian(pitch, yaw), written out
+    return np.array([1.0, 0.0, 0.0, 0.0, -ld, le,
+                     0.0, 1.0, 0.0, ld, 0.0, -ln,
+                     0.0, 0.0, 1.0, -le, ln, 0.0,
+                     0.0, 0.0, 0.0, cy / cp, sy / cp, 0.0,
+                     0.0, 0.0, 0.0, -sy, cy, 0.0,
+                     0.0, 0.0, 0.0, sp * cy / cp, sp * sy / cp, 1.0]).reshape(6, 6)
 
 
 def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
@@ -404,61 +511,48 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
     uv_px = np.asarray(uv_px, dtype=float).reshape(3, 2)
     sigma_px = np.asarray(sigma_px, dtype=float).reshape(3, 2)
     P_w = landmark_map.positions_w
-    names = landmark_map.names
-    used = {n: uv_px[k] for k, n in enumerate(names)}
+    used = dict(zip(landmark_map.names, uv_px, strict=True))
     if not np.isfinite(uv_px).all():
         raise ValueError("uv_px: must be finite")
-    sols = _p3p(camera.normalised_from_px(uv_px), P_w)
-    phys = []
-    for s in sols:
-        r_b, C_wb = body_pose_from_camera(s[0], s[1], mount)
-        if _physical(s[0], s[1], C_wb, P_w, limits):
-            phys.append((s, r_b, C_wb))
-    n_phys = len(phys)
+    C_bc, P, up_w = mount.C_bc.tolist(), P_w.tolist(), landmark_map.up_w.tolist()
+    cands = [s for s in _p3p(camera.normalised_from_px(uv_px), P_w)
+             if _physical(*s, C_bc, P, up_w, limits)]
+    n_phys = len(cands)
 
     def rejected(reason):
         return PsFix(t, reason, n_solutions=n_phys, uv_px=used)
 
-    if not phys:
-        return rejected(Reason.NO_CONSISTENT_SOLUTION)
-    if prior is not None:
-        kept = []
-        for s, r_b, C_wb in phys:
-            sd = table1_sd(_range(s[0], P_w))
-            s_r2 = prior.sigma_pos ** 2 + sd[0] ** 2
-            s_a2 = prior.sigma_att ** 2 + max(sd[2:]) ** 2
-            dr = r_b - prior.r_bw_w
-            d2 = float(dr @ dr) / s_r2 + _angle(C_wb, prior.C_wb) ** 2 / s_a2
-            if d2 <= limits.gate_chi2:
-                kept.append((d2, s, r_b, C_wb))
-        kept.sort(key=lambda k: k[0])
-        cands = [k[1:] for k in kept]
-    else:
-        cands = phys
+    centroid_w = landmark_map.centroid_w.tolist()
+    if cands and prior is not None:
+        cands = _consistent(cands, prior, mount, centroid_w, limits)
     if not cands:
         return rejected(Reason.NO_CONSISTENT_SOLUTION)
     best = cands[0]
-    rng = _range(best[0][0], P_w)
-    if any(not _same(best[0], c[0], rng, limits) for c in cands[1:]):
+    rng = _range(best[0], centroid_w)
+    if any(not _same(best, c, rng, limits) for c in cands[1:]):
         return rejected(Reason.AMBIGUOUS_SOLUTION)
 
-    r_c, C_wc = best[0]
-    dpose = camera_pose_jacobian(camera, r_c, C_wc, P_w)
+    r_c, C_wc = best
+    n = len(P)
+    d_w, imaged, uv, jac = _projection(camera, r_c, C_wc, P, landmark_map.diameters_m.tolist()
+                                       if correct_centroids else None)
+    dpose = _inverse(_pose_matrix(d_w, jac, C_wc))
     if dpose is None:
         return rejected(Reason.NO_CONSISTENT_SOLUTION)
+    r_c, C_wc = np.array(r_c), np.array(C_wc)
     if correct_centroids:
         # one linear step: the pose of the centroids less their bias is A^-1 (-bias) away (the
         # bias is < 1 px: the step is within 1 mm of a second P3P at 170 m, 3 % of the sigma
         # of 0.1 px, and far closer beyond)
-        step = dpose @ -centroid_biases_px(camera, r_c, C_wc, P_w, landmark_map.diameters_m).reshape(-1)
+        step = dpose @ -_biases(n, imaged, uv, jac).reshape(-1)
         r_c, C_wc = r_c + step[:3], cv2.Rodrigues(step[3:])[0] @ C_wc
     r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
-    rng = _range(r_c, P_w)
+    rng = _range(r_c.tolist(), centroid_w)
     if covariance is CovarianceMode.TABLE1:
         cov = table1_cov(rng)
     else:
-        J = _body_state_jacobian(mount, C_wc) @ dpose
-        cov = (J * sigma_px.reshape(-1) ** 2) @ J.T
+        J_sd = (_body_state_jacobian(C_wb, mount) @ dpose) * sigma_px.reshape(-1)
+        cov = J_sd @ J_sd.T
     cov = 0.5 * (cov + cov.T)
     return PsFix(t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, n_phys, used)
 

@@ -3,6 +3,7 @@
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -10,7 +11,8 @@ from companion import earth, frames
 from companion.photogrammetry import pose
 from companion.photogrammetry.camera import (Camera, Mount, body_pose_from_camera,
                                              camera_pose_from_body)
-from companion.photogrammetry.landmarks import NAMED_COLORS, Landmark, LandmarkMap, disc_ellipse
+from companion.photogrammetry.landmarks import (NAMED_COLORS, Landmark, LandmarkMap, disc_ellipse,
+                                                 disc_ellipses)
 from companion.reasons import Reason
 
 CAM = Camera.from_fov(1280, 720, 40.0, dist=(-0.05, 0.01, 0.001, -0.001, 0.0))
@@ -137,12 +139,17 @@ def _two_physical_solutions():
     C_wb = frames.C_nb_from_euler(0.0, pitch, math.atan2(look[1], look[0]))
     uv = centres_px(r_c, C_wb, mount=STEEP)
     assert CAM.in_image(uv).all()
-    sols = pose._p3p(CAM.normalised_from_px(uv), MAP.positions_w)
-    phys = [s for s in sols if pose._physical(s[0], s[1], s[1] @ STEEP.C_bc.T,
-                                             MAP.positions_w, pose.PoseLimits())]
+    sols = [tuple(map(np.array, s)) for s in pose._p3p(CAM.normalised_from_px(uv), MAP.positions_w)]
+    phys = [s for s in sols if _physical(*s, STEEP)]
     distinct = [s for s in phys if np.linalg.norm(s[0] - r_c) > 5.0]
     assert len(phys) >= 2 and distinct
     return r_c, C_wb, uv, min(distinct, key=lambda s: np.linalg.norm(s[0] - r_c))
+
+
+def _physical(r_c, C_wc, mount=MOUNT, landmark_map=MAP, limits=pose.PoseLimits()):
+    """pose._physical of a camera pose given as arrays."""
+    return pose._physical(r_c.tolist(), C_wc.tolist(), mount.C_bc.tolist(),
+                          landmark_map.positions_w.tolist(), landmark_map.up_w.tolist(), limits)
 
 
 def test_prior_picks_the_branch_and_no_prior_is_ambiguous():
@@ -184,15 +191,37 @@ def test_mirrored_image_has_no_physical_solution():
 def test_physical_checks_each_fire():
     r_b, C_wb = approach_pose(500.0)
     r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
-    P = MAP.positions_w
-    lim = pose.PoseLimits()
-    assert pose._physical(r_c, C_wc, C_wb, P, lim)
+    assert _physical(r_c, C_wc)
     below = r_c * np.array([1.0, 1.0, -1.0])
-    assert not pose._physical(below, C_wc, C_wb, P, lim)  # camera under the ground
+    assert not _physical(below, C_wc)  # camera under the ground
+    assert not _physical(r_c, C_wc, limits=pose.PoseLimits(min_height_m=-r_c[2] + 1.0))
     back = C_wc @ np.diag([-1.0, 1.0, -1.0])
-    assert not pose._physical(r_c, back, C_wb, P, lim)  # landmarks behind the camera
-    inverted = C_wb @ frames.C_nb_from_euler(math.pi, 0.0, 0.0)
-    assert not pose._physical(r_c, C_wc, inverted, P, lim)  # outside the envelope (roll)
+    assert not _physical(r_c, back)  # landmarks behind the camera
+    # the body rolled over about its x axis: the landmarks stay in front, the roll is 180 deg
+    inverted = C_wb @ frames.C_nb_from_euler(math.pi, 0.0, 0.0) @ MOUNT.C_bc
+    assert not _physical(r_c, inverted)  # outside the envelope (roll)
+    assert _physical(r_c, inverted, limits=pose.PoseLimits(max_roll_deg=180.0))
+    nose_down = C_wb @ frames.C_nb_from_euler(0.0, math.radians(-50.0), 0.0) @ MOUNT.C_bc
+    assert not _physical(r_c, nose_down)  # outside the envelope (pitch)
+    assert _physical(r_c, nose_down, limits=pose.PoseLimits(max_pitch_deg=60.0))
+
+
+def test_collinear_landmarks_have_no_plane_and_no_physical_pose():
+    line = LandmarkMap(tuple(Landmark(n, np.array(p, float), 15.0, NAMED_COLORS[c]) for n, p, c in
+                             zip("RGB", ([100, 0, 0], [150, 0, 0], [200, 0, 0]),
+                                 ("red", "green", "blue"), strict=True)))
+    assert np.isnan(line.up_w).all()
+    assert np.isnan(LandmarkMap(MAP.landmarks[:2]).up_w).all()
+    r_b, C_wb = approach_pose(500.0)
+    assert not _physical(*camera_pose_from_body(r_b, C_wb, MOUNT), landmark_map=line)
+
+
+def test_map_and_mount_derived_values():
+    assert np.allclose(MAP.centroid_w, MAP.positions_w.mean(0), atol=1e-12)
+    normal = np.cross(MAP.positions_w[1] - MAP.positions_w[0], MAP.positions_w[2] - MAP.positions_w[0])
+    assert np.allclose(np.abs(MAP.up_w), np.abs(normal) / np.linalg.norm(normal)) and MAP.up_w[2] < 0.0
+    assert np.allclose(MOUNT.C_bc @ MOUNT.r_cb_c, MOUNT.r_cb_b, atol=1e-15)
+    assert not MAP.up_w.flags.writeable and not MOUNT.r_cb_c.flags.writeable
 
 
 def test_non_finite_centroids_are_a_caller_bug():
@@ -314,3 +343,85 @@ def test_centroid_bias_with_distortion_matches_a_raster_of_the_disc():
     c, _, ctr = disc_ellipse(r_c, C_wc, lm)
     naive = cam.px_from_normalised(c)[0] - cam.px_from_normalised(ctr)[0]
     assert np.abs(naive - raster).max() > 0.3  # the area weighting is what the test checks
+
+
+# -- the scalar per-frame code against plain numpy references -------------------------------------
+# solve's chain is written in float math (numpy's ~1 us a call would be most of its time); these
+# references are the same algebra as whole-array numpy. They agree to float rounding: the pose
+# Jacobian to 5e-15 relative, the biases to 3e-13 px (pixels of ~1e3), the fix to 2e-15 relative
+# (of the range for the position); the bounds leave a factor of ~100-1000 for other platforms'
+# BLAS and libm.
+
+def _reference_pose_jacobian(camera, r_c, C_wc, P_w):
+    """camera_pose_jacobian as arrays: A = [-G C_cw, G C_cw [d x]], inverted by numpy."""
+    d_w = P_w - r_c
+    _, G = camera.project_jacobian(d_w @ C_wc)
+    GC = G @ C_wc.T
+    A = np.concatenate([-GC, GC @ np.array([frames.skew(d) for d in d_w])], axis=2).reshape(6, 6)
+    return np.linalg.inv(A)
+
+
+def _reference_biases_px(camera, r_c, C_wc, P_w, diameters_m):
+    """centroid_biases_px as arrays: each disc's 7 samples and centre projected one disc at a time,
+    the weights from each sample's own distortion Jacobian."""
+    c, M, ctr, ok = disc_ellipses(r_c, C_wc, P_w, diameters_m)
+    out = np.zeros((len(P_w), 2))
+    disc = np.array([(x, y) for x, y, _ in pose._DISC])
+    w_disc = np.array([w for _, _, w in pose._DISC])
+    for k in np.flatnonzero(ok):
+        L = np.linalg.cholesky(4.0 * M[k])
+        pts = np.column_stack([c[k] + disc @ L.T, np.ones(len(disc))])
+        uv, jac = cv2.projectPoints(np.vstack([pts, [*ctr[k], 1.0]]).reshape(-1, 1, 3),
+                                    np.zeros(3), np.zeros(3), camera.K, camera.dist)
+        uv = uv.reshape(-1, 2)
+        d = jac[:2 * len(disc), 3:5].reshape(-1, 2, 2)
+        w = np.abs(np.linalg.det(d)) * w_disc
+        out[k] = w @ uv[:-1] / w.sum() - uv[-1]
+    return out
+
+
+@pytest.mark.parametrize("x_m", [1000.0, 300.0, 60.0])
+def test_linearisation_matches_numpy_references(x_m):
+    r_b, C_wb = approach_pose(x_m, rpy_deg=(2.0, -4.0, 3.0))
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    J = pose.camera_pose_jacobian(CAM, r_c, C_wc, MAP.positions_w)
+    J_ref = _reference_pose_jacobian(CAM, r_c, C_wc, MAP.positions_w)
+    assert np.abs(J - J_ref).max() <= 1e-12 * np.abs(J_ref).max()
+    bias = pose.centroid_biases_px(CAM, r_c, C_wc, MAP.positions_w, MAP.diameters_m)
+    bias_ref = _reference_biases_px(CAM, r_c, C_wc, MAP.positions_w, MAP.diameters_m)
+    assert np.abs(bias).max() > 1e-4  # not a trivial zero
+    assert np.abs(bias - bias_ref).max() <= 1e-10
+
+
+@pytest.mark.parametrize("x_m", [1000.0, 150.0])
+def test_solve_matches_the_numpy_chain(rng, x_m):
+    """solve with a prior (the tracking case) against P3P followed by the array references: the
+    centroid step, the body pose through the mount, and the pixel covariance with the Euler
+    rates' inverse taken by numpy."""
+    r_b, C_wb = approach_pose(x_m)
+    r_c0, C_wc0 = camera_pose_from_body(r_b, C_wb, MOUNT)
+    uv = (centres_px(r_b, C_wb) + rng.normal(0.0, 0.2, (3, 2))
+          + pose.centroid_biases_px(CAM, r_c0, C_wc0, MAP.positions_w, MAP.diameters_m))
+    sig = rng.uniform(0.2, 0.6, (3, 2))
+    prior = pose.Prior(r_b + [2.0, -1.0, 1.0], C_wb, 5.0, math.radians(0.5))
+    fix = pose.solve(0.0, uv, sig, CAM, MOUNT, MAP, prior)
+    assert fix.reason is Reason.ACCEPTED
+    r_c, C_wc = min((tuple(map(np.array, s)) for s in
+                     pose._p3p(CAM.normalised_from_px(uv), MAP.positions_w)),
+                    key=lambda s: np.linalg.norm(s[0] - r_c0))
+    dpose = _reference_pose_jacobian(CAM, r_c, C_wc, MAP.positions_w)
+    step = dpose @ -_reference_biases_px(CAM, r_c, C_wc, MAP.positions_w,
+                                          MAP.diameters_m).reshape(-1)
+    r_c, C_wc = r_c + step[:3], frames.C_from_rotvec(step[3:]) @ C_wc
+    r_b_ref, C_wb_ref = body_pose_from_camera(r_c, C_wc, MOUNT)
+    assert np.abs(fix.r_bw_w - r_b_ref).max() <= 1e-12 * x_m
+    assert np.abs(fix.C_wb - C_wb_ref).max() <= 1e-13
+    assert fix.range_m == pytest.approx(pose.range_to_landmarks(r_c, MAP), rel=1e-12)
+    _, pitch, yaw = fix.rpy
+    T = np.eye(6)
+    T[:3, 3:] = frames.skew(C_wb_ref @ MOUNT.r_cb_b)
+    T[3:, 3:] = np.linalg.inv(frames.theta_n_from_rpy_jacobian(pitch, yaw))
+    J = T @ dpose
+    cov_ref = J @ np.diag(sig.reshape(-1) ** 2) @ J.T
+    assert np.abs(fix.cov - cov_ref).max() <= 1e-12 * np.abs(cov_ref).max()
+    assert np.array_equal(fix.cov, fix.cov.T)
