@@ -196,7 +196,16 @@ def lla_from_ned(r_n, lla_ref):
     """Inverse of :func:`ned_from_lla`: geodetic point (rad, rad, ellipsoidal m) from NED metres
     about lla_ref. r_n: (3,) or (n, 3); lla_ref: (3,)."""
     lla_ref = np.asarray(lla_ref, dtype=float)
-    r_e = ecef_from_lla(lla_ref) + np.asarray(r_n, dtype=float) @ C_en(lla_ref[0], lla_ref[1]).T
+    r_n = np.asarray(r_n, dtype=float)
+    if r_n.shape == (3,):
+        lat_r, lon_r, h_r = lla_ref.tolist()
+        north, east, down = r_n.tolist()
+        x, y, z = _ecef_point(lat_r, lon_r, h_r)
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = _C_en_rows(lat_r, lon_r)
+        return np.array(_lla_point(x + c00 * north + c01 * east + c02 * down,
+                                   y + c10 * north + c11 * east + c12 * down,
+                                   z + c20 * north + c21 * east + c22 * down))
+    r_e = ecef_from_lla(lla_ref) + r_n @ C_en(lla_ref[0], lla_ref[1]).T
     return lla_from_ecef(r_e)
 
 

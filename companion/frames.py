@@ -32,21 +32,22 @@ def C_from_q(q):
 
 def q_from_C(C):
     """Unit quaternion (scalar first, w >= 0) from a DCM (Shepperd's method). C: (3, 3) -> (4,)."""
-    tr = C[0, 0] + C[1, 1] + C[2, 2]
-    candidates = (tr, C[0, 0], C[1, 1], C[2, 2])
-    i = int(np.argmax(candidates))
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = np.asarray(C, dtype=float).tolist()
+    tr = c00 + c11 + c22
+    candidates = (tr, c00, c11, c22)
+    i = candidates.index(max(candidates))  # the first largest, as np.argmax
     if i == 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = [0.25 * s, (C[2, 1] - C[1, 2]) / s, (C[0, 2] - C[2, 0]) / s, (C[1, 0] - C[0, 1]) / s]
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = (0.25 * s, (c21 - c12) / s, (c02 - c20) / s, (c10 - c01) / s)
     elif i == 1:
-        s = 2.0 * np.sqrt(1.0 + C[0, 0] - C[1, 1] - C[2, 2])
-        q = [(C[2, 1] - C[1, 2]) / s, 0.25 * s, (C[0, 1] + C[1, 0]) / s, (C[0, 2] + C[2, 0]) / s]
+        s = 2.0 * math.sqrt(1.0 + c00 - c11 - c22)
+        q = ((c21 - c12) / s, 0.25 * s, (c01 + c10) / s, (c02 + c20) / s)
     elif i == 2:
-        s = 2.0 * np.sqrt(1.0 - C[0, 0] + C[1, 1] - C[2, 2])
-        q = [(C[0, 2] - C[2, 0]) / s, (C[0, 1] + C[1, 0]) / s, 0.25 * s, (C[1, 2] + C[2, 1]) / s]
+        s = 2.0 * math.sqrt(1.0 - c00 + c11 - c22)
+        q = ((c02 - c20) / s, (c01 + c10) / s, 0.25 * s, (c12 + c21) / s)
     else:
-        s = 2.0 * np.sqrt(1.0 - C[0, 0] - C[1, 1] + C[2, 2])
-        q = [(C[1, 0] - C[0, 1]) / s, (C[0, 2] + C[2, 0]) / s, (C[1, 2] + C[2, 1]) / s, 0.25 * s]
+        s = 2.0 * math.sqrt(1.0 - c00 - c11 + c22)
+        q = ((c10 - c01) / s, (c02 + c20) / s, (c12 + c21) / s, 0.25 * s)
     q = np.array(q)
     return q if q[0] >= 0.0 else -q
 

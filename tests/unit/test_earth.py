@@ -57,6 +57,7 @@ def test_single_points_match_the_array_paths(rng):
     ref = np.array([np.radians(55.0), np.radians(37.0), 150.0])
     r_e, r_n = earth.ecef_from_lla(lla), earth.ned_from_lla(lla, ref)
     back = earth.lla_from_ecef(r_e)
+    from_ned = earth.lla_from_ned(r_n, ref)
     C = earth.C_en(lla[:, 0], lla[:, 1])
     for k in range(len(lla)):
         np.testing.assert_allclose(earth.ecef_from_lla(lla[k]), r_e[k], rtol=0, atol=2e-9)
@@ -64,6 +65,8 @@ def test_single_points_match_the_array_paths(rng):
         np.testing.assert_allclose(earth.lla_from_ecef(r_e[k])[:2], back[k, :2], rtol=0, atol=1e-15)
         np.testing.assert_allclose(earth.lla_from_ecef(r_e[k])[2], back[k, 2], rtol=0, atol=2e-9)
         np.testing.assert_allclose(earth.C_en(*lla[k, :2]), C[k], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(earth.lla_from_ned(r_n[k], ref)[:2], from_ned[k, :2], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(earth.lla_from_ned(r_n[k], ref)[2], from_ned[k, 2], rtol=0, atol=2e-9)
 
 
 def test_ecef_known_point():

@@ -26,6 +26,15 @@ def test_quaternion_dcm_round_trip_and_product(rng):
                                    frames.C_from_q(p) @ frames.C_from_q(q), atol=1e-14)
 
 
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_q_from_C_at_half_turns_takes_each_branch(axis):
+    # trace -1: Shepperd's method picks the largest diagonal element, one branch per axis
+    phi = np.zeros(3)
+    phi[axis] = np.pi - 1e-3
+    q = frames.q_from_rotvec(phi)
+    np.testing.assert_allclose(frames.q_from_C(frames.C_from_q(q)), q, atol=1e-14)
+
+
 @pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-5, 0.3, 3.0, np.pi - 1e-6])
 def test_rotvec_round_trip_including_small_and_large_angles(rng, angle):
     axis = rng.normal(size=3)
