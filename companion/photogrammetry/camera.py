@@ -78,17 +78,6 @@ class Camera:
             out[ok] = uv.reshape(-1, 2)
         return out
 
-    def project_jacobian(self, r_c):
-        """Pixels of points in front of the camera and their Jacobian.
-
-        r_c: (n, 3) camera frame, Z > 0. Returns (uv (n, 2) px, raw image coordinates, and
-        d uv / d r_c (n, 2, 3) px per unit of r_c), distortion included (OpenCV's own
-        derivatives: those of projectPoints with respect to the translation).
-        """
-        pts = np.ascontiguousarray(r_c, dtype=float).reshape(-1, 1, 3)
-        uv, jac = cv2.projectPoints(pts, _ZERO3, _ZERO3, self.K, self.dist)
-        return uv.reshape(-1, 2), jac[:, 3:6].reshape(-1, 2, 3)
-
     def normalised_from_px(self, uv_px):
         """Undistorted normalised coordinates ``[X/Z, Y/Z]`` of raw pixels. (n, 2) px -> (n, 2)."""
         uv = np.ascontiguousarray(uv_px, dtype=float).reshape(-1, 1, 2)

@@ -355,7 +355,11 @@ def test_centroid_bias_with_distortion_matches_a_raster_of_the_disc():
 def _reference_pose_jacobian(camera, r_c, C_wc, P_w):
     """camera_pose_jacobian as arrays: A = [-G C_cw, G C_cw [d x]], inverted by numpy."""
     d_w = P_w - r_c
-    _, G = camera.project_jacobian(d_w @ C_wc)
+    # d uv / d r_c of the landmarks in the camera frame: OpenCV's derivatives of projectPoints
+    # with respect to the translation
+    _, jac = cv2.projectPoints(np.ascontiguousarray(d_w @ C_wc).reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                               camera.K, camera.dist)
+    G = jac[:, 3:6].reshape(-1, 2, 3)
     GC = G @ C_wc.T
     A = np.concatenate([-GC, GC @ np.array([frames.skew(d) for d in d_w])], axis=2).reshape(6, 6)
     return np.linalg.inv(A)
