@@ -29,9 +29,16 @@ Accuracy: both mechanisations on the ideal data, max over 100 s of the position 
 companion's gravity model; pyins has its own (no north component, first-order height term),
 so part of its error is model mismatch, not algorithm.
 
+(d) the estimator's pieces (``--estimator`` runs only this part, without pyins): per-call
+    medians of ``on_imu`` without a covariance step (against the mechanisation alone), of the
+    covariance step (F, Van Loan, propagation; Van Loan against scipy.linalg.expm of the 30 x 30
+    block, the former way and pyins's), of a fix offered on time and of the same fixes offered
+    ``LATE_SAMPLES`` samples late (the delayed-fusion horizon: back to the record at the fix,
+    the update, the samples after it again).
+
 Nothing here asserts on speed; it prints figures. Run from the repo root::
 
-    python benchmarks/bench_navigation.py [--profile]
+    python benchmarks/bench_navigation.py [--profile] [--estimator]
 """
 
 import os
@@ -53,18 +60,23 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
-import numba  # noqa: E402
 import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-import pyins  # noqa: E402
-import pyins.earth  # noqa: E402
-import pyins.filters  # noqa: E402
-import pyins.inertial_sensor  # noqa: E402
-import pyins.measurements  # noqa: E402
-import pyins.strapdown  # noqa: E402
-import pyins.util  # noqa: E402
+import scipy.linalg  # noqa: E402
 
-from companion import earth, frames  # noqa: E402
+try:  # the [bench] extra: the comparison with pyins; --estimator needs none of it
+    import numba
+    import pandas as pd
+    import pyins
+    import pyins.earth
+    import pyins.filters
+    import pyins.inertial_sensor
+    import pyins.measurements
+    import pyins.strapdown
+    import pyins.util
+except ImportError:
+    pyins = None
+
+from companion import earth, eskf, frames  # noqa: E402
 from companion.eskf import ImuNoise  # noqa: E402
 from companion.estimator import Estimator, FilterConfig  # noqa: E402
 from companion.reasons import Reason  # noqa: E402
@@ -80,6 +92,7 @@ FIX_RANGE_M = 100.0  # range at which the paper's Table 1 sigma are taken
 SEED = 20261213
 REPEATS = 5  # whole runs for the "per run" figures
 PYINS_FILTER_REPEATS = 1  # one pyins filter run takes 6-30 s; keeps the script under 3 min
+LATE_SAMPLES = 10  # (d): the late fixes come 50 ms after their sample, as the camera's do
 TARGET_B_US = 15.0  # issue targets, per IMU sample, on the 2-core companion machine
 TARGET_C_US = 25.0
 
@@ -336,7 +349,7 @@ def ours_filter_breakdown(est, samples, fix_at):
 
 # -- pyins -----------------------------------------------------------------------------------------
 
-class PyinsEulerAttitude(pyins.measurements.Measurement):
+class PyinsEulerAttitude(pyins.measurements.Measurement if pyins else object):
     """Roll, pitch, heading fix for pyins (deg), which ships no attitude measurement.
 
     z = INS minus fix Euler angles (wrapped to +-180 deg); H maps pyins's internal attitude
@@ -400,14 +413,107 @@ def pyins_measurements(d):
     return [position, attitude]
 
 
+# -- (d) the estimator's pieces -------------------------------------------------------------------
+
+def per_call_us(fn, repeats=2000):
+    """Median us of fn() over ``repeats`` calls (gc off)."""
+    ns = per_call_ns(fn, [()] * repeats)
+    return float(np.median(ns)) / 1e3
+
+
+def van_loan_expm(F, Q, T):
+    """Phi and Qd by scipy.linalg.expm of the 30 x 30 Van Loan block (the former way)."""
+    n = F.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n], M[:n, n:], M[n:, n:] = -F, Q, F.T
+    E = scipy.linalg.expm(M * T)
+    Phi = E[n:, n:].T
+    return Phi, Phi @ E[:n, n:]
+
+
+def estimator_section(nav, samples, fix_at):
+    """Per-call medians (us) of the estimator's pieces; prints a table, returns the figures."""
+    # the mechanisation alone and on_imu's samples without a covariance step, one run each
+    mech = np.median(per_call_ns(Strapdown(nav, increments=True).push_increments, samples)) / 1e3
+    on_time = ours_filter_breakdown(new_estimator(nav), samples, fix_at)
+    # the same fixes LATE_SAMPLES samples late
+    est = new_estimator(nav)
+    late_ns, late_results = [], []
+    clock = time.perf_counter_ns
+    gc.collect()
+    gc.disable()
+    try:
+        for k, s in enumerate(samples):
+            est.on_imu(*s)
+            fix = fix_at[k - LATE_SAMPLES] if k >= LATE_SAMPLES else None
+            if fix is not None:
+                t0 = clock()
+                late_results.append(est.on_pose_fix(fix))
+                late_ns.append(clock() - t0)
+    finally:
+        gc.enable()
+    late = np.median(late_ns) / 1e3
+    fixes_on_time = np.concatenate([on_time["fix_only"], on_time["fix_propagating"]])
+    # the covariance step's parts at a state of the run
+    s = est.sins
+    noise = est.config.imu_noise
+    f_n, C = np.array([0.3, -0.2, -9.8]), s.state().C_nb
+    F = eskf.F_matrix(s.lat, s.h, (s.vn, s.ve, s.vd), f_n, C)
+    q, Q = noise.Q_diagonal(), noise.Q()
+    Phi, Qd = eskf.van_loan(F, q, 0.1)
+    t_F = per_call_us(lambda: eskf.F_matrix(s.lat, s.h, (s.vn, s.ve, s.vd), f_n, C))
+    t_vl = per_call_us(lambda: eskf.van_loan(F, q, 0.1))
+    t_expm = per_call_us(lambda: van_loan_expm(F, Q, 0.1), 500)
+    t_prop = per_call_us(lambda: eskf.propagate(est.P, Phi, Qd))
+    step = np.median(on_time["propagating"]) / 1e3
+    plain = np.median(on_time["plain"]) / 1e3
+    rows = [
+        ("mechanisation, push_increments", mech, None, ""),
+        ("on_imu, no covariance step", plain, mech, "/ the mechanisation alone (the record "
+         "for the delayed fusion, the step's bookkeeping)"),
+        ("on_imu with a covariance step", step, plain, "/ on_imu without"),
+        ("  F_matrix", t_F, None, ""),
+        ("  van_loan (truncated series)", t_vl, t_expm, "/ scipy expm of the 30 x 30 block "
+         f"({t_expm:.0f} us)"),
+        ("  propagate", t_prop, None, ""),
+        ("on_pose_fix on time", float(np.median(fixes_on_time)) / 1e3, None,
+         f"{fixes_on_time.size} fixes, right after their sample"),
+        (f"on_pose_fix {LATE_SAMPLES} samples late", late, float(np.median(fixes_on_time)) / 1e3,
+         f"/ on time; {sum(r.accepted for r in late_results)} of {len(late_results)} accepted"),
+    ]
+    print()
+    print("(d) ESTIMATOR PIECES, us per call (median; gc off, one core); the ratio is to what "
+          "the last column names")
+    print(f"{'piece':<40}{'us':>10}{'ratio':>10}  against")
+    for label, us, base, note in rows:
+        ratio = f"{us / base:10.2f}" if base else f"{'-':>10}"
+        print(f"{label:<40}{us:10.2f}{ratio}  {note}")
+    return dict(rows=rows)
+
+
 # -- main ------------------------------------------------------------------------------------------
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", action="store_true",
                         help="also print a cProfile of our full filter (c)")
+    parser.add_argument("--estimator", action="store_true",
+                        help="only (d), the estimator's pieces (needs no pyins)")
     args = parser.parse_args(argv)
     wall0 = time.perf_counter()
+    if args.estimator or pyins is None:
+        if not args.estimator:
+            print("pyins (the [bench] extra) is not installed: (d) only")
+        d = make_data()
+        nav = initial_nav(d)
+        _, inc_noisy, _ = sample_lists(d)
+        fix_at = pose_fixes(d)
+        ours_filter(new_estimator(nav), inc_noisy[:400], fix_at[:400])  # warm-up
+        print(f"bench_navigation (d): python {platform.python_version()}, numpy {np.__version__}, "
+              f"{os.cpu_count()} cpus, load avg " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+        estimator_section(nav, inc_noisy, fix_at)
+        print(f"total wall time {time.perf_counter() - wall0:.0f} s")
+        return 0
 
     print(f"bench_navigation: companion vs pyins {pyins.__version__} (python-ins)")
     print(f"  python {platform.python_version()}, numpy {np.__version__}, pandas {pd.__version__}, "
@@ -600,6 +706,7 @@ def main(argv=None):
     print(f"total wall time {time.perf_counter() - wall0:.0f} s; load avg now "
           + " ".join(f"{x:.2f}" for x in os.getloadavg()))
 
+    estimator_section(nav, inc_noisy, fix_at)
     if args.profile:
         print("\ncProfile of ours, (c) full filter, one run, sorted by internal time:")
         prof = cProfile.Profile()

@@ -32,6 +32,7 @@ as series (:func:`van_loan`).
 """
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -84,6 +85,10 @@ class ImuNoise:
                          if self.accel_bias_tau is not None else self.accel_bias_walk_psd**2)
         return np.diag(q)
 
+    def Q_diagonal(self):
+        """The diagonal of :meth:`Q`, (15,)."""
+        return np.diagonal(self.Q()).copy()
+
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class CorrectionResult:
@@ -105,56 +110,74 @@ def F_matrix(lat, h, v_eb_n, f_ib_n, C_nb, gyro_bias_tau=None, accel_bias_tau=No
 
     lat rad, h m (ellipsoidal), v_eb_n (3,) m/s, f_ib_n (3,) m/s^2 specific force in n,
     C_nb (3, 3); optional Gauss-Markov time constants (s) of the bias states.
-    Written element by element in floats: it is built at every covariance step.
+    Written element by element in floats and placed with one indexed assignment (it is built
+    at every covariance step; per-slice numpy assignments made it ~45 us, this ~8 us). The
+    radii, their latitude derivatives and the gravity derivatives are those of
+    :func:`companion.earth.radii`, :func:`~companion.earth.radii_lat_derivatives` and
+    :func:`~companion.earth.gravity_n_derivatives`, inlined in float math (the tests hold
+    them to earth's).
     """
     vn, ve, vd = (float(c) for c in v_eb_n)
     fn, fe, fd = (float(c) for c in f_ib_n)
-    R_N, R_E = earth.radii(lat)
-    dR_N, dR_E = earth.radii_lat_derivatives(lat)
-    rn, re = R_N + h, R_E + h
     sl, cl = math.sin(lat), math.cos(lat)
+    s2 = sl * sl
+    d = 1.0 - _E2 * s2
+    root = math.sqrt(d)
+    R_E = _A / root
+    R_N = R_E * (1.0 - _E2) / d
+    dR_E = R_E * _E2 * sl * cl / d
+    dR_N = 3.0 * R_N * _E2 * sl * cl / d
+    rn, re = R_N + h, R_E + h
     tl = sl / cl
-    W = earth.OMEGA_IE
+    W = _OMEGA
     # frame rates: omega_ie_n, omega_en_n (Groves eqs. 2.123, 5.44)
     ie_n, ie_d = W * cl, -W * sl
     en_n, en_e, en_d = ve / re, -vn / rn, -ve * tl / re
     # d(omega_ie)/dlat and d(omega_en)/d(lat, h), chained to dr: dlat = dr_N / rn, dh = -dr_D
     die_n, die_d = -W * sl, -W * cl
-    den_lat = (-ve * dR_E / re**2, vn * dR_N / rn**2, -ve / (cl * cl * re) + ve * tl * dR_E / re**2)
-    in_dN = ((die_n + den_lat[0]) / rn, den_lat[1] / rn, (die_d + den_lat[2]) / rn)
-    in_dD = (ve / re**2, -vn / rn**2, -ve * tl / re**2)  # -d(omega_en)/dh
-    cor_dN = (in_dN[0] + die_n / rn, in_dN[1], in_dN[2] + die_d / rn)
-    dg_dlat, dg_dh = earth.gravity_n_derivatives(lat, h)
-    v = (vn, ve, vd)
-
-    F = np.zeros((N_STATES, N_STATES))
-    # position rows: exact first-order rates of the curvilinear errors expressed in metres
-    F[0, 0] = -vd / rn
-    F[0, 2] = vn / rn
-    F[1, 0] = ve * (tl - dR_E / re) / rn
-    F[1, 1] = vn * dR_E / (rn * re) - vd / re - vn * tl / rn
-    F[1, 2] = ve / re
-    F[0, 3] = F[1, 4] = F[2, 5] = 1.0
-    # velocity rows: v x d(2 omega_ie + omega_en) + dg, Coriolis, specific force, accel bias
-    F[3:6, 0] = _cross(v, cor_dN) + dg_dlat / rn
-    F[3:6, 2] = _cross(v, in_dD) - dg_dh
+    re2, rn2 = re * re, rn * rn
+    den_n, den_e, den_d = -ve * dR_E / re2, vn * dR_N / rn2, -ve / (cl * cl * re) + ve * tl * dR_E / re2
+    in_dN_n, in_dN_e, in_dN_d = (die_n + den_n) / rn, den_e / rn, (die_d + den_d) / rn
+    in_dD_n, in_dD_e, in_dD_d = ve / re2, -vn / rn2, -ve * tl / re2  # -d(omega_en)/dh
+    cor_n, cor_e, cor_d = in_dN_n + die_n / rn, in_dN_e, in_dN_d + die_d / rn
+    # normal gravity's derivatives (Groves eqs. 2.134, 2.139, 2.140 differentiated)
+    g0 = _G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
+    dg0 = _G_EQUATOR * sl * cl * (2.0 * _K_SOMIGLIANA / root + (1.0 + _K_SOMIGLIANA * s2) * _E2 / (root * d))
+    height_coef = _TWO_OVER_A * (_ONE_F_M - _TWO_F * s2)
+    height = 1.0 - height_coef * h + _THREE_OVER_A2 * h * h
+    dgd_dlat = dg0 * height + g0 * (8.0 / _A * earth.F_FLATTENING * sl * cl * h)
+    dgn_dlat = -8.08e-9 * h * 2.0 * (cl * cl - s2)
+    dgn_dh = -8.08e-9 * 2.0 * sl * cl
+    dgd_dh = g0 * (2.0 * _THREE_OVER_A2 * h - height_coef)
     cn, ce, cd = 2.0 * ie_n + en_n, en_e, 2.0 * ie_d + en_d
-    # -skew(2 omega_ie + omega_en) + v x d(omega_en)/dv, with
-    # d(omega_en)/dvN = (0, -1/rn, 0) and d(omega_en)/dvE = (1/re, 0, -tl/re)
-    F[3:6, 3:6] = ((0.0, cd, -ce), (-cd, 0.0, cn), (ce, -cn, 0.0))
-    F[3:6, 3] += _cross(v, (0.0, -1.0 / rn, 0.0))
-    F[3:6, 4] += _cross(v, (1.0 / re, 0.0, -tl / re))
-    F[3:6, 6:9] = ((0.0, fd, -fe), (-fd, 0.0, fn), (fe, -fn, 0.0))
-    F[3:6, 12:15] = C_nb
-    # attitude rows: -d(omega_in), -omega_in x psi, gyro bias
-    F[6:9, 0] = (-in_dN[0], -in_dN[1], -in_dN[2])
-    F[6:9, 2] = (-in_dD[0], -in_dD[1], -in_dD[2])
-    F[6, 4] = -1.0 / re
-    F[7, 3] = 1.0 / rn
-    F[8, 4] = tl / re
     wn, we, wd = ie_n + en_n, en_e, ie_d + en_d
-    F[6:9, 6:9] = ((0.0, wd, -we), (-wd, 0.0, wn), (we, -wn, 0.0))
-    F[6:9, 9:12] = C_nb
+    values = [
+        # position rows: exact first-order rates of the curvilinear errors expressed in metres
+        -vd / rn, vn / rn, 1.0,
+        ve * (tl - dR_E / re) / rn, vn * dR_E / (rn * re) - vd / re - vn * tl / rn, ve / re, 1.0,
+        1.0,
+        # velocity rows, column dr_N: v x d(2 omega_ie + omega_en) + dg
+        ve * cor_d - vd * cor_e + dgn_dlat / rn, vd * cor_n - vn * cor_d,
+        vn * cor_e - ve * cor_n + dgd_dlat / rn,
+        # column dr_D: v x d(omega_en)/dh (sign folded into in_dD) - dg/dh
+        ve * in_dD_d - vd * in_dD_e - dgn_dh, vd * in_dD_n - vn * in_dD_d,
+        vn * in_dD_e - ve * in_dD_n - dgd_dh,
+        # dv columns: -skew(2 omega_ie + omega_en) + v x d(omega_en)/dv, with
+        # d(omega_en)/dvN = (0, -1/rn, 0) and d(omega_en)/dvE = (1/re, 0, -tl/re)
+        vd / rn, cd - ve * tl / re, -ce,
+        -cd, vd / re + vn * tl / re, cn,
+        ce - vn / rn, -cn - ve / re,
+        # psi columns: -skew(f_ib_n)
+        fd, -fe, -fd, fn, fe, -fn,
+        # attitude rows: -d(omega_in) (position and velocity columns), -omega_in x psi
+        -in_dN_n, -in_dD_n, -1.0 / re, wd, -we,
+        -in_dN_e, -in_dD_e, 1.0 / rn, -wd, wn,
+        -in_dN_d, -in_dD_d, tl / re, we, -wn,
+    ]
+    values += np.ravel(C_nb).tolist() * 2  # the accelerometer and gyro bias columns
+    F = np.zeros(N_STATES * N_STATES)
+    F[_F_INDEX] = values
+    F = F.reshape(N_STATES, N_STATES)
     if gyro_bias_tau is not None:
         F[GYRO_BIAS, GYRO_BIAS] = -np.eye(3) / gyro_bias_tau
     if accel_bias_tau is not None:
@@ -162,46 +185,119 @@ def F_matrix(lat, h, v_eb_n, f_ib_n, C_nb, gyro_bias_tau=None, accel_bias_tau=No
     return F
 
 
-def _cross(a, b):
-    """a x b for 3-tuples of floats, as a (3,) array."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+# (row, column) of the values of F_matrix, in its order
+_F_ENTRIES = (
+    [(0, 0), (0, 2), (0, 3), (1, 0), (1, 1), (1, 2), (1, 4), (2, 5),
+     (3, 0), (4, 0), (5, 0), (3, 2), (4, 2), (5, 2),
+     (3, 3), (3, 4), (3, 5), (4, 3), (4, 4), (4, 5), (5, 3), (5, 4),
+     (3, 7), (3, 8), (4, 6), (4, 8), (5, 6), (5, 7),
+     (6, 0), (6, 2), (6, 4), (6, 7), (6, 8),
+     (7, 0), (7, 2), (7, 3), (7, 6), (7, 8),
+     (8, 0), (8, 2), (8, 4), (8, 6), (8, 7)]
+    + [(3 + i, 12 + j) for i in range(3) for j in range(3)]
+    + [(6 + i, 9 + j) for i in range(3) for j in range(3)])
+_F_INDEX = np.array([r * N_STATES + c for r, c in _F_ENTRIES])
+_A, _E2, _OMEGA = earth.A, earth.E2, earth.OMEGA_IE
+_G_EQUATOR, _K_SOMIGLIANA = earth.G_EQUATOR, earth._K_SOMIGLIANA
+_TWO_OVER_A, _THREE_OVER_A2 = 2.0 / earth.A, 3.0 / earth.A**2
+_ONE_F_M, _TWO_F = 1.0 + earth.F_FLATTENING + earth._M, 2.0 * earth.F_FLATTENING
+
+
+# Van Loan by truncated series: at least this many terms (the error-model F at 0.1 s needs
+# six: its powers fall from 1.6e-3 at the third to 1e-8, 1e-12 and 8e-18 at the sixth), at
+# most _VL_MAX_TERMS (|A|_1 <= 2 meets the bound by the 25th whatever F is)
+_VL_MIN_TERMS = 6  # the unrolled powers of van_loan
+_VL_MAX_TERMS = 30
+_VL_TOL = 2.0**-52
+_add, _max = np.add.reduce, np.maximum.reduce
 
 
 def van_loan(F, Q, T):
     """Discretise dx/dt = F x + w, E[w w^T] = Q delta(t), over T seconds: Van Loan's integrals
-    ``Phi = exp(F T)`` and ``Qd = int_0^T exp(F s) Q exp(F s)^T ds``.
+    ``Phi = exp(F T)`` and ``Qd = int_0^T exp(F s) Q exp(F s)^T ds`` (Van Loan 1978).
 
-    Both are summed as their Taylor series, ``Phi = sum (F h)^k / k!`` and
-    ``Qd = sum h^(k+1) / (k+1)! L^k(Q)`` with ``L(X) = F X + X F^T``, over h = T / 2^s chosen so
-    that ``|F h|_1 <= 2``, until the terms fall below 1e-17 of the sums; then doubled s times
-    with ``Qd(2h) = Phi(h) Qd(h) Phi(h)^T + Qd(h)``, ``Phi(2h) = Phi(h)^2``. The error-model F is
-    nearly nilpotent (bias -> attitude -> velocity -> position): at T = 0.1 s the terms fall by
-    ~1e-5 per order after the third and the sum ends at the sixth, a dozen 15 x 15 products,
-    where scipy.linalg.expm on the 30 x 30 block matrix costs 0.3-0.5 ms (measured here).
-    F, Q: (n, n). Returns (Phi, Qd), both (n, n), Qd symmetric.
+    With h = T / 2^s chosen so that ``a = |F h|_1 <= 2`` and ``A = F h``, ``exp(A x)`` for x in
+    [0, 1] is its Taylor polynomial of degree K, ``Phi_K(x) = sum_{k<=K} A^k x^k / k!``, and
+    ``Qd(h) = h int_0^1 Phi_K(x) Q Phi_K(x)^T dx`` is summed by Gauss-Legendre quadrature on
+    K + 1 nodes, which is exact for that degree-2K polynomial (and symmetric positive
+    semi-definite by construction). Then doubled s times with
+    ``Qd(2h) = Phi(h) Qd(h) Phi(h)^T + Qd(h)``, ``Phi(2h) = Phi(h)^2``.
+
+    Truncation: the remainder ``E = sum_{k>K} A^k / k!`` obeys, in the 1-norm,
+    ``|E| <= |A^K| / K! * sum_{j>=1} (a / (K+1))^j = |A^K| / K! * r / (1 - r)``, r = a / (K+1);
+    K grows from six until that bound is at most 2^-52 (|Phi| >= 1: below its rounding).
+    (The 1-norm here is that of A^T, i.e. the infinity norm of A; any submultiplicative norm
+    gives the bound.)
+    The error of Qd(h) is then at most ``h |Q| (2 |E| e^a + |E|^2)``, about 1e-15 of h |Q|.
+    The error-model F is nearly nilpotent (bias -> attitude -> velocity -> position): at
+    T = 0.1 s, a ~ 1, the bound is 1.4e-18 at K = 6: six 15 x 15 products, where the term by
+    term Van Loan series took ~95 us and scipy.linalg.expm of the 30 x 30 block 0.3-0.5 ms.
+    F: (n, n); Q: (n, n), or its diagonal (n,) when it is diagonal (ImuNoise.Q_diagonal).
+    Returns (Phi, Qd), both (n, n), Qd symmetric.
     """
-    norm = float(np.abs(F).sum(axis=0).max()) * T
+    n = F.shape[0]
+    # the transposes B = A^T are summed, so that the nodes' matrices come out stacked for one
+    # product (below); |B|_1 = |A|_inf, the norm the bound is taken in. (The reductions are
+    # the ufuncs' own: ndarray.sum and .max go through Python-level wrappers.)
+    norm = float(_max(_add(np.abs(F), axis=1))) * T
     squarings = math.ceil(math.log2(norm / 2.0)) if norm > 2.0 else 0
     h = T / 2.0**squarings
-    A = F * h
-    term_phi = A
-    Phi = np.eye(F.shape[0]) + A
-    term_q = Q * h
-    Qd = term_q
-    q_scale = float(np.abs(term_q).max())
-    for k in range(2, 40):
-        term_phi = (A @ term_phi) / k
-        Y = A @ term_q
-        term_q = (Y + Y.T) / k
-        Phi = Phi + term_phi
-        Qd = Qd + term_q
-        # |Phi| >= 1 and |Qd| >= |Q h|: terms below these scales add nothing
-        if np.abs(term_phi).max() <= 1e-17 and np.abs(term_q).max() <= 1e-17 * q_scale:
+    a = norm / 2.0**squarings
+    B = F.T * h
+    B2 = B @ B
+    B3 = B @ B2
+    B4 = B @ B3
+    B5 = B @ B4
+    power = B @ B5
+    powers = [_identity(n), B, B2, B3, B4, B5, power]
+    K = _VL_MIN_TERMS
+    # a finite F meets the bound by K = 25 (|A|_1 <= 2); a NaN in F stops at the last term
+    while K < _VL_MAX_TERMS:
+        r = a / (K + 1)
+        if float(_max(_add(np.abs(power), axis=0))) / math.factorial(K) * r / (1.0 - r) <= _VL_TOL:
             break
+        power = B @ power
+        powers.append(power)
+        K += 1
+    m = K + 1
+    # rows 0..K: M_j = sqrt(w_j) Phi_K(x_j)^T at the nodes; row K + 1: Phi_K(1)^T
+    rows = _van_loan_coefficients(K) @ np.concatenate(powers).reshape(m, n * n)
+    Phi = rows[m].reshape(n, n).T
+    M = rows[:m].reshape(m, n, n)
+    # Qd(h) = h sum_j w_j Phi_K(x_j) Q Phi_K(x_j)^T = sum_j M_j^T (Q h) M_j
+    if Q.ndim == 1:
+        # = Y^T Y with Y the M_j's rows scaled by sqrt(q h), stacked: symmetric as computed
+        Y = (M * np.sqrt(Q * h)[:, None]).reshape(m * n, n)
+        Qd = Y.T @ Y
+    else:
+        Qd = M.reshape(m * n, n).T @ ((Q * h) @ M).reshape(m * n, n)
+        Qd = 0.5 * (Qd + Qd.T)
     for _ in range(squarings):
         Qd = Phi @ Qd @ Phi.T + Qd
         Phi = Phi @ Phi
-    return Phi, 0.5 * (Qd + Qd.T)
+    if squarings:
+        Qd = 0.5 * (Qd + Qd.T)
+    return Phi, Qd
+
+
+@functools.cache
+def _identity(n):
+    identity = np.eye(n)
+    identity.flags.writeable = False
+    return identity
+
+
+@functools.cache
+def _van_loan_coefficients(K):
+    """(K + 2, K + 1): row j < K + 1 is sqrt(w_j) x_j^k / k! at the Gauss-Legendre nodes x_j on
+    [0, 1] (weights w_j summing to 1); the last row is 1 / k! (x = 1)."""
+    t, w = np.polynomial.legendre.leggauss(K + 1)
+    x = np.append(0.5 * (t + 1.0), 1.0)
+    scale = np.append(np.sqrt(0.5 * w), 1.0)
+    k = np.arange(K + 1)
+    coefficients = scale[:, None] * x[:, None] ** k / np.array([float(math.factorial(i)) for i in k])
+    coefficients.flags.writeable = False
+    return coefficients
 
 
 def propagate(P, Phi, Qd):
@@ -224,11 +320,11 @@ def correct(P, z, H, R, gate=math.inf, t=math.nan):
     the update), H (m, n), R (m, m), gate: NIS threshold. Returns (dx (n,), P_new (n, n),
     CorrectionResult). A gated or ill-conditioned fix returns dx = 0 and P unchanged.
     """
-    m = z.shape[0]
+    m, n = H.shape
     PHt = P @ H.T
     S = H @ PHt + R
     try:
-        sol = np.linalg.solve(S, np.column_stack([z, PHt.T]))
+        sol = np.linalg.solve(S, np.concatenate((z[:, None], PHt.T), axis=1))
     except np.linalg.LinAlgError:
         return np.zeros(P.shape[0]), P, CorrectionResult(t, False, math.nan, m, Reason.NUMERICAL_FAULT)
     nis = float(z @ sol[:, 0])
@@ -238,7 +334,7 @@ def correct(P, z, H, R, gate=math.inf, t=math.nan):
         return np.zeros(P.shape[0]), P, CorrectionResult(t, False, nis, m, Reason.GATED)
     K = sol[:, 1:].T
     dx = K @ z
-    I_KH = np.eye(P.shape[0]) - K @ H
+    I_KH = _identity(n) - K @ H
     P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
     return dx, 0.5 * (P_new + P_new.T), CorrectionResult(t, True, nis, m, Reason.ACCEPTED)
 

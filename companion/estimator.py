@@ -9,19 +9,22 @@ and the bias estimates that compensate later samples) and resets the error state
 
 Camera latency: a fix stamped at its capture time, older than the current IMU time by more than
 ``max_fix_age`` but within ``fusion_horizon``, is fused where it belongs. The estimator keeps a
-checkpoint of the whole filter at every covariance step and the raw IMU samples since the oldest
-one; it goes back to the last checkpoint before the fix, replays the samples up to the fix,
-applies it and replays the rest, so a late fix gives the same state, to the bit, as the same fix
-on time. Fixes must arrive in capture order: one older than the last fused fix is ``stale``, as
-is one older than the horizon; one captured inside an IMU gap (no sample within ``max_fix_age``
-of its time) is refused as ``imu_gap``: the state there is a coast, not a solution. After an IMU
-gap the covariance is grown over the gap, since the motion there is unknown: the SINS coasts
-over it on its last velocity and attitude, so besides the IMU noise the error model gets what
-that coast misses, an unknown rotation and acceleration of the vehicle's own dynamics
-(``gap_rate_sd``, ``gap_accel_sd``): attitude sigma grows by gap_rate_sd * T, velocity by
-gap_accel_sd * T and position by gap_accel_sd * T^2 / 2, correlated as a constant unknown
-acceleration. Without it, a 0.2 s gap on a turbulent approach (0.5 deg of unseen rotation
-against a 0.1 deg attitude sigma) made the filter gate every later fix.
+record of the whole filter after every IMU sample of the horizon (the sample, the SINS snapshot,
+P, the interval's sums); it goes back to the record of the last sample at the fix, applies it
+there and replays the samples after it, so a late fix gives the same state, to the bit, as the
+same fix on time. (Records after every sample, not checkpoints at the covariance steps with the
+samples replayed up to the fix, made a late fix ~2.5x cheaper: a 0.05 s-late fix at 10 Hz
+replayed ~28 samples and a covariance step, now ~8 samples.) Fixes must arrive in capture order:
+one older than the last fused fix is ``stale``, as is one older than the horizon; one captured
+inside an IMU gap (no sample within ``max_fix_age`` of its time) is refused as ``imu_gap``: the
+state there is a coast, not a solution. After an IMU gap the covariance is grown over the gap,
+since the motion there is unknown: the SINS coasts over it on its last velocity and attitude, so
+besides the IMU noise the error model gets what that coast misses, an unknown rotation and
+acceleration of the vehicle's own dynamics (``gap_rate_sd``, ``gap_accel_sd``): attitude sigma
+grows by gap_rate_sd * T, velocity by gap_accel_sd * T and position by gap_accel_sd * T^2 / 2,
+correlated as a constant unknown acceleration. Without it, a 0.2 s gap on a turbulent approach
+(0.5 deg of unseen rotation against a 0.1 deg attitude sigma) made the filter gate every later
+fix.
 
 While an external height aids the SINS's vertical channel (``sins.h_aid``: the barometer's loop,
 which corrects h and v_d outside the error model), the error model's free vertical channel is
@@ -31,7 +34,6 @@ the loop's (``aided_h_sd``, ``aided_vd_sd``) and uncorrelated with the other sta
 accelerometer bias when they came back, and every fix was gated 5 s later.
 """
 
-import bisect
 import collections
 import dataclasses
 import logging
@@ -39,11 +41,12 @@ import math
 
 import numpy as np
 
-from companion import earth, eskf, vision
+from companion import earth, eskf, frames, vision
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, Strapdown, VerticalMode
 
 log = logging.getLogger(__name__)
+_ACCEPTED, _IMU_GAP = Reason.ACCEPTED, Reason.IMU_GAP
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -115,16 +118,19 @@ class Estimator:
         self.fault_resets = 0
         self._push = self.sins.push_increments if increments else self.sins.push_rates
         self._t_cov = self.sins.t
-        self._interval = config.covariance_interval
-        self._Q = config.imu_noise.Q()
+        # the 1e-9 s slack: t = k / 200 sums to 0.1 s only to rounding
+        self._interval_slack = config.covariance_interval - 1e-9
+        self._Q = config.imu_noise.Q_diagonal()
         self._last_means = None
         self._H = vision.H_matrix(config.fix_form)
         self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
-        # the delayed-fusion horizon: checkpoints (t, state) and the raw samples since the oldest
-        self._checkpoints = collections.deque()
+        # the delayed-fusion horizon: a record of the state after every sample (see _record)
+        self._horizon = config.fusion_horizon
         self._history = collections.deque()
+        self._filter_saved = None
         self._last_fix_t = -math.inf
-        self._checkpoint()
+        if self._horizon > 0.0:
+            self._record(None, None)
 
     def nav(self):
         """The current NavState."""
@@ -132,17 +138,19 @@ class Estimator:
 
     def on_imu(self, t, a, b, c, d, e, f):
         """One IMU sample (rates or increments, as configured). Returns its Reason."""
-        if self.config.fusion_horizon > 0.0 and t > self.sins.t:  # others are refused, replayed or not
-            self._history.append((t, a, b, c, d, e, f, self.sins.h_aid))  # with the aiding it had
+        if t > self.sins.t and self._horizon > 0.0:  # others are refused, replayed or not
+            sample = (t, a, b, c, d, e, f, self.sins.h_aid)  # with the aiding it had
+            reason = self._step(t, a, b, c, d, e, f)
+            self._record(sample, reason)
+            return reason
         return self._step(t, a, b, c, d, e, f)
 
     def _step(self, t, a, b, c, d, e, f):
         reason = self._push(t, a, b, c, d, e, f)
-        if reason is Reason.ACCEPTED:
-            # the 1e-9 s slack: t = k / 200 sums to 0.1 s only to rounding
-            if self.sins.t - self._t_cov >= self._interval - 1e-9:
+        if reason is _ACCEPTED:
+            if self.sins.t - self._t_cov >= self._interval_slack:
                 self._propagate()
-        elif reason is Reason.IMU_GAP:
+        elif reason is _IMU_GAP:
             self._propagate_over_gap()
         return reason
 
@@ -156,14 +164,18 @@ class Estimator:
             return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
         if lateness > self.config.max_fix_age:
             return self._fuse_late(fix)
-        return self._fuse_now(fix)
+        result = self._fuse_now(fix)
+        if self._history:
+            _, sample, reason, _, _ = self._history.pop()  # the sample's record, now with the fix in it
+            self._record(sample, reason)
+        return result
 
     def _fuse_now(self, fix):
         self._propagate()
         nav = self.sins.state()
         form = self.config.fix_form
         z = vision.residual(nav, fix, form)
-        R = vision.R_matrix(fix, form, nav.rpy)
+        R = vision.R_matrix(fix, form, frames.rpy_from_q(nav.q_nb))
         dx, P, result = eskf.correct(self.P, z, self._H, R, self._gate, fix.t)
         if result.accepted:
             if not (np.isfinite(P).all() and (np.diag(P) > 0.0).all()):
@@ -171,37 +183,40 @@ class Estimator:
                 result = eskf.CorrectionResult(fix.t, False, result.nis, result.dof,
                                                Reason.NUMERICAL_FAULT)
             else:
-                self.P = P
+                self._set_P(P)
                 self.fault = False
-                self.sins.correct_inplace(dx[eskf.POS], dx[eskf.VEL], dx[eskf.ATT],
-                                          dx[eskf.GYRO_BIAS], dx[eskf.ACCEL_BIAS])
+                d = dx.tolist()  # floats: the SINS state stays in them
+                self.sins.correct_inplace(d[eskf.POS], d[eskf.VEL], d[eskf.ATT],
+                                          d[eskf.GYRO_BIAS], d[eskf.ACCEL_BIAS])
                 self._last_fix_t = fix.t
-                self._checkpoint()
         elif result.reason is Reason.NUMERICAL_FAULT:
             self._numerical_fault(fix.t)
         return self._count(result)
 
     def _fuse_late(self, fix):
-        """Go back to the last checkpoint before the fix, replay to it, fuse, replay the rest."""
-        times = [c[0] for c in self._checkpoints]
-        i = bisect.bisect_right(times, fix.t) - 1
-        if i < 0:
+        """Go back to the record of the last sample at the fix, fuse, replay the samples after it."""
+        history = self._history
+        if history[0][0] > fix.t:
             return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
-        h_aid_now = self.sins.h_aid
-        self._restore(self._checkpoints[i])
-        while len(self._checkpoints) > i + 1:
-            self._checkpoints.pop()
-        samples = [s for s in self._history if s[0] > self.sins.t]
-        k = 0
-        while k < len(samples) and samples[k][0] <= fix.t + self.config.max_fix_age:
-            self._replay(samples[k])
-            k += 1
-        if fix.t - self.sins.t > self.config.max_fix_age:
+        t_last = fix.t + self.config.max_fix_age
+        j = len(history) - 1
+        while history[j][0] > t_last:  # the records are few after a fix's time: search back
+            j -= 1
+        if fix.t - history[j][3][0] > self.config.max_fix_age:  # the SINS time there
             # captured inside an IMU gap: there is no state at its time to compare it with
-            result = self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.IMU_GAP))
-        else:
-            result = self._fuse_now(fix)
-        for sample in samples[k:]:
+            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.IMU_GAP))
+        h_aid_now = self.sins.h_aid
+        later = []
+        for _ in range(len(history) - j - 1):
+            _, sample, reason, _, _ = history.pop()
+            self.sins.uncount(reason)  # it is pushed again below
+            later.append(sample)
+        sample, reason = self._restore(history.pop())
+        if sample is not None:
+            self.sins.h_aid = sample[7]  # the aiding at the fix's sample
+        result = self._fuse_now(fix)
+        self._record(sample, reason)
+        for sample in reversed(later):
             self._replay(sample)
         self.sins.h_aid = h_aid_now
         return result
@@ -211,23 +226,39 @@ class Estimator:
         not now: a stale one carried through the checkpoints once held the vertical errors at the
         loop's for the rest of the approach, and the vertical velocity drifted unseen)."""
         self.sins.h_aid = sample[7]
-        self._step(*sample[:7])
+        self._record(sample, self._step(*sample[:7]))
 
-    def _checkpoint(self):
+    def _record(self, sample, reason):
+        """Keep the state after a sample (or at the start: sample None) for the delayed fusion.
+
+        A record is (t, sample, its Reason, SINS snapshot, filter) with t the sample's time and
+        filter (P, t_cov, interval means) as saved at their last change by this class (a copy
+        of P, shared by the records until the next change). The deque keeps one record at or
+        before the horizon and all after it: ~0.7 us a sample, where replaying one costs ~6 us.
+        """
         s = self.sins
-        self._checkpoints.append((s.t, s.snapshot(), self.P.copy(), self._t_cov, self._last_means))
-        horizon = self.config.fusion_horizon
-        # keep one checkpoint at or before the horizon, and the samples after it
-        while len(self._checkpoints) > 1 and self._checkpoints[1][0] <= s.t - horizon:
-            self._checkpoints.popleft()
-        oldest = self._checkpoints[0][0]
-        while self._history and self._history[0][0] <= oldest:
-            self._history.popleft()
+        saved = self._filter_saved
+        if saved is None:
+            saved = self._filter_saved = (self.P.copy(), self._t_cov, self._last_means)
+        history = self._history
+        t = s.t
+        history.append((t if sample is None else sample[0], sample, reason, s.snapshot(), saved))
+        oldest = t - self._horizon
+        while len(history) > 1 and history[1][0] <= oldest:
+            history.popleft()
 
-    def _restore(self, checkpoint):
-        _, snapshot, P, self._t_cov, self._last_means = checkpoint
+    def _restore(self, record):
+        """Back to a record's state; returns its (sample, reason)."""
+        _, sample, reason, snapshot, saved = record
         self.sins.restore_inplace(snapshot)
+        P, self._t_cov, self._last_means = self._filter_saved = saved
         self.P = P.copy()
+        return sample, reason
+
+    def _set_P(self, P):
+        """A new P from this class (the records' copy is made at the next record)."""
+        self.P = P
+        self._filter_saved = None
 
     # -- internals --------------------------------------------------------------------------
 
@@ -240,15 +271,15 @@ class Estimator:
             log.warning("numerical fault in the filter at t=%.3f s: covariance reset to its initial value", t)
         self.fault = True
         self.fault_resets += 1
-        self.P = self.config.P0()
+        self._set_P(self.config.P0())
 
     def _propagate(self):
         T, f_ib_n, C_nb = self.sins.take_interval_means()
         self._t_cov = self.sins.t
+        self._filter_saved = None
         if T > 0.0:
             self._last_means = (f_ib_n, C_nb)
             self._propagate_over(T, f_ib_n, C_nb)
-            self._checkpoint()
 
     def _propagate_over_gap(self):
         # the pending interval ends at the last integrated sample; the gap runs from there to now
@@ -270,6 +301,7 @@ class Estimator:
         P[eskf.VEL, eskf.VEL] += np.eye(3) * a_var * gap**2
         P[eskf.ATT, eskf.ATT] += np.eye(3) * w_var * gap**2
         self._t_cov = s.t
+        self._filter_saved = None
 
     def _propagate_over(self, T, f_ib_n, C_nb):
         s = self.sins
@@ -277,7 +309,7 @@ class Estimator:
         F = eskf.F_matrix(s.lat, s.h, (s.vn, s.ve, s.vd), f_ib_n, C_nb,
                           noise.gyro_bias_tau, noise.accel_bias_tau)
         Phi, Qd = eskf.van_loan(F, self._Q, T)
-        self.P = eskf.propagate(self.P, Phi, Qd)
+        self._set_P(eskf.propagate(self.P, Phi, Qd))
         if s.h_aid is not None:
             self._vertical_from_aid()
 

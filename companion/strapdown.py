@@ -33,6 +33,7 @@ costs about 1 us a call); :func:`nav_step_reference` with :func:`coning_sculling
 import dataclasses
 import enum
 import math
+import operator
 
 import numpy as np
 
@@ -127,7 +128,14 @@ class Strapdown:
         self._prev = None
         self.counts = {reason: 0 for reason in Reason}
         # sums over the covariance interval: T, C_nb dv_b (3), C_nb T (9); see take_interval_means
-        self._acc = [0.0] * 13
+        # (a tuple, replaced at each step: a snapshot shares it instead of copying it)
+        self._acc = _NO_SUMS
+        # the limits as floats for the per-sample check
+        self._gyro_range, self._accel_range = float(limits.gyro_range), float(limits.accel_range)
+        self._max_gap = float(limits.max_gap)
+        # sin, cos and the radii's root at the latitude the last step ended at (the next one
+        # starts there); keyed by the latitude, so any other latitude recomputes them
+        self._earth_at = (math.nan,)
 
     # -- public API ---------------------------------------------------------------------------
 
@@ -143,16 +151,23 @@ class Strapdown:
         the initial time is integrated holding it constant back to the initial time.
         Returns the sample's :class:`Reason` (``accepted`` when integrated or seeded).
         """
-        reason = self._check(t, gx, gy, gz, ax, ay, az, 1.0, self._prev is None)
-        if reason is not Reason.ACCEPTED:
-            return self._refuse(reason, t, (gx, gy, gz, ax, ay, az))
         prev = self._prev
-        self._prev = (gx, gy, gz, ax, ay, az)
         T = t - self.t
+        g_max, f_max = self._gyro_range, self._accel_range
+        g_min, f_min = -g_max, -f_max
+        # a sufficient test for a valid sample (NaN fails every comparison); _check gives the
+        # reason of any other
+        if not (0.0 < T <= self._max_gap and g_min <= gx <= g_max and g_min <= gy <= g_max
+                and g_min <= gz <= g_max and f_min <= ax <= f_max and f_min <= ay <= f_max
+                and f_min <= az <= f_max and prev is not None):
+            reason = self._check(t, gx, gy, gz, ax, ay, az, 1.0, prev is None)
+            if reason is not _ACCEPTED:
+                return self._refuse(reason, t, (gx, gy, gz, ax, ay, az))
+        self._prev = (gx, gy, gz, ax, ay, az)
         if prev is None:
             if T == 0.0:
-                self.counts[Reason.ACCEPTED] += 1
-                return Reason.ACCEPTED
+                self.counts[_ACCEPTED] += 1
+                return _ACCEPTED
             prev = self._prev
         bgx, bgy, bgz = self.gyro_bias_b
         bax, bay, baz = self.accel_bias_b
@@ -167,15 +182,14 @@ class Strapdown:
         dwx, dwy, dwz = w1x - w0x, w1y - w0y, w1z - w0z
         dux, duy, duz = u1x - u0x, u1y - u0y, u1z - u0z
         # integral of alpha(tau) x f(tau): w0 x u0 / 2 + w0 x du / 3 + dw x u0 / 6 + dw x du / 8
-        sx = (w0y * (0.5 * u0z + duz / 3.0) - w0z * (0.5 * u0y + duy / 3.0)
-              + dwy * (u0z / 6.0 + duz / 8.0) - dwz * (u0y / 6.0 + duy / 8.0))
-        sy = (w0z * (0.5 * u0x + dux / 3.0) - w0x * (0.5 * u0z + duz / 3.0)
-              + dwz * (u0x / 6.0 + dux / 8.0) - dwx * (u0z / 6.0 + duz / 8.0))
-        sz = (w0x * (0.5 * u0y + duy / 3.0) - w0y * (0.5 * u0x + dux / 3.0)
-              + dwx * (u0y / 6.0 + duy / 8.0) - dwy * (u0x / 6.0 + dux / 8.0))
+        # = w0 x (u0 / 2 + du / 3) + dw x (u0 / 6 + du / 8)
+        ax_, ay_, az_ = 0.5 * u0x + dux / 3.0, 0.5 * u0y + duy / 3.0, 0.5 * u0z + duz / 3.0
+        bx_, by_, bz_ = u0x / 6.0 + dux / 8.0, u0y / 6.0 + duy / 8.0, u0z / 6.0 + duz / 8.0
         self._integrate(t, T, phx, phy, phz,
-                        0.5 * (u0x + u1x) + sx, 0.5 * (u0y + u1y) + sy, 0.5 * (u0z + u1z) + sz)
-        return Reason.ACCEPTED
+                        0.5 * (u0x + u1x) + (w0y * az_ - w0z * ay_ + dwy * bz_ - dwz * by_),
+                        0.5 * (u0y + u1y) + (w0z * ax_ - w0x * az_ + dwz * bx_ - dwx * bz_),
+                        0.5 * (u0z + u1z) + (w0x * ay_ - w0y * ax_ + dwx * by_ - dwy * bx_))
+        return _ACCEPTED
 
     def push_increments(self, t, dthx, dthy, dthz, dvx, dvy, dvz):
         """Integrate to time t (s) with dtheta (rad) and dv (m/s) accumulated over (t_prev, t], in place.
@@ -184,7 +198,7 @@ class Strapdown:
         """
         T = t - self.t
         reason = self._check(t, dthx, dthy, dthz, dvx, dvy, dvz, T, False)
-        if reason is not Reason.ACCEPTED:
+        if reason is not _ACCEPTED:
             return self._refuse(reason, t, None)
         bgx, bgy, bgz = self.gyro_bias_b
         bax, bay, baz = self.accel_bias_b
@@ -194,12 +208,12 @@ class Strapdown:
         self._prev = (x, y, z, u, v, w)
         if not self.coning_sculling:
             self._integrate(t, T, x, y, z, u, v, w)
-            return Reason.ACCEPTED
+            return _ACCEPTED
         # rotation term dtheta x dv / 2 ...
         sx, sy, sz = 0.5 * (y * w - z * v), 0.5 * (z * u - x * w), 0.5 * (x * v - y * u)
         if prev is None:
             self._integrate(t, T, x, y, z, u + sx, v + sy, w + sz)
-            return Reason.ACCEPTED
+            return _ACCEPTED
         px, py, pz, pu, pv, pw = prev
         # ... two-sample coning dtheta_prev x dtheta / 12 and sculling
         # (dtheta_prev x dv + dv_prev x dtheta) / 12
@@ -210,7 +224,7 @@ class Strapdown:
         sy += (pz * u - px * w + pw * x - pu * z) / 12.0
         sz += (px * v - py * u + pu * y - pv * x) / 12.0
         self._integrate(t, T, phx, phy, phz, u + sx, v + sy, w + sz)
-        return Reason.ACCEPTED
+        return _ACCEPTED
 
 
     def correct_inplace(self, dr_n, dv_n, psi_n, dgyro_bias_b, daccel_bias_b):
@@ -221,35 +235,63 @@ class Strapdown:
         residuals (3,) rad/s and m/s^2 (true minus estimated), which are added to the estimates.
         """
         # the state stays in Python floats: numpy scalars would slow every later step ~2x
-        dr_n, dv_n = [float(c) for c in dr_n], [float(c) for c in dv_n]
-        R_N, R_E = earth.radii(self.lat)
-        self.lat -= dr_n[0] / float(R_N + self.h)
-        self.lon -= dr_n[1] / float((R_E + self.h) * math.cos(self.lat))
-        self.h += dr_n[2]
-        self.vn, self.ve, self.vd = self.vn - dv_n[0], self.ve - dv_n[1], self.vd - dv_n[2]
-        q = frames.q_multiply(frames.q_from_rotvec(-np.asarray(psi_n, dtype=float)),
-                              np.array([self.q0, self.q1, self.q2, self.q3]))
-        self.q0, self.q1, self.q2, self.q3 = (float(c) for c in q / np.linalg.norm(q))
-        self.gyro_bias_b = tuple(float(b + d) for b, d in zip(self.gyro_bias_b, dgyro_bias_b, strict=True))
-        self.accel_bias_b = tuple(float(b + d) for b, d in zip(self.accel_bias_b, daccel_bias_b, strict=True))
+        drn, dre, drd = map(float, dr_n)
+        dvn, dve, dvd = map(float, dv_n)
+        px, py, pz = map(float, psi_n)
+        lat, h = self.lat, self.h
+        sl = math.sin(lat)
+        d = 1.0 - _E2 * sl * sl
+        R_E = _A / math.sqrt(d)
+        R_N = R_E * (1.0 - _E2) / d
+        self.lat = lat = lat - drn / (R_N + h)
+        self.lon -= dre / ((R_E + h) * math.cos(lat))
+        self.h = h + drd
+        self.vn, self.ve, self.vd = self.vn - dvn, self.ve - dve, self.vd - dvd
+        # q_nb <- q(-psi_n) * q_nb
+        angle = math.sqrt(px * px + py * py + pz * pz)
+        half = 0.5 * angle
+        # sin(x)/x by its series where the division would lose digits (error < 1e-17 below 1e-4)
+        k = 0.5 - angle * angle / 48.0 if angle < 1e-4 else math.sin(half) / angle
+        r0, r1, r2, r3 = math.cos(half), -k * px, -k * py, -k * pz
+        q0, q1, q2, q3 = self.q0, self.q1, self.q2, self.q3
+        p0 = r0 * q0 - r1 * q1 - r2 * q2 - r3 * q3
+        p1 = r0 * q1 + r1 * q0 + r2 * q3 - r3 * q2
+        p2 = r0 * q2 - r1 * q3 + r2 * q0 + r3 * q1
+        p3 = r0 * q3 + r1 * q2 - r2 * q1 + r3 * q0
+        n = 1.0 / math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
+        self.q0, self.q1, self.q2, self.q3 = p0 * n, p1 * n, p2 * n, p3 * n
+        bx, by, bz = self.gyro_bias_b
+        dx, dy, dz = map(float, dgyro_bias_b)
+        self.gyro_bias_b = (bx + dx, by + dy, bz + dz)
+        bx, by, bz = self.accel_bias_b
+        dx, dy, dz = map(float, daccel_bias_b)
+        self.accel_bias_b = (bx + dx, by + dy, bz + dz)
 
     # h_aid is not state: it is an input, set before each sample by whoever aids (a restore must
     # not bring back an old one; the estimator's replay sets each sample's own)
     _SNAPSHOT_FIELDS = ("t", "lat", "lon", "h", "vn", "ve", "vd", "q0", "q1", "q2", "q3",
-                        "gyro_bias_b", "accel_bias_b", "_prev")
+                        "gyro_bias_b", "accel_bias_b", "_prev", "_acc")
+
+    _get_snapshot_fields = operator.attrgetter(*_SNAPSHOT_FIELDS)
 
     def snapshot(self):
-        """Everything the next steps depend on, for :meth:`restore_inplace` (a tuple)."""
-        return (tuple(getattr(self, name) for name in self._SNAPSHOT_FIELDS), dict(self.counts),
-                list(self._acc))
+        """Everything the next steps depend on, for :meth:`restore_inplace`: a tuple of immutable
+        values (t first), shared, not copied.
+
+        Taken after every sample for the filter's delayed fusion: one attrgetter call (~0.2 us).
+        ``counts`` is not in it: it counts the samples pushed, and a caller that pushes samples
+        again after a restore takes them out first (:meth:`uncount`).
+        """
+        return self._get_snapshot_fields(self)
 
     def restore_inplace(self, snapshot):
-        """Go back to a :meth:`snapshot`, in place."""
-        values, counts, acc = snapshot
-        for name, value in zip(self._SNAPSHOT_FIELDS, values, strict=True):
+        """Go back to a :meth:`snapshot`, in place (``counts`` stays as it is)."""
+        for name, value in zip(self._SNAPSHOT_FIELDS, snapshot, strict=True):
             setattr(self, name, value)
-        self.counts = dict(counts)
-        self._acc = list(acc)
+
+    def uncount(self, reason):
+        """Take one sample that got ``reason`` back out of ``counts`` (it will be pushed again)."""
+        self.counts[reason] -= 1
 
     def take_interval_means(self):
         """Interval since the last call: (T s, mean f_ib_n (3,) m/s^2, mean C_nb (3, 3)); resets the sums.
@@ -259,7 +301,7 @@ class Strapdown:
         """
         acc = self._acc
         T = acc[0]
-        self._acc = [0.0] * 13
+        self._acc = _NO_SUMS
         if T == 0.0:
             return 0.0, None, None
         return T, np.array(acc[1:4]) / T, np.array(acc[4:13]).reshape(3, 3) / T
@@ -273,16 +315,17 @@ class Strapdown:
                 map(math.isfinite, (t, a, b, c, d, e, f))):
             # NaN or inf somewhere (the sum is the fast test; a finite sum never fails it)
             return Reason.NON_FINITE
-        if t < self.t or (t == self.t and not seeding):
+        t_last = self.t
+        if t <= t_last and (t < t_last or not seeding):
             return Reason.TIME_NOT_INCREASING
-        g_max = self.limits.gyro_range * span
-        f_max = self.limits.accel_range * span
+        g_max = self._gyro_range * span
+        f_max = self._accel_range * span
         if (abs(a) > g_max or abs(b) > g_max or abs(c) > g_max
                 or abs(d) > f_max or abs(e) > f_max or abs(f) > f_max):
             return Reason.OUT_OF_RANGE
-        if t - self.t > self.limits.max_gap:
+        if t - t_last > self._max_gap:
             return Reason.IMU_GAP
-        return Reason.ACCEPTED
+        return _ACCEPTED
 
     def _refuse(self, reason, t, sample):
         """Count a refused sample. After a gap, coast over it on the last velocity (attitude and
@@ -311,25 +354,33 @@ class Strapdown:
         lat, h = self.lat, self.h
         vn, ve, vd = self.vn, self.ve, self.vd
         q0, q1, q2, q3 = self.q0, self.q1, self.q2, self.q3
-        sl, cl = math.sin(lat), math.cos(lat)
-        s2 = sl * sl
-        d = 1.0 - _E2 * s2
-        root = math.sqrt(d)
+        earth_at = self._earth_at
+        if earth_at[0] == lat:
+            _, sl, cl, s2, d, root = earth_at
+        else:
+            sl, cl = math.sin(lat), math.cos(lat)
+            s2 = sl * sl
+            d = 1.0 - _E2 * s2
+            root = math.sqrt(d)
         R_E = _A / root
-        R_N = R_E * (1.0 - _E2) / d
+        R_N = R_E * _ONE_E2 / d
         inv_n, inv_e = 1.0 / (R_N + h), 1.0 / (R_E + h)
         tl = sl / cl
         # omega_in_n = omega_ie_n + omega_en_n (Groves eqs. 2.123, 5.44)
-        win_n = _OMEGA * cl + ve * inv_e
+        ie_n, ie_d = _OMEGA * cl, -_OMEGA * sl
+        en_n, en_d = ve * inv_e, ve * tl * inv_e
+        win_n = ie_n + en_n
         win_e = -vn * inv_n
-        win_d = -_OMEGA * sl - ve * tl * inv_e
+        win_d = ie_d - en_d
         # C_nb at t_{k-1}
-        c00 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
-        c11 = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
-        c22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
-        c01, c10 = 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q2 + q0 * q3)
-        c02, c20 = 2.0 * (q1 * q3 + q0 * q2), 2.0 * (q1 * q3 - q0 * q2)
-        c12, c21 = 2.0 * (q2 * q3 - q0 * q1), 2.0 * (q2 * q3 + q0 * q1)
+        a0, a1, a2, a3 = q0 * q0, q1 * q1, q2 * q2, q3 * q3
+        c00 = a0 + a1 - a2 - a3
+        c11 = a0 - a1 + a2 - a3
+        c22 = a0 - a1 - a2 + a3
+        b12, b03, b13, b02, b23, b01 = q1 * q2, q0 * q3, q1 * q3, q0 * q2, q2 * q3, q0 * q1
+        c01, c10 = 2.0 * (b12 - b03), 2.0 * (b12 + b03)
+        c02, c20 = 2.0 * (b13 + b02), 2.0 * (b13 - b02)
+        c12, c21 = 2.0 * (b23 - b01), 2.0 * (b23 + b01)
         fn = c00 * dvx + c01 * dvy + c02 * dvz
         fe = c10 * dvx + c11 * dvy + c12 * dvz
         fd = c20 * dvx + c21 * dvy + c22 * dvz
@@ -341,11 +392,11 @@ class Strapdown:
         # normal gravity (same formula as earth.gravity_n, inlined)
         g0 = _G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
         g_d = g0 * (1.0 - _TWO_OVER_A * (_ONE_F_M - _TWO_F * s2) * h + _THREE_OVER_A2 * h * h)
-        g_n = -8.08e-9 * h * 2.0 * sl * cl
+        g_n = _TWO_GN * h * sl * cl
         # Coriolis and transport: (2 omega_ie + omega_en) x v at the predicted mid-interval velocity
-        cn = 2.0 * _OMEGA * cl + ve * inv_e
+        cn = 2.0 * ie_n + en_n
         ce = win_e
-        cd = -2.0 * _OMEGA * sl - ve * tl * inv_e
+        cd = 2.0 * ie_d - en_d
         mn = vn + 0.5 * (dvn + g_n * T)
         me = ve + 0.5 * dve
         md = vd + 0.5 * (dvd + g_d * T)
@@ -359,14 +410,16 @@ class Strapdown:
             r0, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
         else:
             a = math.sqrt(a2)
-            r0, k = math.cos(0.5 * a), math.sin(0.5 * a) / a
+            half = 0.5 * a
+            r0, k = math.cos(half), math.sin(half) / a
         r1, r2, r3 = k * phx, k * phy, k * phz
         p0 = q0 * r0 - q1 * r1 - q2 * r2 - q3 * r3
         p1 = q0 * r1 + q1 * r0 + q2 * r3 - q3 * r2
         p2 = q0 * r2 - q1 * r3 + q2 * r0 + q3 * r1
         p3 = q0 * r3 + q1 * r2 - q2 * r1 + q3 * r0
         # |omega_in T| < 1e-5 rad: second-order quaternion, error below 1e-20
-        n1, n2, n3 = -hT * win_n, -hT * win_e, -hT * win_d
+        m_hT = -hT
+        n1, n2, n3 = m_hT * win_n, m_hT * win_e, m_hT * win_d
         n0 = 1.0 - 0.5 * (n1 * n1 + n2 * n2 + n3 * n3)
         q0 = n0 * p0 - n1 * p1 - n2 * p2 - n3 * p3
         q1 = n0 * p1 + n1 * p0 + n2 * p3 - n3 * p2
@@ -375,11 +428,11 @@ class Strapdown:
         s = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         # vertical channel
         mode = self.vertical
-        if mode is VerticalMode.HOLD:
+        if mode is _HOLD:
             vd1, h1 = vd, h
         else:
             h1 = h - hT * (vd + vd1)
-            if mode is VerticalMode.AIDED and self.h_aid is not None:
+            if mode is _AIDED and self.h_aid is not None:
                 err = h1 - self.h_aid
                 h1 -= self._k1 * err * T
                 vd1 += self._k2 * err * T
@@ -387,33 +440,31 @@ class Strapdown:
         lat1 = lat + hT * (vn * inv_n + vn1 / (R_N + h1))
         sl1 = math.sin(lat1)
         cl1 = math.cos(lat1)
-        R_E1 = _A / math.sqrt(1.0 - _E2 * sl1 * sl1)
-        self.lon += hT * (ve * inv_e / cl + ve1 / ((R_E1 + h1) * cl1))
+        s21 = sl1 * sl1
+        d1 = 1.0 - _E2 * s21
+        root1 = math.sqrt(d1)
+        self._earth_at = (lat1, sl1, cl1, s21, d1, root1)
+        self.lon += hT * (ve * inv_e / cl + ve1 / ((_A / root1 + h1) * cl1))
         self.lat, self.h = lat1, h1
         self.vn, self.ve, self.vd = vn1, ve1, vd1
         self.q0, self.q1, self.q2, self.q3 = q0 * s, q1 * s, q2 * s, q3 * s
         self.t = t
-        self.counts[Reason.ACCEPTED] += 1
-        acc = self._acc
-        acc[0] += T
-        acc[1] += fn
-        acc[2] += fe
-        acc[3] += fd
-        acc[4] += c00 * T
-        acc[5] += c01 * T
-        acc[6] += c02 * T
-        acc[7] += c10 * T
-        acc[8] += c11 * T
-        acc[9] += c12 * T
-        acc[10] += c20 * T
-        acc[11] += c21 * T
-        acc[12] += c22 * T
+        self.counts[_ACCEPTED] += 1
+        u0, u1, u2, u3, u4, u5, u6, u7, u8, u9, u10, u11, u12 = self._acc
+        self._acc = (u0 + T, u1 + fn, u2 + fe, u3 + fd, u4 + c00 * T, u5 + c01 * T, u6 + c02 * T,
+                     u7 + c10 * T, u8 + c11 * T, u9 + c12 * T, u10 + c20 * T, u11 + c21 * T,
+                     u12 + c22 * T)
 
 
 _A, _E2, _OMEGA = earth.A, earth.E2, earth.OMEGA_IE
 _G_EQUATOR, _K_SOMIGLIANA = earth.G_EQUATOR, earth._K_SOMIGLIANA
 _TWO_OVER_A, _THREE_OVER_A2 = 2.0 / earth.A, 3.0 / earth.A**2
 _ONE_F_M, _TWO_F = 1.0 + earth.F_FLATTENING + earth._M, 2.0 * earth.F_FLATTENING
+_NO_SUMS = (0.0,) * 13
+_ONE_E2 = 1.0 - _E2
+_TWO_GN = -8.08e-9 * 2.0  # twice the north gravity coefficient (earth.gravity_n)
+_ACCEPTED = Reason.ACCEPTED
+_HOLD, _AIDED = VerticalMode.HOLD, VerticalMode.AIDED
 
 
 # -- the vectorised reference -----------------------------------------------------------------

@@ -15,10 +15,11 @@ vertical channel is then unobserved) and six rows with height (the service's def
 
 import dataclasses
 import enum
+import math
 
 import numpy as np
 
-from companion import earth, eskf, frames
+from companion import earth, eskf
 
 
 class FixForm(enum.StrEnum):
@@ -27,6 +28,12 @@ class FixForm(enum.StrEnum):
 
 
 _POS_ROWS = {FixForm.XY_ATT: (0, 1), FixForm.XYZ_ATT: (0, 1, 2)}
+# R's rows and columns of each form, as an index (None: all six)
+_ROWS = {FixForm.XY_ATT: np.ix_([0, 1, 3, 4, 5], [0, 1, 3, 4, 5]), FixForm.XYZ_ATT: None}
+# J's entries that are not 0 or 1, as flat indices of T = blockdiag(I, J) (6, 6)
+_J_INDEX = np.array([3 * 6 + 3, 3 * 6 + 4, 4 * 6 + 3, 4 * 6 + 4, 5 * 6 + 3])
+_EYE6 = np.eye(6)
+_EYE6.flags.writeable = False
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -46,15 +53,41 @@ class PoseFix:
     cov: np.ndarray
 
     def is_finite(self):
-        return bool(np.isfinite([self.t, self.lat, self.lon, self.h]).all()
-                    and np.isfinite(self.q_nb).all() and np.isfinite(self.cov).all())
+        return bool(math.isfinite(self.t) and math.isfinite(self.lat) and math.isfinite(self.lon)
+                    and math.isfinite(self.h) and np.isfinite(self.q_nb).all()
+                    and np.isfinite(self.cov).all())
 
 
 def residual(nav, fix, form):
-    """SINS minus PS: (m,) metres then rad. nav: NavState; fix: PoseFix; form: FixForm."""
-    dr = earth.curvilinear_ned_difference((nav.lat, nav.lon, nav.h), (fix.lat, fix.lon, fix.h))
-    dpsi = frames.rotvec_from_C(nav.C_nb @ frames.C_from_q(fix.q_nb).T)
-    return np.concatenate([dr[list(_POS_ROWS[form])], dpsi])
+    """SINS minus PS: (m,) metres then rad. nav: NavState; fix: PoseFix; form: FixForm.
+
+    Position: :func:`companion.earth.curvilinear_ned_difference` of the SINS point about the
+    fix's; attitude: ``rotvec(C_nb_sins C_nb_fix^T)``, taken from the quaternion product
+    ``q_nb_sins * conj(q_nb_fix)`` (shortest rotation, angle in [0, pi]). Written in float math
+    (it runs at every fix; the numpy helpers took ~17 us, this ~4 us); the tests hold it to
+    those helpers.
+    """
+    lat, h = fix.lat, fix.h
+    sl, cl = math.sin(lat), math.cos(lat)
+    d = 1.0 - earth.E2 * sl * sl
+    R_E = earth.A / math.sqrt(d)
+    R_N = R_E * (1.0 - earth.E2) / d
+    dlon = (nav.lon - fix.lon + math.pi) % (2.0 * math.pi) - math.pi
+    dr = ((R_N + h) * (nav.lat - lat), (R_E + h) * cl * dlon, -(nav.h - h))
+    p0, p1, p2, p3 = map(float, nav.q_nb)
+    f0, f1, f2, f3 = map(float, fix.q_nb)
+    norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2 + f3 * f3)
+    # q_sins * conj(q_fix), over |q_fix| (a fix's quaternion need not be exactly unit)
+    e0 = (p0 * f0 + p1 * f1 + p2 * f2 + p3 * f3) / norm
+    e1 = (p1 * f0 - p0 * f1 - p2 * f3 + p3 * f2) / norm
+    e2 = (p2 * f0 - p0 * f2 + p1 * f3 - p3 * f1) / norm
+    e3 = (p3 * f0 - p0 * f3 - p1 * f2 + p2 * f1) / norm
+    if e0 < 0.0:
+        e0, e1, e2, e3 = -e0, -e1, -e2, -e3
+    s = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
+    # angle / s = 2 asin(s) / s, by its series where the division would lose digits
+    k = 2.0 + s * s / 3.0 if s < 1e-6 else 2.0 * math.atan2(s, e0) / s
+    return np.array([dr[r] for r in _POS_ROWS[form]] + [k * e1, k * e2, k * e3])
 
 
 def H_matrix(form):
@@ -71,7 +104,11 @@ def R_matrix(fix, form, rpy):
     """Measurement noise (m, m): the fix's covariance with its roll/pitch/yaw part mapped to the
     rotation vector at attitude rpy (3,) rad (the SINS's current attitude): ``T cov T^T`` with
     ``T = blockdiag(I, J)``, then the rows of the form."""
-    T = np.eye(6)
-    T[3:, 3:] = frames.theta_n_from_rpy_jacobian(rpy[1], rpy[2])
-    rows = list(_POS_ROWS[form]) + [3, 4, 5]
-    return (T @ fix.cov @ T.T)[np.ix_(rows, rows)]
+    cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
+    cy, sy = math.cos(rpy[2]), math.sin(rpy[2])
+    # J of frames.theta_n_from_rpy_jacobian, in floats, into the identity's lower block
+    T = _EYE6.copy()
+    T.ravel()[_J_INDEX] = [cp * cy, -sy, cp * sy, cy, -sp]
+    R = T @ fix.cov @ T.T
+    rows = _ROWS[form]
+    return R if rows is None else R[rows]

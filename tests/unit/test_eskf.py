@@ -260,3 +260,137 @@ def test_process_noise_is_G_Qc_Gt_for_any_attitude(rng):
         G[eskf.ACCEL_BIAS, 9:12] = np.eye(3)
         # rounding of C q I C^T: ~1e-16 of the largest variance (9e-6)
         np.testing.assert_allclose(G @ qc @ G.T, noise.Q(), rtol=1e-12, atol=1e-20)
+
+
+# -- the discretisation and F against independent formulations ------------------------------
+
+def van_loan_expm(F, Q, T):
+    """Van Loan's block exponential by scipy.linalg.expm (the reference): Phi and Qd (n, n)."""
+    n = F.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n], M[:n, n:], M[n:, n:] = -F, Q, F.T
+    E = scipy.linalg.expm(M * T)
+    Phi = E[n:, n:].T
+    return Phi, Phi @ E[:n, n:]
+
+
+def approach_F(rng, f_scale=1.0, **taus):
+    """The error model on a landing approach: 20-60 m/s, ~1 g specific force (times f_scale)."""
+    C = frames.C_from_rotvec(rng.normal(size=3) * 0.3)
+    v = rng.normal(0.0, 20.0, 3) + [40.0, 0.0, 2.0]
+    f_n = (np.array([0.0, 0.0, -9.8]) + rng.normal(0.0, 2.0, 3)) * f_scale
+    return eskf.F_matrix(LAT, H, v, f_n, C, **taus)
+
+
+@pytest.mark.parametrize("case", ["constant biases", "Gauss-Markov 0.5 s", "4 g, squared"])
+def test_van_loan_against_the_block_exponential(rng, case):
+    noise = eskf.ImuNoise(math.radians(0.2) / 60, 0.002, math.radians(20.0) / 3600, 0.02,
+                          **({"gyro_bias_tau": 0.5, "accel_bias_tau": 0.5}
+                             if case == "Gauss-Markov 0.5 s" else {}))
+    F = approach_F(rng, 4.0 if case == "4 g, squared" else 1.0,
+                   gyro_bias_tau=noise.gyro_bias_tau, accel_bias_tau=noise.accel_bias_tau)
+    if case == "4 g, squared":
+        assert np.abs(F).sum(axis=1).max() * 0.1 > 2.0  # the scaling and squaring path
+    Q = noise.Q()
+    Phi, Qd = eskf.van_loan(F, noise.Q_diagonal(), 0.1)
+    Phi_ref, Qd_ref = van_loan_expm(F, Q, 0.1)
+    # The truncation bound (2^-52 of |Phi| >= 1, see van_loan) sits below the rounding of both
+    # computations: expm's Pade approximant and ours each carry ~1e-16 of |Phi|_1 ~ 2 (which
+    # holds the specific force x 0.1 s); 1e-14 of it is ~50 roundings. Qd's entries span ten
+    # decades (velocity ~5e-8, gyro-bias-driven position terms ~1e-18): each is held to 1e-9
+    # of itself or 1e-13 of the largest, both far below what a 1 % covariance error would be.
+    np.testing.assert_allclose(Phi, Phi_ref, rtol=0, atol=1e-14 * np.abs(Phi_ref).max())
+    np.testing.assert_allclose(Qd, Qd_ref, rtol=1e-9, atol=1e-13 * np.abs(Qd_ref).max())
+    assert np.array_equal(Qd, Qd.T)
+    # the same with Q given whole
+    Phi2, Qd2 = eskf.van_loan(F, Q, 0.1)
+    np.testing.assert_allclose(Phi2, Phi, rtol=0, atol=1e-16)
+    np.testing.assert_allclose(Qd2, Qd, rtol=1e-12, atol=1e-16 * np.abs(Qd).max())
+
+
+def test_van_loan_stopped_before_its_bound_fails_the_comparison(rng, monkeypatch):
+    # Gauss-Markov biases of 0.5 s put -0.2 on the diagonal of F T: the series needs terms past
+    # the sixth, and only the bound adds them. Without it (any sum passes) the comparison with
+    # the block exponential above fails.
+    monkeypatch.setattr(eskf, "_VL_TOL", math.inf)
+    with pytest.raises(AssertionError):
+        test_van_loan_against_the_block_exponential(rng, "Gauss-Markov 0.5 s")
+
+
+def test_van_loan_of_a_non_finite_F_ends_with_nan():
+    F = np.zeros((15, 15))
+    F[3, 7] = math.nan
+    Phi, Qd = eskf.van_loan(F, np.ones(15), 0.1)  # the series stops at its last term
+    assert np.isnan(Phi).any() and np.isnan(Qd).any()
+
+
+def F_reference(lat, h, v_eb_n, f_ib_n, C_nb):
+    """F (15, 15) written with earth's array functions and block slices (the former F_matrix)."""
+    vn, ve, vd = v_eb_n
+    fn, fe, fd = f_ib_n
+    R_N, R_E = earth.radii(lat)
+    dR_N, dR_E = earth.radii_lat_derivatives(lat)
+    rn, re = R_N + h, R_E + h
+    tl = math.tan(lat)
+    W = earth.OMEGA_IE
+    ie_n, ie_d = W * math.cos(lat), -W * math.sin(lat)
+    en_n, en_e, en_d = ve / re, -vn / rn, -ve * tl / re
+    die_n, die_d = -W * math.sin(lat), -W * math.cos(lat)
+    den_lat = np.array([-ve * dR_E / re**2, vn * dR_N / rn**2,
+                        -ve / (math.cos(lat) ** 2 * re) + ve * tl * dR_E / re**2])
+    in_dN = (np.array([die_n, 0.0, die_d]) + den_lat) / rn
+    in_dD = np.array([ve / re**2, -vn / rn**2, -ve * tl / re**2])
+    cor_dN = in_dN + np.array([die_n, 0.0, die_d]) / rn
+    dg_dlat, dg_dh = earth.gravity_n_derivatives(lat, h)
+    v = np.array([vn, ve, vd])
+    F = np.zeros((15, 15))
+    F[0, 0], F[0, 2] = -vd / rn, vn / rn
+    F[1, 0] = ve * (tl - dR_E / re) / rn
+    F[1, 1] = vn * dR_E / (rn * re) - vd / re - vn * tl / rn
+    F[1, 2] = ve / re
+    F[0:3, 3:6] = np.eye(3)
+    F[3:6, 0] = np.cross(v, cor_dN) + dg_dlat / rn
+    F[3:6, 2] = np.cross(v, in_dD) - dg_dh
+    F[3:6, 3:6] = (-frames.skew([2 * ie_n + en_n, en_e, 2 * ie_d + en_d])
+                   + np.column_stack([np.cross(v, [0.0, -1.0 / rn, 0.0]),
+                                      np.cross(v, [1.0 / re, 0.0, -tl / re]), np.zeros(3)]))
+    F[3:6, 6:9] = -frames.skew(f_ib_n)
+    F[3:6, 12:15] = C_nb
+    F[6:9, 0], F[6:9, 2] = -in_dN, -in_dD
+    F[6, 4], F[7, 3], F[8, 4] = -1.0 / re, 1.0 / rn, tl / re
+    F[6:9, 6:9] = -frames.skew([ie_n + en_n, en_e, ie_d + en_d])
+    F[6:9, 9:12] = C_nb
+    return F
+
+
+def test_F_matrix_matches_its_array_reference(rng):
+    for _ in range(50):
+        lat, h = rng.uniform(-1.4, 1.4), rng.uniform(-100.0, 3000.0)
+        v, f = rng.normal(0.0, 30.0, 3), rng.normal(0.0, 5.0, 3)
+        C = frames.C_from_rotvec(rng.normal(size=3))
+        F, F_ref = eskf.F_matrix(lat, h, v, f, C), F_reference(lat, h, v, f, C)
+        assert np.array_equal(F != 0.0, F_ref != 0.0)
+        # the same terms in a different order of rounding: 1e-12 of each (the curvature
+        # derivatives, ~1e-14 of their terms, are the least precise)
+        np.testing.assert_allclose(F, F_ref, rtol=1e-12, atol=0.0)
+
+
+def test_residual_matches_the_dcm_formulation(rng):
+    # vision.residual is float math on the quaternions; the reference is the definition:
+    # earth's curvilinear difference and rotvec(C_nb_sins C_nb_fix^T)
+    for k in range(200):
+        lat, lon, h = rng.uniform(-1.4, 1.4), rng.uniform(-3.1, 3.1), rng.uniform(-100.0, 3000.0)
+        q = frames.q_from_C(frames.C_from_rotvec(rng.normal(size=3)))
+        dq = frames.q_from_rotvec(rng.normal(size=3) * 10.0 ** rng.uniform(-9.0, 0.4))
+        q_fix = frames.q_multiply(dq, q) * (-1.0 if k % 2 else 1.0)  # either sign, same rotation
+        nav = NavState(0.0, lat + rng.normal() * 1e-5, lon + rng.normal() * 1e-5, h + rng.normal(),
+                       np.zeros(3), q)
+        fix = vision.PoseFix(0.0, lat, lon, h, q_fix, np.eye(6))
+        dr = earth.curvilinear_ned_difference((nav.lat, nav.lon, nav.h), (lat, lon, h))
+        dpsi = frames.rotvec_from_C(nav.C_nb @ frames.C_from_q(q_fix).T)
+        for form, rows in ((vision.FixForm.XYZ_ATT, [0, 1, 2]), (vision.FixForm.XY_ATT, [0, 1])):
+            z = vision.residual(nav, fix, form)
+            # metres to 1e-15 of themselves (radii by another grouping of the same terms);
+            # angles to 4 ulp of pi, the DCM path's own rounding
+            np.testing.assert_allclose(z[:-3], dr[rows], rtol=1e-14, atol=1e-12)
+            np.testing.assert_allclose(z[-3:], dpsi, rtol=0.0, atol=2e-15)

@@ -213,3 +213,67 @@ def test_an_update_that_leaves_P_indefinite_is_not_applied():
     assert result.reason is Reason.NUMERICAL_FAULT and est.fault
     assert est.nav().lat == before.lat
     np.testing.assert_array_equal(est.P, est.config.P0())
+
+
+def on_time_and_late(rng, latency, *, samples=None, limits=ImuLimits(), fix_every=40, first_fix=40):
+    """The same approach IMU (biased) through two estimators: one offered every fix right after
+    its sample, one offered it ``latency`` samples later. samples(k, t, omega, f) may return a
+    replacement sample list for index k (to insert refused samples or gaps). Returns both."""
+    from sitl.trajectory import PROFILES, landing_approach
+
+    motion, _ = landing_approach(np.array([LAT, LON, H]), PROFILES["paper"])
+    t = np.arange(0, 801) / 200.0
+    omega, f = motion.imu_rates(t)
+    omega, f = (omega + 1e-5).tolist(), (f + 0.01).tolist()
+    lla, v, _, C = motion.truth(t)
+    config = FilterConfig(NOISE, max_fix_age=0.001, fusion_horizon=0.5)
+    nav = NavState(0.0, *lla[0], v[0], frames.q_from_C(C[0]))
+    on_time, late = Estimator(nav, config, limits=limits), Estimator(nav, config, limits=limits)
+    fixes = {k: statistical_fix(t[k], lla[k], C[k], 900.0, rng) for k in range(first_fix, 701, fix_every)}
+    for k in range(t.size):
+        stream = samples(k, float(t[k]), omega[k], f[k]) if samples else None
+        for sample in [(float(t[k]), *omega[k], *f[k])] if stream is None else stream:
+            on_time.on_imu(*sample)
+            late.on_imu(*sample)
+        if k in fixes:
+            assert on_time.on_pose_fix(fixes[k]).accepted
+        if k - latency in fixes:
+            assert late.on_pose_fix(fixes[k - latency]).accepted
+    return on_time, late
+
+
+def assert_same(a, b):
+    x, y = a.nav(), b.nav()
+    assert (x.t, x.lat, x.lon, x.h) == (y.t, y.lat, y.lon, y.h)  # bit-identical
+    assert np.array_equal(x.v_eb_n, y.v_eb_n) and np.array_equal(x.q_nb, y.q_nb)
+    assert np.array_equal(a.P, b.P)
+    assert a.sins.counts == b.sins.counts
+
+
+def test_a_late_fix_at_the_first_samples_gives_the_same_state_as_on_time(rng):
+    # the first fix 10 ms in, fused 50 ms late: it goes back to the records of the first
+    # samples (the seeding sample at the initial time is in them; the checkpoints of the
+    # former horizon started before it, and their replay integrated the second sample as if
+    # it were the first)
+    assert_same(*on_time_and_late(rng, 10, first_fix=2))
+
+
+def test_a_late_fix_over_refused_samples_and_a_gap_gives_the_same_state_as_on_time(rng):
+    def samples(k, t, omega, f):
+        if k == 201:  # out of range and a repeated time, inside the horizon of the fix at 200
+            return [(t, 100.0, *omega[1:], *f), (t, *omega, *f), (t, *omega, *f)]
+        if 380 <= k < 400:
+            return []  # 0.1 s without samples: a gap
+        return None
+
+    on_time, late = on_time_and_late(rng, 30, samples=samples, limits=ImuLimits(max_gap=0.05))
+    assert_same(on_time, late)
+    counts = late.sins.counts
+    assert counts[Reason.OUT_OF_RANGE] == 1 and counts[Reason.TIME_NOT_INCREASING] == 1
+    assert counts[Reason.IMU_GAP] == 1
+
+
+def test_the_delayed_fusion_records_span_the_horizon_only(rng):
+    on_time, late = on_time_and_late(rng, 30)
+    # 0.5 s at 200 Hz, and the record at or before the horizon
+    assert len(late._history) == 101 and late._history[0][0] <= late.sins.t - 0.5

@@ -249,3 +249,21 @@ def test_a_gap_is_coasted_on_the_last_velocity_not_integrated():
     # 2 s at (10, -5, 1) m/s; the velocity and attitude are held, nothing of the IMU is used
     np.testing.assert_allclose(dr, [20.0, -10.0, 2.0], atol=1e-3)
     np.testing.assert_array_equal(sd.state().v_eb_n, [10.0, -5.0, 1.0])
+
+
+def test_the_limits_are_inclusive_on_the_fast_path_and_the_checked_one():
+    # push_rates takes a valid sample on a sufficient test of its own and leaves every other
+    # to _check: at the limits both must agree
+    motion = Motion.stationary(LAT, LON, H, np.zeros(3))
+    omega, f = (a[0].tolist() for a in motion.imu_rates(np.array([0.0])))
+    limits = ImuLimits(gyro_range=1.0, accel_range=20.0, max_gap=0.25)
+    sd = Strapdown(nav_at(motion, 0.0), limits=limits)
+    assert sd.push_rates(0.0, *omega, *f) is Reason.ACCEPTED  # the seeding sample
+    assert sd.push_rates(0.25, 1.0, -1.0, 1.0, 20.0, -20.0, -9.8) is Reason.ACCEPTED  # at every limit
+    assert sd.push_rates(0.5, 1.0 + 1e-12, 0.0, 0.0, *f) is Reason.OUT_OF_RANGE
+    assert sd.push_rates(0.5, *omega, 0.0, -20.0 - 1e-12, -9.8) is Reason.OUT_OF_RANGE
+    assert sd.push_rates(0.5 + 1e-9, *omega, *f) is Reason.IMU_GAP
+    assert sd.push_rates(0.5, *omega, *f) is Reason.TIME_NOT_INCREASING
+    assert sd.push_rates(math.inf, *omega, *f) is Reason.NON_FINITE
+    assert sd.push_rates(0.6, *omega, math.nan, *f[1:]) is Reason.NON_FINITE
+    assert sd.push_rates(0.6, *omega, *f) is Reason.ACCEPTED
