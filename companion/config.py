@@ -124,6 +124,11 @@ def _duplicates(node, path, prefix=""):
             _duplicates(v, path, f"{prefix}[{i}]")
 
 
+# libyaml's safe loader where PyYAML was built with it (its wheels are): ~10x faster than the
+# pure-Python one, the same documents and errors
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path):
     """Load a YAML settings file: a mapping, no duplicate keys; else ConfigError."""
     try:
@@ -133,8 +138,8 @@ def read_yaml(path):
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         raise ConfigError(path, None, f"cannot read: {why}") from None
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        node = yaml.compose(text, Loader=_YAML_LOADER)
+        data = yaml.load(text, Loader=_YAML_LOADER)  # a safe loader: plain data only
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
