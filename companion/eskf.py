@@ -117,8 +117,8 @@ def F_matrix(lat, h, v_eb_n, f_ib_n, C_nb, gyro_bias_tau=None, accel_bias_tau=No
     :func:`~companion.earth.gravity_n_derivatives`, inlined in float math (the tests hold
     them to earth's).
     """
-    vn, ve, vd = (float(c) for c in v_eb_n)
-    fn, fe, fd = (float(c) for c in f_ib_n)
+    vn, ve, vd = map(float, v_eb_n)
+    fn, fe, fd = np.asarray(f_ib_n, dtype=float).tolist()
     sl, cl = math.sin(lat), math.cos(lat)
     s2 = sl * sl
     d = 1.0 - _E2 * s2
@@ -174,7 +174,7 @@ def F_matrix(lat, h, v_eb_n, f_ib_n, C_nb, gyro_bias_tau=None, accel_bias_tau=No
         -in_dN_e, -in_dD_e, 1.0 / rn, -wd, wn,
         -in_dN_d, -in_dD_d, tl / re, we, -wn,
     ]
-    values += np.ravel(C_nb).tolist() * 2  # the accelerometer and gyro bias columns
+    values += np.asarray(C_nb, dtype=float).ravel().tolist() * 2  # the accel and gyro bias columns
     F = np.zeros(N_STATES * N_STATES)
     F[_F_INDEX] = values
     F = F.reshape(N_STATES, N_STATES)

@@ -47,6 +47,7 @@ from companion.strapdown import ImuLimits, Strapdown, VerticalMode
 
 log = logging.getLogger(__name__)
 _ACCEPTED, _IMU_GAP = Reason.ACCEPTED, Reason.IMU_GAP
+_all = np.logical_and.reduce  # ndarray.all goes through a Python-level wrapper
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -178,7 +179,7 @@ class Estimator:
         R = vision.R_matrix(fix, form, frames.rpy_from_q(nav.q_nb))
         dx, P, result = eskf.correct(self.P, z, self._H, R, self._gate, fix.t)
         if result.accepted:
-            if not (np.isfinite(P).all() and (np.diag(P) > 0.0).all()):
+            if not (_all(np.isfinite(P), axis=None) and _all(P.diagonal() > 0.0)):
                 self._numerical_fault(fix.t)
                 result = eskf.CorrectionResult(fix.t, False, result.nis, result.dof,
                                                Reason.NUMERICAL_FAULT)

@@ -304,7 +304,8 @@ class Strapdown:
         self._acc = _NO_SUMS
         if T == 0.0:
             return 0.0, None, None
-        return T, np.array(acc[1:4]) / T, np.array(acc[4:13]).reshape(3, 3) / T
+        means = np.array(acc[1:]) / T
+        return T, means[:3], means[3:].reshape(3, 3)
 
     # -- the per-sample path ----------------------------------------------------------------
 

@@ -34,6 +34,7 @@ _ROWS = {FixForm.XY_ATT: np.ix_([0, 1, 3, 4, 5], [0, 1, 3, 4, 5]), FixForm.XYZ_A
 _J_INDEX = np.array([3 * 6 + 3, 3 * 6 + 4, 4 * 6 + 3, 4 * 6 + 4, 5 * 6 + 3])
 _EYE6 = np.eye(6)
 _EYE6.flags.writeable = False
+_all = np.logical_and.reduce  # ndarray.all goes through a Python-level wrapper
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -54,8 +55,8 @@ class PoseFix:
 
     def is_finite(self):
         return bool(math.isfinite(self.t) and math.isfinite(self.lat) and math.isfinite(self.lon)
-                    and math.isfinite(self.h) and np.isfinite(self.q_nb).all()
-                    and np.isfinite(self.cov).all())
+                    and math.isfinite(self.h) and _all(np.isfinite(self.q_nb), axis=None)
+                    and _all(np.isfinite(self.cov), axis=None))
 
 
 def residual(nav, fix, form):
@@ -85,7 +86,7 @@ def residual(nav, fix, form):
     if e0 < 0.0:
         e0, e1, e2, e3 = -e0, -e1, -e2, -e3
     s = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
-    # angle / s = 2 asin(s) / s, by its series where the division would lose digits
+    # angle / s = 2 asin(s) / s; near s = 0 (no 0 / 0) by its series, 3 s^4 / 20 < 2e-25 off
     k = 2.0 + s * s / 3.0 if s < 1e-6 else 2.0 * math.atan2(s, e0) / s
     return np.array([dr[r] for r in _POS_ROWS[form]] + [k * e1, k * e2, k * e3])
 
