@@ -243,25 +243,25 @@ def van_loan(F, Q, T):
     squarings = math.ceil(math.log2(norm / 2.0)) if norm > 2.0 else 0
     h = T / 2.0**squarings
     a = norm / 2.0**squarings
-    B = F.T * h
-    B2 = B @ B
-    B3 = B @ B2
-    B4 = B @ B3
-    B5 = B @ B4
-    power = B @ B5
-    powers = [_identity(n), B, B2, B3, B4, B5, power]
+    powers = np.empty((_VL_MAX_TERMS + 1, n, n))
+    powers[0] = _identity(n)
+    B = np.multiply(F.T, h, out=powers[1])
+    B2 = np.matmul(B, B, out=powers[2])
+    # B^3, B^4 and B^5, B^6 two at a time (fewer numpy calls: the covariance step runs between
+    # samples, with numpy's code out of the caches)
+    np.matmul(B2, powers[1:3], out=powers[3:5])
+    np.matmul(B2, powers[3:5], out=powers[5:7])
     K = _VL_MIN_TERMS
     # a finite F meets the bound by K = 25 (|A|_1 <= 2); a NaN in F stops at the last term
     while K < _VL_MAX_TERMS:
         r = a / (K + 1)
-        if float(_max(_add(np.abs(power), axis=0))) / math.factorial(K) * r / (1.0 - r) <= _VL_TOL:
+        if float(_max(_add(np.abs(powers[K]), axis=0))) / math.factorial(K) * r / (1.0 - r) <= _VL_TOL:
             break
-        power = B @ power
-        powers.append(power)
+        np.matmul(B, powers[K], out=powers[K + 1])
         K += 1
     m = K + 1
     # rows 0..K: M_j = sqrt(w_j) Phi_K(x_j)^T at the nodes; row K + 1: Phi_K(1)^T
-    rows = _van_loan_coefficients(K) @ np.concatenate(powers).reshape(m, n * n)
+    rows = _van_loan_coefficients(K) @ powers[:m].reshape(m, n * n)
     Phi = rows[m].reshape(n, n).T
     M = rows[:m].reshape(m, n, n)
     # Qd(h) = h sum_j w_j Phi_K(x_j) Q Phi_K(x_j)^T = sum_j M_j^T (Q h) M_j
