@@ -56,6 +56,7 @@ import operator
 import os
 import re
 import stat
+import struct
 import time
 
 import numpy as np
@@ -283,13 +284,34 @@ def _quaternion(name, q):
     return [float(c) for c in q]
 
 
+def _crc16(data):
+    """MAVLink's CRC-16/MCRF4XX of data (bytes): pymavlink's own, through fastcrc when installed."""
+    return mavlink.mcrf4xx(data, 0xFFFF) if mavlink.mcrf4xx is not None else mavlink.x25crc(data).crc
+
+
 # One whole unsigned MAVLink 2 frame of a message without array or string fields - the IMU,
-# position and attitude messages, a datagram each - decoded as pymavlink decodes it, in half the
-# time (2.4 us against its 5.0: it reorders, pads and checks every field in Python); anything
-# else (MAVLink 1, signed, fragments, arrays, a bad CRC) goes through pymavlink's parser, which
-# owns every error path. Tested message for message against pymavlink.
+# position and attitude messages, a datagram each - decoded as pymavlink decodes it, in a third
+# of the time (its decode reorders, pads and checks every field in Python, and its constructors
+# set each attribute in turn; here the attributes its constructor sets come from a template made
+# by that constructor once per type); anything else (MAVLink 1, signed, fragments, arrays, a
+# bad CRC) goes through pymavlink's parser, which owns every error path. Tested message for
+# message, attribute for attribute, against pymavlink.
 _V2_HEADER = 10  # magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
-_fast_plans = {}  # msgid -> (message class, payload struct, field reorder, crc extra byte) or None
+_V2_HEADER_STRUCT = struct.Struct("<BBBBBBBHB")
+# the two outputs Codec._unsigned frames: their wire order is their fields' order (uint64, floats,
+# uint8; the test compares the bytes with pymavlink's)
+_VPE, _VSE = mavlink.MAVLink_vision_position_estimate_message, mavlink.MAVLink_vision_speed_estimate_message
+_fast_plans = {}  # msgid -> _FastPlan, or None: pymavlink decodes that message
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _FastPlan:
+    cls: type
+    unpacker: object  # the payload's struct.Struct
+    reorder: object  # wire order -> the constructor's order
+    names: tuple  # the fields in the constructor's order
+    crc_extra: bytes
+    template: dict  # the attributes pymavlink's constructor sets
 
 
 def _fast_plan(msgid):
@@ -297,7 +319,8 @@ def _fast_plan(msgid):
     if (cls is None or mavlink.MAVLINK_IGNORE_CRC or len(cls.orders) < 2 or any(n != 1 for n in cls.lengths)
             or any(t.startswith("char") for t in cls.fieldtypes)):
         return None
-    return cls, cls.unpacker, operator.itemgetter(*cls.orders), bytes([cls.crc_extra])
+    return _FastPlan(cls, cls.unpacker, operator.itemgetter(*cls.orders), tuple(cls.fieldnames),
+                     bytes([cls.crc_extra]), dict(vars(cls(*[0] * len(cls.fieldnames)))))
 
 
 def _decode_whole_frame(data):
@@ -312,19 +335,21 @@ def _decode_whole_frame(data):
         plan = _fast_plans[msgid] = _fast_plan(msgid)
     if plan is None:
         return None
-    cls, unpacker, reorder, crc_extra = plan
+    data = bytes(data)
     crc = data[-2] | data[-1] << 8
-    if mavlink.x25crc(bytes(data[1:-2]) + crc_extra).crc != crc:
+    if _crc16(data[1:-2] + plan.crc_extra) != crc:
         return None
-    payload = bytes(data[_V2_HEADER:-2])
-    if len(payload) < unpacker.size:  # MAVLink 2 trims trailing zero bytes
-        payload += bytes(unpacker.size - len(payload))
-    values = reorder(unpacker.unpack(payload[:unpacker.size]))
-    msg = cls(*values)
+    size = plan.unpacker.size
+    payload = data[_V2_HEADER:-2]
+    if len(payload) < size:  # MAVLink 2 trims trailing zero bytes
+        payload += bytes(size - len(payload))
+    attributes = dict(plan.template)
+    attributes.update(zip(plan.names, plan.reorder(plan.unpacker.unpack(payload[:size])), strict=True))
     buf = bytearray(data)
-    msg._signed = False
-    msg._msgbuf, msg._payload, msg._crc = buf, buf[6:-2], crc
-    msg._header = mavlink.MAVLink_header(msgid, 0, data[3], data[1], data[4], data[5], data[6])
+    attributes.update(_msgbuf=buf, _payload=buf[6:-2], _crc=crc,
+                      _header=mavlink.MAVLink_header(msgid, 0, data[3], data[1], data[4], data[5], data[6]))
+    msg = object.__new__(plan.cls)
+    msg.__dict__ = attributes
     return msg
 
 
@@ -429,11 +454,12 @@ class Codec:
         good = []
         if parser.buf_index == len(parser.buf):  # nothing pending: data may be one whole frame
             msg = _decode_whole_frame(data)
-            if msg is not None:
-                if self._accept(msg):
-                    good.append(msg)
-                    self.received += 1
-                return good
+            if msg is not None:  # unsigned (what _accept would say of it)
+                if self._key is not None:
+                    self.unsigned_dropped += 1
+                    return good
+                self.received += 1
+                return [msg]
         msg = self._parse(data)
         while msg is not None:
             if self._accept(msg):
@@ -575,15 +601,30 @@ class Codec:
     def vision_position_estimate(self, usec, r_n, rpy, cov6, reset_counter):
         """VISION_POSITION_ESTIMATE bytes: usec (int, our TIMESYNC clock), r_n (3,) m NED of the IMU
         point, rpy (3,) rad, cov6 (6, 6) of (x, y, z, roll, pitch, yaw), reset_counter (0-255)."""
-        return self._pack(self._mav.vision_position_estimate_encode(
-            int(usec), *(float(c) for c in r_n), *(float(a) for a in rpy), upper_triangle(cov6),
-            int(reset_counter) & 0xFF))
+        fields = (int(usec), *map(float, r_n), *map(float, rpy))
+        cov21, counter = upper_triangle(cov6), int(reset_counter) & 0xFF
+        if self._key is None:
+            return self._unsigned(_VPE, _VPE.unpacker.pack(*fields, *cov21, counter))
+        return self._pack(_VPE(*fields, cov21, counter))
 
     def vision_speed_estimate(self, usec, v_n, cov3, reset_counter):
         """VISION_SPEED_ESTIMATE bytes: v_n (3,) m/s NED, cov3 (3, 3) row-major."""
-        return self._pack(self._mav.vision_speed_estimate_encode(
-            int(usec), *(float(c) for c in v_n), np.asarray(cov3, dtype=float).reshape(9).tolist(),
-            int(reset_counter) & 0xFF))
+        fields = (int(usec), *map(float, v_n))
+        cov9, counter = np.asarray(cov3, dtype=float).reshape(9).tolist(), int(reset_counter) & 0xFF
+        if self._key is None:
+            return self._unsigned(_VSE, _VSE.unpacker.pack(*fields, *cov9, counter))
+        return self._pack(_VSE(*fields, cov9, counter))
+
+    def _unsigned(self, cls, payload):
+        """The unsigned frame of our message cls with this payload (its wire bytes), as pymavlink's
+        pack makes it (MAVLink 2, trailing zeros trimmed, the next sequence number) without its
+        message object: the outputs go 30 times a second, and that object is most of their cost."""
+        mav = self._mav
+        payload = payload.rstrip(b"\0") or payload[:1]
+        frame = _V2_HEADER_STRUCT.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), 0, 0, mav.seq, mav.srcSystem,
+                                       mav.srcComponent, cls.id & 0xFFFF, cls.id >> 16) + payload
+        mav.seq = (mav.seq + 1) % 256
+        return frame + _crc16(frame[1:] + bytes([cls.crc_extra])).to_bytes(2, "little")
 
     def timesync(self, tc1, ts1):
         """TIMESYNC bytes (ns fields): a request has tc1 = 0."""

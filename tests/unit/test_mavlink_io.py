@@ -404,8 +404,10 @@ def test_whole_frames_decode_as_pymavlink_decodes_them(rng):
             assert (ours.get_msgbuf(), ours.get_payload(), ours.get_crc()) == (
                 theirs.get_msgbuf(), theirs.get_payload(), theirs.get_crc())
             assert ours.get_signed() is theirs.get_signed() is False
-            for name in theirs.get_fieldnames():
-                assert _same_value(getattr(ours, name), getattr(theirs, name)), (cls.__name__, name)
+            assert type(ours) is type(theirs) and vars(ours).keys() == vars(theirs).keys()
+            for name, value in vars(theirs).items():
+                if name != "_header":
+                    assert _same_value(getattr(ours, name), value), (cls.__name__, name)
     assert fast > 100  # the plain messages (HIGHRES_IMU among them) took the fast path
 
 
@@ -423,3 +425,28 @@ def test_whole_frames_the_fast_path_leaves_to_pymavlink():
     codec = mavlink_io.Codec(255)
     assert codec.feed(bad_crc) == [] and codec.bad_data == 1
     assert [m.get_type() for m in codec.feed(two_frames)] == ["HIGHRES_IMU"] * 2
+
+
+def test_unsigned_outputs_are_the_bytes_pymavlink_packs(rng):
+    # VPE and VSE are framed by Codec itself when unsigned: byte for byte pymavlink's, for any
+    # values (NaN, zeros that MAVLink 2 trims, a reset counter of 0) and every sequence number
+    codec = mavlink_io.Codec(42)
+    reference = mavlink.MAVLink(None, srcSystem=42, srcComponent=mavlink_io.COMPONENT_ID)
+    for k in range(300):
+        usec = int(rng.integers(0, 2**63))
+        r, rpy = rng.normal(size=3) * 100.0, rng.normal(size=3)
+        cov = rng.normal(size=(6, 6))
+        if k % 5 == 0:
+            r[:], cov[:] = 0.0, 0.0  # all zeros after the time: the trimmed payload
+        if k % 7 == 0:
+            rpy[1] = math.nan
+        counter = k % 3
+        reference.seq = codec._mav.seq
+        assert codec.vision_position_estimate(usec, r, rpy, cov, counter) == bytes(
+            reference.vision_position_estimate_encode(usec, *r, *rpy, mavlink_io.upper_triangle(cov),
+                                                      counter).pack(reference))
+        reference.seq = codec._mav.seq
+        assert codec.vision_speed_estimate(usec, r, cov[:3, :3], counter) == bytes(
+            reference.vision_speed_estimate_encode(usec, *r, cov[:3, :3].reshape(9).tolist(),
+                                                   counter).pack(reference))
+    assert codec._mav.seq == 600 % 256
