@@ -202,17 +202,25 @@ def imu_sample(msg):
     """
     kind = msg.get_type()
     if kind == "HIGHRES_IMU":
-        if msg.fields_updated & _HIGHRES_ACCEL_GYRO != _HIGHRES_ACCEL_GYRO:
-            return Reason.INCOMPLETE_SAMPLE
-        sample = ImuSample(int(msg.time_usec), (msg.xgyro, msg.ygyro, msg.zgyro),
-                           (msg.xacc, msg.yacc, msg.zacc), kind, int(getattr(msg, "id", 0)))
-    elif kind == "RAW_IMU":
+        return _highres_sample(msg.time_usec, (msg.xgyro, msg.ygyro, msg.zgyro),
+                               (msg.xacc, msg.yacc, msg.zacc), msg.fields_updated, getattr(msg, "id", 0))
+    if kind == "RAW_IMU":
         sample = ImuSample(int(msg.time_usec), _mrad(msg), _milli_g(msg), kind, int(getattr(msg, "id", 0)))
     elif kind in ("SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3"):
         instance = {"SCALED_IMU": 0, "SCALED_IMU2": 1, "SCALED_IMU3": 2}[kind]
         sample = ImuSample(int(msg.time_boot_ms) * 1000, _mrad(msg), _milli_g(msg), kind, instance)
     else:
         raise ValueError(f"not an IMU message: {kind}")
+    return _finite(sample)
+
+
+def _highres_sample(time_usec, omega_ib_b, f_ib_b, fields_updated, imu_id):
+    if fields_updated & _HIGHRES_ACCEL_GYRO != _HIGHRES_ACCEL_GYRO:
+        return Reason.INCOMPLETE_SAMPLE
+    return _finite(ImuSample(int(time_usec), omega_ib_b, f_ib_b, "HIGHRES_IMU", int(imu_id)))
+
+
+def _finite(sample):
     values = sample.omega_ib_b + sample.f_ib_b
     # a finite sum has no NaN or inf in it (the one test a good sample needs)
     if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
@@ -323,9 +331,9 @@ def _fast_plan(msgid):
                      bytes([cls.crc_extra]), dict(vars(cls(*[0] * len(cls.fieldnames)))))
 
 
-def _decode_whole_frame(data):
-    """The message of data if data is exactly one unsigned MAVLink 2 frame of a plain message
-    whose CRC checks; None for pymavlink's parser to handle (see above)."""
+def _whole_frame(data):
+    """(plan, payload padded to its full length) if data (bytes) is exactly one unsigned MAVLink 2
+    frame of a plain message whose CRC checks; None for pymavlink's parser (see above)."""
     if len(data) < _V2_HEADER + 2 or data[0] != mavlink.PROTOCOL_MARKER_V2 or data[2] != 0 or (
             len(data) != _V2_HEADER + 2 + data[1]):
         return None
@@ -333,24 +341,37 @@ def _decode_whole_frame(data):
     plan = _fast_plans.get(msgid, False)
     if plan is False:
         plan = _fast_plans[msgid] = _fast_plan(msgid)
-    if plan is None:
-        return None
-    data = bytes(data)
-    crc = data[-2] | data[-1] << 8
-    if _crc16(data[1:-2] + plan.crc_extra) != crc:
+    if plan is None or _crc16(data[1:-2] + plan.crc_extra) != data[-2] | data[-1] << 8:
         return None
     size = plan.unpacker.size
     payload = data[_V2_HEADER:-2]
     if len(payload) < size:  # MAVLink 2 trims trailing zero bytes
         payload += bytes(size - len(payload))
+    return plan, payload[:size]  # longer: extensions newer than our dialect, ignored as pymavlink does
+
+
+def _decode_whole_frame(data):
+    """The message of data if data is exactly one unsigned MAVLink 2 frame of a plain message
+    whose CRC checks; None for pymavlink's parser to handle (see above)."""
+    data = bytes(data)
+    frame = _whole_frame(data)
+    if frame is None:
+        return None
+    plan, payload = frame
     attributes = dict(plan.template)
-    attributes.update(zip(plan.names, plan.reorder(plan.unpacker.unpack(payload[:size])), strict=True))
+    attributes.update(zip(plan.names, plan.reorder(plan.unpacker.unpack(payload)), strict=True))
     buf = bytearray(data)
-    attributes.update(_msgbuf=buf, _payload=buf[6:-2], _crc=crc,
-                      _header=mavlink.MAVLink_header(msgid, 0, data[3], data[1], data[4], data[5], data[6]))
+    header = mavlink.MAVLink_header(plan.cls.id, 0, data[3], data[1], data[4], data[5], data[6])
+    attributes.update(_msgbuf=buf, _payload=buf[6:-2], _crc=data[-2] | data[-1] << 8, _header=header)
     msg = object.__new__(plan.cls)
     msg.__dict__ = attributes
     return msg
+
+
+# HIGHRES_IMU's fields the service reads, by their place on the wire
+_HIGHRES_IMU_ID = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+_HIGHRES_FIELDS = operator.itemgetter(*map(mavlink.MAVLink_highres_imu_message.ordered_fieldnames.index, (
+    "time_usec", "xgyro", "ygyro", "zgyro", "xacc", "yacc", "zacc", "fields_updated", "id", "abs_pressure")))
 
 
 def _signed_flag(msg):
@@ -473,6 +494,26 @@ class Codec:
             parser.buf_index = 0
         self.received += len(good)
         return good
+
+    def highres_imu(self, data):
+        """The message that comes 200 times a second, without a message object: (ImuSample or
+        the Reason it is none, fields_updated, abs_pressure hPa, time_usec) if data is exactly one
+        HIGHRES_IMU frame that :meth:`feed` would decode and accept (whole, unsigned, no key, CRC
+        good, nothing pending), counted as received; None otherwise, and data is untouched: feed
+        it."""
+        parser = self._parser
+        if (self._key is not None or len(data) < _V2_HEADER + 2 or data[7] != _HIGHRES_IMU_ID
+                or data[8] or data[9] or parser.buf_index != len(parser.buf)):
+            return None
+        frame = _whole_frame(bytes(data))
+        if frame is None:
+            return None
+        plan, payload = frame
+        values = _HIGHRES_FIELDS(plan.unpacker.unpack(payload))
+        t, gx, gy, gz, ax, ay, az, fields_updated, imu_id, abs_pressure = values
+        self.received += 1
+        sample = _highres_sample(t, (gx, gy, gz), (ax, ay, az), fields_updated, imu_id)
+        return sample, fields_updated, abs_pressure, t
 
     def _parse(self, data):
         """The next frame (or BAD_DATA marker) out of pymavlink's robust parser, or None."""

@@ -258,9 +258,14 @@ class Session:
     def on_bytes(self, data, now_ns):
         """Bytes from the autopilot's link; returns the bytes to send back (a list)."""
         self._now_ns = now_ns
-        out = []
-        for msg in self.codec.feed(data):
-            out += self.on_message(msg, now_ns)
+        imu = self.codec.highres_imu(data)
+        if imu is not None:  # the 200 Hz stream: the same steps as on_message, without its object
+            self._received("HIGHRES_IMU", "rx_highres_imu")
+            out = self._highres(*imu, now_ns)
+        else:
+            out = []
+            for msg in self.codec.feed(data):
+                out += self.on_message(msg, now_ns)
         problems = _codec_problems(self.codec)
         if problems != self._codec_problems:  # rare: compared in one C call, copied when changed
             self._codec_problems = problems
@@ -278,9 +283,12 @@ class Session:
         if route is None:  # the first of its kind: its counter and handler, looked up once
             route = self._routes[kind] = (f"rx_{kind.lower()}", getattr(self, f"_on_{kind.lower()}", None))
         counter, handler = route
+        self._received(kind, counter)
+        return handler(msg, now_ns) if handler is not None else []
+
+    def _received(self, kind, counter):
         self.counters[counter] = self.counters.get(counter, 0) + 1
         self._seen.add(kind)
-        return handler(msg, now_ns) if handler is not None else []
 
     def on_detections(self, time_usec, uv_px, now_ns):
         """The R, G, B centroids of a frame captured at time_usec (autopilot IMU clock): a list
@@ -734,20 +742,26 @@ class Session:
         return self._update_phase()
 
     def _on_raw_imu(self, msg, now_ns):
-        return self._imu(msg, now_ns)
+        return self._imu("RAW_IMU", mavlink_io.imu_sample(msg), now_ns)
 
     def _on_scaled_imu(self, msg, now_ns):
-        return self._imu(msg, now_ns)
+        return self._imu("SCALED_IMU", mavlink_io.imu_sample(msg), now_ns)
 
     def _on_highres_imu(self, msg, now_ns):
-        out = self._imu(msg, now_ns)
-        # its static pressure is the barometer where SCALED_PRESSURE is not streamed
-        if msg.fields_updated & HIGHRES_ABS_PRESSURE and not self.counters.get("rx_scaled_pressure"):
-            self._baro_sample(msg.abs_pressure, msg.time_usec * 1e-6)
+        return self._highres(mavlink_io.imu_sample(msg), msg.fields_updated, msg.abs_pressure, msg.time_usec,
+                             now_ns)
+
+    def _highres(self, sample, fields_updated, abs_pressure_hpa, time_usec, now_ns):
+        """A HIGHRES_IMU: its sample (an ImuSample or the Reason it is none) and its static pressure
+        (hPa) at time_usec, the barometer where SCALED_PRESSURE is not streamed."""
+        out = self._imu("HIGHRES_IMU", sample, now_ns)
+        if fields_updated & HIGHRES_ABS_PRESSURE and not self.counters.get("rx_scaled_pressure"):
+            self._baro_sample(abs_pressure_hpa, time_usec * 1e-6)
         return out
 
-    def _imu(self, msg, now_ns):
-        kind, wanted = msg.get_type(), self.settings.imu_message
+    def _imu(self, kind, sample, now_ns):
+        """An IMU message of type kind: its ImuSample, or the Reason it has none."""
+        wanted = self.settings.imu_message
         if wanted == "auto":
             wanted = "HIGHRES_IMU" if self.counters.get("rx_highres_imu") else "RAW_IMU"
         if kind != wanted:
@@ -759,7 +773,6 @@ class Session:
                 log.warning("IMU from SCALED_IMU: millisecond time stamps (a 200 Hz stream's intervals "
                             "jitter by 1 ms); prefer HIGHRES_IMU or RAW_IMU")
                 self._count("imu_scaled_imu_warning")
-        sample = mavlink_io.imu_sample(msg)
         if isinstance(sample, Reason):
             self._count(f"imu_{sample.value}")
             return []

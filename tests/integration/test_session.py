@@ -78,13 +78,18 @@ def test_scripted_approach_sends_believable_vision(rng):
 def test_the_output_follows_the_imu_clock_and_the_same_calls_give_the_same_bytes():
     # the output instants are a 30 Hz grid on the autopilot's IMU time: 30 per second of
     # fusing whatever our clock does, and two sessions fed the same calls send the same bytes
-    # (what a replay of a recording relies on)
-    outputs = []
-    for _ in range(2):
+    # (what a replay of a recording relies on), the second with every HIGHRES_IMU decoded into
+    # a pymavlink message instead of through Codec.highres_imu's direct path
+    outputs, counters = [], []
+    for generic in (False, True):
         session = Session(settings())
+        if generic:
+            session.codec.highres_imu = lambda data: None
         outputs.append([])
         sent, _ = fly(session, np.random.default_rng(3), duration_s=30.0, record=outputs[-1])
+        counters.append(session.counters)
     assert outputs[0] == outputs[1] and len(outputs[0]) > 1000
+    assert counters[0] == counters[1] and counters[0]["rx_highres_imu"] > 5000
     stamps = np.array([m.usec for m in sent]) * 1e-6
     late = stamps[stamps > stamps[0] + 2.0]  # past the start-up of TIMESYNC
     rate_hz = (len(late) - 1) / (late[-1] - late[0])

@@ -384,15 +384,18 @@ def _same_value(a, b):
 
 
 def test_whole_frames_decode_as_pymavlink_decodes_them(rng):
-    # every message of the dialect, random payload bytes (NaNs, extremes), whole and with the
-    # trailing zeros MAVLink 2 trims: the fast path gives pymavlink's message, field for field
+    # every message of the dialect, random payload bytes (NaNs, extremes), whole, with the
+    # trailing zeros MAVLink 2 trims, and longer (a newer dialect's extensions): the fast path
+    # gives pymavlink's message, attribute for attribute
     reference = mavlink.MAVLink(None)
     fast = 0
     for msgid, cls in sorted(mavlink.mavlink_map.items()):
-        for trim in (False, True):
+        for shape in ("whole", "trimmed", "longer"):
             payload = bytes(rng.integers(0, 256, cls.unpacker.size, dtype=np.uint8))
-            if trim:
+            if shape == "trimmed":
                 payload = payload[:max(1, len(payload) // 2)].rstrip(b"\0") or b"\1"
+            if shape == "longer" and len(payload) < 250:  # extensions newer than the dialect
+                payload += b"\7\7\7"
             data = _frame_v2(msgid, payload)
             ours = mavlink_io._decode_whole_frame(data)
             if ours is None:
@@ -450,3 +453,30 @@ def test_unsigned_outputs_are_the_bytes_pymavlink_packs(rng):
             reference.vision_speed_estimate_encode(usec, *r, cov[:3, :3].reshape(9).tolist(),
                                                    counter).pack(reference))
     assert codec._mav.seq == 600 % 256
+
+
+def test_highres_imu_without_a_message_object_is_what_feed_and_imu_sample_give(rng):
+    packer = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for k in range(200):
+        values = rng.normal(size=13).tolist()
+        if k % 9 == 0:
+            values[k % 6] = math.nan
+        fields_updated = [0x3F, 0x23F, 0x1F, 0xFFFF][k % 4]
+        msg = mavlink.MAVLink_highres_imu_message(int(rng.integers(0, 2**40)), *values, fields_updated, k % 3)
+        data = bytes(msg.pack(packer))
+        direct, generic = mavlink_io.Codec(255), mavlink_io.Codec(255)
+        got = direct.highres_imu(data)
+        (decoded,) = generic.feed(data)
+        assert got == (mavlink_io.imu_sample(decoded), decoded.fields_updated, decoded.abs_pressure,
+                       decoded.time_usec)
+        assert direct.received == generic.received == 1
+    imu = bytes(mavlink.MAVLink_highres_imu_message(1, *[0.5] * 13, 0x3F, 0).pack(packer))
+    heartbeat = bytes(packer.heartbeat_encode(6, 8, 0, 0, 4).pack(packer))
+    signed_codec = mavlink_io.Codec(255, signing_key=bytes(32))
+    pending = mavlink_io.Codec(255)
+    pending.feed(imu[:5])
+    # left to feed: another message, a bad CRC, two frames, a link with a key, bytes pending
+    bad_crc = imu[:-1] + bytes([imu[-1] ^ 1])
+    for codec, data in ((mavlink_io.Codec(255), heartbeat), (mavlink_io.Codec(255), bad_crc),
+                        (mavlink_io.Codec(255), imu + imu), (signed_codec, imu), (pending, imu)):
+        assert codec.highres_imu(data) is None and codec.received == 0
