@@ -58,6 +58,7 @@ import re
 import stat
 import struct
 import time
+import typing
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # a superset of common
@@ -179,8 +180,7 @@ def gps_week_ms(gps_time_s):
     return week, ms
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class ImuSample:
+class ImuSample(typing.NamedTuple):
     """One instantaneous IMU sample as the autopilot sent it, in SI.
 
     time_usec: the autopilot's IMU clock, us; omega_ib_b (3,) rad/s and f_ib_b (3,) m/s^2 as

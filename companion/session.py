@@ -69,7 +69,7 @@ import numpy as np
 
 from companion import earth, frames, mavlink_io
 from companion.estimator import Estimator
-from companion.phases import AUTOPILOT_PX4, AutopilotState, PhaseMachine
+from companion.phases import AUTOPILOT_PX4, AutopilotState, Phase, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, NavState, VerticalMode
@@ -212,6 +212,7 @@ class Session:
         self.estimator = None
         self.reset_counter = reset_counter
         self.counters = {}
+        self._camera_height = settings.filter.fix_form is FixForm.XYZ_ATT  # the fixes measure height
         self._codec_problems = None  # the codec's problem counters last copied into counters
         self.ap = _Autopilot()
         self._seconds = 0
@@ -537,7 +538,7 @@ class Session:
         est = self.estimator
         if est is None:
             return "not_aligned"
-        if self.phases.phase.value != "fusing":
+        if self.phases.phase is not Phase.FUSING:
             return "not_fusing"
         if est.fault:
             return "filter_fault"
@@ -789,7 +790,7 @@ class Session:
             self._imu_stopped = False
         self._last_imu_us = sample.time_usec
         t = sample.time_usec * 1e-6
-        idle = self.phases.phase.value == "idle"
+        idle = self.phases.phase is Phase.IDLE
         due = idle and t - self._last_align_t >= self.settings.realign_s
         # align only on a stream at its rate: a pre-request trickle (2 Hz) would be all gaps
         if (self.estimator is None or due) and self._trusted() and self._imu_at_rate():
@@ -846,8 +847,7 @@ class Session:
         BARO_FIX_HOLD_S of, an accepted xyz_att fix; see the module docstring)."""
         referred = self._baro is not None and self._baro_offset_m is not None
         stale = referred and t - self._baro[0] > BARO_STALE_S
-        camera_height = self.settings.filter.fix_form is FixForm.XYZ_ATT
-        held = camera_height and (self._last_fix_t is None or t - self._last_fix_t <= BARO_FIX_HOLD_S)
+        held = self._camera_height and (self._last_fix_t is None or t - self._last_fix_t <= BARO_FIX_HOLD_S)
         aid = referred and not stale and not held
         if stale and not self._baro_stale:
             self._count("baro_stale")
