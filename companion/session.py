@@ -127,6 +127,25 @@ def largest_eigenvalue_sym3(M):
     return q + 2.0 * p * math.cos(math.acos(min(1.0, max(-1.0, half_det))) / 3.0)
 
 
+def detections_input(uv_px, settings):
+    """on_detections' centroids as the solver takes them: (uv (3, 2) px, sigma (3, 2) px), or
+    (None, None) when a landmark is missing."""
+    uv = np.array([(math.nan, math.nan) if p is None else p for p in uv_px], dtype=float)
+    if uv.shape != (3, 2):
+        raise ValueError(f"on_detections: expected 3 [u, v] pairs, got shape {uv.shape}")
+    if not np.isfinite(uv).all():
+        return None, None
+    return uv, np.full((3, 2), settings.detection_sigma_px)
+
+
+def frame_detection_input(record, settings):
+    """on_frame_detection's accepted record as the solver takes it: (uv (3, 2) px, sigma (3, 2) px).
+    The detector's sigma is its pixel noise alone; what it cannot see (JPEG, the disc's edge
+    sampling, calibration) is floored by the configured centroid sigma."""
+    sigma_px = np.maximum(np.array(record["sigma_px"], dtype=float), settings.detection_sigma_px)
+    return np.array(record["uv_px"], dtype=float), sigma_px
+
+
 @dataclasses.dataclass(frozen=True)
 class ServiceSettings:
     """The service's settings (loaded and validated by companion.config).
@@ -197,12 +216,15 @@ class Session:
     """One link to one autopilot. Attributes: ``estimator`` (None until aligned), ``phases``,
     ``timesync``, ``reset_counter``, ``counters`` (str -> int)."""
 
-    def __init__(self, settings, reset_counter=0, *, signing_timestamp=0, unix_offset_ns=0):
+    def __init__(self, settings, reset_counter=0, *, signing_timestamp=0, unix_offset_ns=0, solve=solve):
         """reset_counter: the persisted one; signing_timestamp: the persisted MAVLink 2 signing
         timestamp (10 us since 2015); unix_offset_ns: unix time minus our monotonic clock (the
         only use of a calendar: signing timestamps and GPS time come from now_ns + it, so a
-        replay with the recorded offset signs and stamps the same)."""
+        replay with the recorded offset signs and stamps the same); solve: the photogrammetric
+        solver, called as pose.solve (a replay passes one whose prior-free work another process
+        did ahead: the same PsFix)."""
         self.settings = settings
+        self._solve = solve
         self._now_ns = 0  # the arrival time of the call being handled
         self._unix_offset_ns = int(unix_offset_ns)
         self.codec = mavlink_io.Codec(settings.system_id or 1, signing_key=settings.signing_key,
@@ -297,12 +319,10 @@ class Session:
         as ``landmark_missing``), with the configured ``detection_sigma_px``. Returns bytes to
         send (STATUSTEXT of a phase change, the output in ``camera`` mode)."""
         self._now_ns = now_ns
-        uv = np.array([(math.nan, math.nan) if p is None else p for p in uv_px], dtype=float)
-        if uv.shape != (3, 2):
-            raise ValueError(f"on_detections: expected 3 [u, v] pairs, got shape {uv.shape}")
-        if not np.isfinite(uv).all():
+        uv, sigma_px = detections_input(uv_px, self.settings)
+        if uv is None:
             return self._frame(time_usec, None, None, Reason.LANDMARK_MISSING, now_ns)
-        return self._frame(time_usec, uv, np.full((3, 2), self.settings.detection_sigma_px), None, now_ns)
+        return self._frame(time_usec, uv, sigma_px, None, now_ns)
 
     def frame_prior(self):
         """The SINS's pose prediction for the detector's windows on a frame just received (a
@@ -321,10 +341,7 @@ class Session:
         reason = Reason(record["reason"])
         if reason is not Reason.ACCEPTED:
             return self._frame(time_usec, None, None, reason, now_ns)
-        # the detector's sigma is its pixel noise alone; what it cannot see (JPEG, the disc's edge
-        # sampling, calibration) is floored by the configured centroid sigma
-        sigma_px = np.maximum(np.array(record["sigma_px"], dtype=float), self.settings.detection_sigma_px)
-        return self._frame(time_usec, np.array(record["uv_px"], dtype=float), sigma_px, None, now_ns)
+        return self._frame(time_usec, *frame_detection_input(record, self.settings), None, now_ns)
 
     def _frame(self, time_usec, uv_px, sigma_px, reason, now_ns):
         """A frame's centroids (3, 2) and their sigmas (3, 2), or the reason it gave none.
@@ -359,8 +376,8 @@ class Session:
     def _fuse_detection(self, time_usec, uv_px, sigma_px, now_ns):
         est = self.estimator
         t = time_usec * 1e-6
-        ps = solve(t, uv_px, sigma_px, self.settings.camera, self.settings.mount, self.settings.landmark_map,
-                   prior=self._prior())
+        s = self.settings
+        ps = self._solve(t, uv_px, sigma_px, s.camera, s.mount, s.landmark_map, prior=self._prior())
         if ps.reason is not Reason.ACCEPTED:
             return self._fix_outcome(t, ps.reason, None)
         fix = ps.to_pose_fix(self.settings.touchdown_lla)
@@ -887,7 +904,7 @@ class Session:
         over the camera latency, with the fixes' own sigmas as its initial covariance."""
         s = self.settings
         t = time_usec * 1e-6
-        ps = solve(t, uv_px, sigma_px, s.camera, s.mount, s.landmark_map, prior=None)
+        ps = self._solve(t, uv_px, sigma_px, s.camera, s.mount, s.landmark_map, prior=None)
         self._count(f"camera_alignment_{ps.reason.value}")
         if ps.reason is not Reason.ACCEPTED:
             return []

@@ -20,13 +20,16 @@ import dataclasses
 import json
 import logging
 import math
+import multiprocessing
 import pathlib
 import struct
 
 from companion import config, mavlink_io
 from companion.errors import InputFileError
 from companion.logs import recording
-from companion.session import Session
+from companion.photogrammetry import pose
+from companion.reasons import Reason
+from companion.session import Session, detections_input, frame_detection_input
 
 log = logging.getLogger(__name__)
 
@@ -132,8 +135,16 @@ def replay(folder, progress=None, on_call=None):
     folder = recording.session_folder(folder)
     header, records, truncated = read_core(folder)
     service = session_service(folder, header)
+    prefetch = _Prefetch(records, service.settings)
     session = Session(service.settings, reset_counter=int(header["reset_counter"]),
-                      **header.get("session_args", {}))
+                      **header.get("session_args", {}), solve=prefetch.solve)
+    try:
+        return _replay_calls(folder, header, records, truncated, session, progress, on_call)
+    finally:
+        prefetch.close()
+
+
+def _replay_calls(folder, header, records, truncated, session, progress, on_call):
     result = Replay(header, [], [], truncated=truncated)
     calls = {name: getattr(session, name) for name in CALLS}
     for i, record in enumerate(records):
@@ -170,6 +181,85 @@ def replay(folder, progress=None, on_call=None):
     if progress is not None:
         progress(len(records))
     return result
+
+
+class _Prefetch:
+    """The photogrammetry's prior-free work (pose.candidates and the fix of every candidate) on the
+    recorded frames, done ahead by a forked child process on the other core while this one replays
+    the calls: ``solve`` is pose.solve with that work taken from the child when it has done it for
+    these very inputs (the same functions on the same inputs: the same PsFix, to the bit; tested),
+    and done here when it has not (not yet, or where fork is not available)."""
+
+    BATCH = 20  # frames a message: about 2 s of a 10 Hz camera
+
+    def __init__(self, records, settings):
+        self._ready, self._conn, self._child = {}, None, None
+        frames = any(r.get("c") in ("on_detections", "on_frame_detection") for r in records)
+        if not frames or "fork" not in multiprocessing.get_all_start_methods():
+            return
+        context = multiprocessing.get_context("fork")  # at once: a spawned child imports for ~0.5 s
+        self._conn, child_end = context.Pipe(duplex=False)
+        self._child = context.Process(target=_prefetch_frames, args=(child_end, records, settings),
+                                      daemon=True)
+        self._child.start()
+        child_end.close()
+
+    def solve(self, t, uv_px, sigma_px, camera, mount, landmark_map, prior=None):
+        while self._conn is not None and self._conn.poll():
+            try:
+                self._ready.update(self._conn.recv())
+            except (EOFError, OSError):
+                self._conn = None  # the child is done (or gone): whatever it sent is here
+        done = self._ready.pop((t, uv_px.tobytes(), sigma_px.tobytes()), None)
+        if done is None:
+            return pose.solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=prior)
+        cands = pose.Candidates(t, uv_px, sigma_px, camera, mount, landmark_map, pose.CovarianceMode.PIXEL,
+                                True, done[0])
+        cands.fixes = done[1]
+        return pose.select(cands, prior)
+
+    def close(self):
+        if self._child is not None:
+            self._child.terminate()
+            self._child.join()
+            self._conn = self._child = None
+
+
+def _frame_inputs(records, settings):
+    """(t s, uv px, sigma px) of each recorded frame the Session would solve, as it builds them."""
+    for record in records:
+        try:
+            name, args = record.get("c"), record.get("a")
+            if name == "on_detections":
+                uv, sigma = detections_input(args[1], settings)
+            elif name == "on_frame_detection" and Reason(args[1]["reason"]) is Reason.ACCEPTED:
+                uv, sigma = frame_detection_input(args[1], settings)
+            else:
+                continue
+            if uv is not None:
+                yield args[0] * 1e-6, uv, sigma
+        except Exception:  # a malformed record: the replay itself says what is wrong with it
+            continue
+
+
+def _prefetch_frames(conn, records, settings):
+    """The child of :class:`_Prefetch`: each frame's candidates and their fixes, in batches."""
+    batch = {}
+    try:
+        for t, uv, sigma in _frame_inputs(records, settings):
+            try:
+                cands = pose.candidates(t, uv, sigma, settings.camera, settings.mount, settings.landmark_map)
+            except ValueError:
+                continue
+            for i in range(len(cands.poses)):
+                cands.fix(i)
+            batch[(t, uv.tobytes(), sigma.tobytes())] = (cands.poses, cands.fixes)
+            if len(batch) == _Prefetch.BATCH:
+                conn.send(batch)
+                batch = {}
+        conn.send(batch)
+    finally:
+        conn.close()
 
 
 def span_s(result):

@@ -508,53 +508,89 @@ def solve(t, uv_px, sigma_px, camera, mount, landmark_map, prior=None,
     -------
     PsFix
     """
+    return select(candidates(t, uv_px, sigma_px, camera, mount, landmark_map, covariance, limits,
+                             correct_centroids), prior, limits)
+
+
+class Candidates:
+    """What :func:`solve` finds in three centroids before it looks at a prior: the P3P camera
+    poses (r_cw_w, C_wc as floats) that pass the physical checks, and the fix each one gives if
+    it is the solution (made on first use by :meth:`fix`: solve needs one, a prefetch all of
+    them). Built by :func:`candidates`; the prior then picks in :func:`select`."""
+
+    def __init__(self, t, uv_px, sigma_px, camera, mount, landmark_map, covariance, correct_centroids, poses):
+        self.t, self.uv_px, self.sigma_px = t, uv_px, sigma_px
+        self.camera, self.mount, self.landmark_map = camera, mount, landmark_map
+        self._covariance, self._correct_centroids = covariance, correct_centroids
+        self.poses = poses
+        self.fixes = {}  # index in poses -> PsFix
+
+    def rejected(self, reason):
+        """The PsFix of a frame that gave no fix, for reason."""
+        return PsFix(self.t, reason, n_solutions=len(self.poses),
+                     uv_px=dict(zip(self.landmark_map.names, self.uv_px, strict=True)))
+
+    def fix(self, i):
+        """The PsFix of pose i as the solution (memoised)."""
+        if i not in self.fixes:
+            self.fixes[i] = self._make_fix(*self.poses[i])
+        return self.fixes[i]
+
+    def _make_fix(self, r_c, C_wc):
+        camera, mount, landmark_map = self.camera, self.mount, self.landmark_map
+        P = landmark_map.positions_w.tolist()
+        centroid_w = landmark_map.centroid_w.tolist()
+        d_w, imaged, uv, jac = _projection(camera, r_c, C_wc, P, landmark_map.diameters_m.tolist()
+                                           if self._correct_centroids else None)
+        dpose = _inverse(_pose_matrix(d_w, jac, C_wc))
+        if dpose is None:
+            return self.rejected(Reason.NO_CONSISTENT_SOLUTION)
+        r_c, C_wc = np.array(r_c), np.array(C_wc)
+        if self._correct_centroids:
+            # one linear step: the pose of the centroids less their bias is A^-1 (-bias) away (the
+            # bias is < 1 px: the step is within 1 mm of a second P3P at 170 m, 3 % of the sigma
+            # of 0.1 px, and far closer beyond)
+            step = dpose @ -_biases(len(P), imaged, uv, jac).reshape(-1)
+            r_c, C_wc = r_c + step[:3], cv2.Rodrigues(step[3:])[0] @ C_wc
+        r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
+        rng = _range(r_c.tolist(), centroid_w)
+        if self._covariance is CovarianceMode.TABLE1:
+            cov = table1_cov(rng)
+        else:
+            J_sd = (_body_state_jacobian(C_wb, mount) @ dpose) * self.sigma_px.reshape(-1)
+            cov = J_sd @ J_sd.T
+        cov = 0.5 * (cov + cov.T)
+        used = dict(zip(landmark_map.names, self.uv_px, strict=True))
+        return PsFix(self.t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, len(self.poses), used)
+
+
+def candidates(t, uv_px, sigma_px, camera, mount, landmark_map, covariance=CovarianceMode.PIXEL,
+               limits=PoseLimits(), correct_centroids=True):
+    """The prior-free part of :func:`solve` (same parameters): a :class:`Candidates`."""
     uv_px = np.asarray(uv_px, dtype=float).reshape(3, 2)
     sigma_px = np.asarray(sigma_px, dtype=float).reshape(3, 2)
-    P_w = landmark_map.positions_w
-    used = dict(zip(landmark_map.names, uv_px, strict=True))
     if not np.isfinite(uv_px).all():
         raise ValueError("uv_px: must be finite")
-    C_bc, P, up_w = mount.C_bc.tolist(), P_w.tolist(), landmark_map.up_w.tolist()
-    cands = [s for s in _p3p(camera.normalised_from_px(uv_px), P_w)
+    C_bc, P, up_w = mount.C_bc.tolist(), landmark_map.positions_w.tolist(), landmark_map.up_w.tolist()
+    poses = [s for s in _p3p(camera.normalised_from_px(uv_px), landmark_map.positions_w)
              if _physical(*s, C_bc, P, up_w, limits)]
-    n_phys = len(cands)
+    return Candidates(t, uv_px, sigma_px, camera, mount, landmark_map, covariance, correct_centroids, poses)
 
-    def rejected(reason):
-        return PsFix(t, reason, n_solutions=n_phys, uv_px=used)
 
-    centroid_w = landmark_map.centroid_w.tolist()
-    if cands and prior is not None:
-        cands = _consistent(cands, prior, mount, centroid_w, limits)
-    if not cands:
-        return rejected(Reason.NO_CONSISTENT_SOLUTION)
-    best = cands[0]
+def select(cands, prior=None, limits=PoseLimits()):
+    """The PsFix of a :class:`Candidates`: the one pose inside the prior's gate (any pose without
+    a prior), nearest first, or the reason there is none (none: no consistent solution; two
+    that are not the same solution: ambiguous)."""
+    poses = cands.poses
+    centroid_w = cands.landmark_map.centroid_w.tolist()
+    kept = poses if not poses or prior is None else _consistent(poses, prior, cands.mount, centroid_w, limits)
+    if not kept:
+        return cands.rejected(Reason.NO_CONSISTENT_SOLUTION)
+    best = kept[0]
     rng = _range(best[0], centroid_w)
-    if any(not _same(best, c, rng, limits) for c in cands[1:]):
-        return rejected(Reason.AMBIGUOUS_SOLUTION)
-
-    r_c, C_wc = best
-    n = len(P)
-    d_w, imaged, uv, jac = _projection(camera, r_c, C_wc, P, landmark_map.diameters_m.tolist()
-                                       if correct_centroids else None)
-    dpose = _inverse(_pose_matrix(d_w, jac, C_wc))
-    if dpose is None:
-        return rejected(Reason.NO_CONSISTENT_SOLUTION)
-    r_c, C_wc = np.array(r_c), np.array(C_wc)
-    if correct_centroids:
-        # one linear step: the pose of the centroids less their bias is A^-1 (-bias) away (the
-        # bias is < 1 px: the step is within 1 mm of a second P3P at 170 m, 3 % of the sigma
-        # of 0.1 px, and far closer beyond)
-        step = dpose @ -_biases(n, imaged, uv, jac).reshape(-1)
-        r_c, C_wc = r_c + step[:3], cv2.Rodrigues(step[3:])[0] @ C_wc
-    r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
-    rng = _range(r_c.tolist(), centroid_w)
-    if covariance is CovarianceMode.TABLE1:
-        cov = table1_cov(rng)
-    else:
-        J_sd = (_body_state_jacobian(C_wb, mount) @ dpose) * sigma_px.reshape(-1)
-        cov = J_sd @ J_sd.T
-    cov = 0.5 * (cov + cov.T)
-    return PsFix(t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, n_phys, used)
+    if any(not _same(best, c, rng, limits) for c in kept[1:]):
+        return cands.rejected(Reason.AMBIGUOUS_SOLUTION)
+    return cands.fix(next(i for i, pose in enumerate(poses) if pose is best))
 
 
 def process_frame(t, image, camera, mount, landmark_map, prior=None, *,
