@@ -106,7 +106,7 @@ def C_nb_from_euler(roll, pitch, yaw):
 def rpy_from_q(q):
     """ZYX Euler angles (roll, pitch, yaw) in rad of a unit quaternion q_nb (4,), scalar first;
     yaw in [-pi, pi). Scalar code (it runs once per output row); returns a tuple of floats."""
-    q0, q1, q2, q3 = (float(c) for c in q)
+    q0, q1, q2, q3 = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
     c20 = 2.0 * (q1 * q3 - q0 * q2)
     c21 = 2.0 * (q2 * q3 + q0 * q1)
     c22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3

@@ -285,6 +285,8 @@ class Session:
         if imu is not None:  # the 200 Hz stream: the same steps as on_message, without its object
             self._received("HIGHRES_IMU", "rx_highres_imu")
             out = self._highres(*imu, now_ns)
+            if self._codec_problems is not None:
+                return out  # a frame the codec took whole changes none of its problem counters
         else:
             out = []
             for msg in self.codec.feed(data):

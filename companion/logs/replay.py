@@ -14,7 +14,6 @@ A session whose last core line is cut (the log of a crash) is replayed up to its
 record, with a warning naming the file and byte offset (exit status 3 from the command).
 """
 
-import base64
 import binascii
 import dataclasses
 import json
@@ -115,7 +114,7 @@ def _whole_lines(data):
 
 def _arg(value):
     if isinstance(value, dict) and len(value) == 1 and "b64" in value:
-        return base64.b64decode(value["b64"])
+        return binascii.a2b_base64(value["b64"])  # base64.b64decode without its wrapper
     return value
 
 
