@@ -183,11 +183,11 @@ def _replay_calls(folder, header, records, truncated, session, progress, on_call
 
 
 class _Prefetch:
-    """The photogrammetry's prior-free work (pose.candidates and the fix of every candidate) on the
-    recorded frames, done ahead by a forked child process on the other core while this one replays
-    the calls: ``solve`` is pose.solve with that work taken from the child when it has done it for
-    these very inputs (the same functions on the same inputs: the same PsFix, to the bit; tested),
-    and done here when it has not (not yet, or where fork is not available)."""
+    """The photogrammetry's prior-free work (pose.candidates, the fix of every candidate and its
+    PoseFix) on the recorded frames, done ahead by a forked child process on the other core while
+    this one replays the calls: ``solve`` is pose.solve with that work taken from the child when it
+    has done it for these very inputs (the same functions on the same inputs: the same PsFix, to
+    the bit; tested), and done here when it has not (not yet, or where fork is not available)."""
 
     BATCH = 20  # frames a message: about 2 s of a 10 Hz camera
 
@@ -251,7 +251,8 @@ def _prefetch_frames(conn, records, settings):
             except ValueError:
                 continue
             for i in range(len(cands.poses)):
-                cands.fix(i)
+                if cands.fix(i).reason is Reason.ACCEPTED:
+                    cands.fix(i).to_pose_fix(settings.touchdown_lla)  # memoised in the fix
             batch[(t, uv.tobytes(), sigma.tobytes())] = (cands.poses, cands.fixes)
             if len(batch) == _Prefetch.BATCH:
                 conn.send(batch)

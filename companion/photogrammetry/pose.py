@@ -128,6 +128,8 @@ class PsFix:
     detection: DetectionResult | None = None
     n_solutions: int = 0
     uv_px: dict = dataclasses.field(default_factory=dict)
+    # to_pose_fix's results by touchdown point (a replay's prefetch makes them ahead)
+    _pose_fixes: dict = dataclasses.field(default_factory=dict, init=False, repr=False)
 
     @property
     def rpy(self):
@@ -147,6 +149,12 @@ class PsFix:
 
         if self.reason is not Reason.ACCEPTED:
             raise ValueError(f"to_pose_fix: the fix was rejected ({self.reason})")
+        key = tuple(map(float, touchdown_lla))
+        if key not in self._pose_fixes:
+            self._pose_fixes[key] = self._pose_fix(key, PoseFix)
+        return self._pose_fixes[key]
+
+    def _pose_fix(self, touchdown_lla, PoseFix):
         lla0 = np.asarray(touchdown_lla, dtype=float)
         lat, lon, h = earth.lla_from_ned(self.r_bw_w, lla0).tolist()
         lat0, lon0, _ = lla0.tolist()
