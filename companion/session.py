@@ -235,6 +235,7 @@ class Session:
         self.reset_counter = reset_counter
         self.counters = {}
         self._camera_height = settings.filter.fix_form is FixForm.XYZ_ATT  # the fixes measure height
+        self._C_we = earth.C_en(*settings.touchdown_lla[:2]).T  # ECEF -> touchdown NED axes
         self._codec_problems = None  # the codec's problem counters last copied into counters
         self.ap = _Autopilot()
         self._seconds = 0
@@ -369,11 +370,10 @@ class Session:
     def _prior(self):
         est = self.estimator
         nav = est.nav()
-        touchdown = np.array(self.settings.touchdown_lla)
-        r_bw_w = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), touchdown)
-        sd = np.sqrt(np.diag(est.P))
-        return Prior(r_bw_w, self._C_wn(nav) @ nav.C_nb, sigma_pos=float(max(sd[0:3].max(), 1.0)),
-                     sigma_att=float(max(sd[6:9].max(), math.radians(0.5))))
+        r_bw_w = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), self.settings.touchdown_lla)
+        var = est.P.diagonal().tolist()
+        return Prior(r_bw_w, self._C_wn(nav) @ nav.C_nb, sigma_pos=max(math.sqrt(max(var[0:3])), 1.0),
+                     sigma_att=max(math.sqrt(max(var[6:9])), math.radians(0.5)))
 
     def _fuse_detection(self, time_usec, uv_px, sigma_px, now_ns):
         est = self.estimator
@@ -1053,8 +1053,7 @@ class Session:
 
     def _C_wn(self, nav):
         """Local NED at the vehicle -> touchdown NED axes (a 1 km baseline turns them 0.009 deg)."""
-        td = self.settings.touchdown_lla
-        return earth.C_en(td[0], td[1]).T @ earth.C_en(nav.lat, nav.lon)
+        return self._C_we @ earth.C_en(nav.lat, nav.lon)
 
     def statustext(self, text):
         """A STATUSTEXT (INFO) for the autopilot and its ground station ([bytes])."""

@@ -146,6 +146,8 @@ def replay(folder, progress=None, on_call=None):
 def _replay_calls(folder, header, records, truncated, session, progress, on_call):
     result = Replay(header, [], [], truncated=truncated)
     calls = {name: getattr(session, name) for name in CALLS}
+    outputs, events = result.outputs, result.events
+    count, first_ns, now_ns = 0, None, None
     for i, record in enumerate(records):
         if progress is not None and i % 1000 == 0:
             progress(i)
@@ -161,22 +163,23 @@ def _replay_calls(folder, header, records, truncated, session, progress, on_call
         except (KeyError, TypeError, ValueError, binascii.Error) as exc:
             raise InputFileError(folder, f"record {i + 1}: a malformed call ({type(exc).__name__}: "
                                          f"{exc})") from None
-        result.calls += 1
-        if result.first_ns is None:
-            result.first_ns = now_ns
-        result.last_ns = now_ns
+        count += 1
+        if first_ns is None:
+            first_ns = now_ns
         try:
-            outputs = call(*args, now_ns)
+            sent = call(*args, now_ns)
         except Exception:  # the live daemon logged and counted it the same way (handler_errors)
             result.handler_errors += 1
             log.exception("replayed %s failed", name)
-            outputs = ()
-        result.outputs += [(now_ns, data) for data in outputs]
+            sent = ()
+        if sent:
+            outputs += [(now_ns, data) for data in sent]
         if on_call is not None:
             on_call(session, record)
         if session.events:
-            result.events += session.events
+            events += session.events
             session.events = []
+    result.calls, result.first_ns, result.last_ns = count, first_ns, now_ns
     if progress is not None:
         progress(len(records))
     return result
