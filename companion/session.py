@@ -571,7 +571,7 @@ class Session:
             return "coast_limit"
         if largest_eigenvalue_sym3(est.P[0:3, 0:3].tolist()) > self.settings.pos_sd_limit_m**2:
             return "covariance_limit"
-        if self.settings.output_frame == "ekf_origin" and self._output_origin() is None:
+        if self.settings.output_frame == "ekf_origin" and self.ap.origin is None:  # _output_origin() is None
             return "no_origin"
         return None
 
