@@ -106,7 +106,6 @@ GPS_INPUT_SATELLITES = 10  # what GPS_INPUT claims: ArduPilot's EKF wants >= 6 t
 CODEC_PROBLEMS = tuple(name for name in mavlink_io.COUNTERS if name != "received")  # as health counters
 _codec_problems = operator.attrgetter(*CODEC_PROBLEMS)
 _POS_ATT = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])  # P's position and attitude block
-_DIAG_3 = ([0, 1, 2], [0, 1, 2])  # the diagonal of a covariance's position block
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
            "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN")
 
@@ -460,7 +459,10 @@ class Session:
         cov6 = T @ self.estimator.P[_POS_ATT] @ T.T
         # what the filter cannot know: camera calibration, mount and landmark survey errors, and
         # the correlated part of the fixes' errors (a P3P bias at short range), as a floor
-        cov6[_DIAG_3] += self.settings.pos_sd_floor_m**2
+        floor2 = self.settings.pos_sd_floor_m**2
+        cov6[0, 0] += floor2  # three scalar adds: a fancy-indexed one costs ~5 us
+        cov6[1, 1] += floor2
+        cov6[2, 2] += floor2
         usec = self._local_usec(nav.t)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
