@@ -91,6 +91,25 @@ def test_replay_check_finds_every_navigation_output_identical(session, tmp_path)
     assert len(replay.nav_messages(packets)) == compared
 
 
+def test_the_prefetching_child_gives_the_replay_that_solving_in_process_gives(session, monkeypatch):
+    # the forked child's candidates and fixes are taken for the very inputs only: the replay with
+    # it is the replay without it, output for output and event for event, and it did the work
+    folder = recording.session_folder(session["root"])
+    solved_here = []
+    real_solve = replay.pose.solve
+    monkeypatch.setattr(replay.pose, "solve", lambda *a, **k: solved_here.append(a[0]) or real_solve(*a, **k))
+    with_child = replay.replay(folder)
+    solved_with_child = len(solved_here)
+    monkeypatch.setattr(replay.multiprocessing, "get_all_start_methods", lambda: [])
+    solved_here.clear()
+    in_process = replay.replay(folder)
+    # without the child every frame is solved here; with it, those before it is ahead (the
+    # child takes ~10 ms for this session's frames, the replay ~0.2 s)
+    assert len(solved_here) > 50 and solved_with_child < len(solved_here) / 2, solved_with_child
+    assert with_child.outputs == in_process.outputs
+    assert json.dumps(with_child.events) == json.dumps(in_process.events)  # NaN NIS compare as text
+
+
 def test_replay_check_fails_when_an_output_differs(session, tmp_path):
     # the same session with one recorded VPE changed by 1 mm: --check must see it
     import shutil
