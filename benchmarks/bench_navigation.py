@@ -61,7 +61,6 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy.linalg  # noqa: E402
 
 try:  # the [bench] extra: the comparison with pyins; --estimator needs none of it
     import numba
@@ -76,6 +75,8 @@ try:  # the [bench] extra: the comparison with pyins; --estimator needs none of 
 except ImportError:
     pyins = None
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests' helpers
+
 from companion import earth, eskf, frames  # noqa: E402
 from companion.eskf import ImuNoise  # noqa: E402
 from companion.estimator import Estimator, FilterConfig  # noqa: E402
@@ -84,6 +85,7 @@ from companion.strapdown import NavState, Strapdown  # noqa: E402
 from companion.vision import PoseFix  # noqa: E402
 from companion.photogrammetry.pose import table1_sd as ps_sd  # noqa: E402
 from sitl.trajectory import Motion, Term  # noqa: E402
+from tests.unit.test_eskf import van_loan_expm  # noqa: E402  (the reference: scipy's expm of the block)
 
 RATE_HZ = 200
 DURATION = 100.0  # s
@@ -419,16 +421,6 @@ def per_call_us(fn, repeats=2000):
     """Median us of fn() over ``repeats`` calls (gc off)."""
     ns = per_call_ns(fn, [()] * repeats)
     return float(np.median(ns)) / 1e3
-
-
-def van_loan_expm(F, Q, T):
-    """Phi and Qd by scipy.linalg.expm of the 30 x 30 Van Loan block (the former way)."""
-    n = F.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n], M[:n, n:], M[n:, n:] = -F, Q, F.T
-    E = scipy.linalg.expm(M * T)
-    Phi = E[n:, n:].T
-    return Phi, Phi @ E[:n, n:]
 
 
 def estimator_section(nav, samples, fix_at):
