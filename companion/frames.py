@@ -85,7 +85,7 @@ def rotvec_from_C(C):
     q = q_from_C(C)
     s = float(np.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2))
     angle = 2.0 * np.arctan2(s, q[0])
-    k = 2.0 + (2.0 / 3.0) * s * s if s < 1e-6 else angle / s
+    k = 2.0 + s * s / 3.0 if s < 1e-6 else angle / s  # 2 asin(s) / s = 2 + s^2 / 3 + O(s^4)
     return k * q[1:]
 
 
