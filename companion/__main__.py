@@ -440,7 +440,8 @@ def _cmd_replay(args):
             print(f"  {note}")
         recorded_by = result.header.get("code_sha256")
         if differing and recorded_by != recording.code_sha256():
-            print(f"  the session was recorded by another build of companion (code {str(recorded_by)[:12]}, "
+            code = "not recorded" if recorded_by is None else str(recorded_by)[:12]
+            print(f"  the session was recorded by another build of companion (code {code}, "
                   f"this one {recording.code_sha256()[:12]}): replay it with that build to compare bits")
         if differing:
             status = EXIT_REJECTED
