@@ -137,37 +137,29 @@ def lla_from_ecef(r_eb_e):
     """
     r = np.asarray(r_eb_e, dtype=float)
     if r.shape == (3,):
-        return np.array(_lla_point(*r.tolist()))
-    x, y, z = r[..., 0], r[..., 1], r[..., 2]
-    lon = np.arctan2(y, x)
-    p = np.hypot(x, y)
-    ep2 = E2 / (1.0 - E2)
-    beta = np.arctan2(z * A, p * B)
-    lat = np.arctan2(z + ep2 * B * np.sin(beta) ** 3, p - E2 * A * np.cos(beta) ** 3)
-    for _ in range(2):
-        _, R_E = radii(lat)
-        h = p * np.cos(lat) + z * np.sin(lat) - A * A / R_E
-        lat = np.arctan2(z, p * (1.0 - E2 * R_E / (R_E + h)))
-    _, R_E = radii(lat)
-    h = p * np.cos(lat) + z * np.sin(lat) - A * A / R_E
-    return np.stack([lat, lon, h], -1)
+        return np.array(_lla(*r.tolist(), _FLOAT_OPS))
+    return np.stack(_lla(r[..., 0], r[..., 1], r[..., 2], _ARRAY_OPS), -1)
 
 
-def _lla_point(x, y, z):
-    """:func:`lla_from_ecef` of one point, in float math (the same steps)."""
-    lon = math.atan2(y, x)
-    p = math.hypot(x, y)
+# the functions _lla is written in: float math for one point, numpy for a stack
+_FLOAT_OPS = (math.atan2, math.hypot, math.sin, math.cos, math.sqrt)
+_ARRAY_OPS = (np.arctan2, np.hypot, np.sin, np.cos, np.sqrt)
+
+
+def _lla(x, y, z, ops):
+    """The steps of :func:`lla_from_ecef` on floats or arrays; ops: _FLOAT_OPS or _ARRAY_OPS."""
+    atan2, hypot, sin, cos, sqrt = ops
+    lon = atan2(y, x)
+    p = hypot(x, y)
     ep2 = E2 / (1.0 - E2)
-    beta = math.atan2(z * A, p * B)
-    lat = math.atan2(z + ep2 * B * math.sin(beta) ** 3, p - E2 * A * math.cos(beta) ** 3)
-    for _ in range(2):
-        sl = math.sin(lat)
-        R_E = A / math.sqrt(1.0 - E2 * sl * sl)
-        h = p * math.cos(lat) + z * sl - A * A / R_E
-        lat = math.atan2(z, p * (1.0 - E2 * R_E / (R_E + h)))
-    sl = math.sin(lat)
-    R_E = A / math.sqrt(1.0 - E2 * sl * sl)
-    h = p * math.cos(lat) + z * sl - A * A / R_E
+    beta = atan2(z * A, p * B)
+    lat = atan2(z + ep2 * B * sin(beta) ** 3, p - E2 * A * cos(beta) ** 3)
+    for refine in (True, True, False):
+        sl = sin(lat)
+        R_E = A / sqrt(1.0 - E2 * sl * sl)
+        h = p * cos(lat) + z * sl - A * A / R_E
+        if refine:
+            lat = atan2(z, p * (1.0 - E2 * R_E / (R_E + h)))
     return lat, lon, h
 
 
@@ -202,9 +194,9 @@ def lla_from_ned(r_n, lla_ref):
         north, east, down = r_n.tolist()
         x, y, z = _ecef_point(lat_r, lon_r, h_r)
         (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = _C_en_rows(lat_r, lon_r)
-        return np.array(_lla_point(x + c00 * north + c01 * east + c02 * down,
-                                   y + c10 * north + c11 * east + c12 * down,
-                                   z + c20 * north + c21 * east + c22 * down))
+        return np.array(_lla(x + c00 * north + c01 * east + c02 * down,
+                             y + c10 * north + c11 * east + c12 * down,
+                             z + c20 * north + c21 * east + c22 * down, _FLOAT_OPS))
     r_e = ecef_from_lla(lla_ref) + r_n @ C_en(lla_ref[0], lla_ref[1]).T
     return lla_from_ecef(r_e)
 
