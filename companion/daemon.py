@@ -62,7 +62,7 @@ from companion.session import Session
 log = logging.getLogger(__name__)
 SERIAL_TX_BUFFER = 65536  # bytes: ~0.7 s at 921600 baud; more means the link is not draining
 LINK_TX_BUFFER = 65536  # bytes waiting in a UDP or TCP transport (~10 s of our output): beyond, dropped
-FAST_TIMESYNC_HZ = 5.0  # TIMESYNC requests until it converges (and in check mode): within ~1 s
+FAST_TIMESYNC_HZ = 5.0  # TIMESYNC requests until settled (window full, ~3 s) and in check mode
 FOLDER_POLL_S = 0.005  # how often a frames folder source checks the IMU time
 CAPTURE_POLL_S = 0.005  # how often a VideoCapture source's newest frame is taken
 RECONNECT_S = 1.0  # a lost camera stream is retried this often
@@ -496,9 +496,10 @@ class Daemon:
         self.send(self.session.statustext("companion: config reload refused; restart to apply"))
 
     def _tick_timesync(self):
-        """Extra TIMESYNC requests while it has not converged (nothing is sent before it does:
-        at the start, after an autopilot reboot) and always in check mode."""
-        if self.check_mode or not self.session.timesync.converged:
+        """Extra TIMESYNC requests until its window is full (at the start, after an autopilot
+        reboot: converged after 5, nothing is sent before; settled after 15) and always in check
+        mode."""
+        if self.check_mode or not self.session.timesync.settled:
             self.guarded(self.session.timesync_request)
 
     # -- camera frames ---------------------------------------------------------------------------

@@ -11,9 +11,11 @@ Filtering: replies with rtt above ``max_rtt_ns`` are refused; the last ``window`
 median of the pairwise slopes, then the median intercept): robust to a delayed reply, and right
 when the two clocks do not run at the same rate (a crystal's tens of ppm; a simulator run K
 times faster than the wall clock, skew K - 1, where a constant offset was seconds off within a
-minute). It is converged after ``min_samples``. ``jump_samples`` consecutive offsets further than
-``jump_ns`` from the fit mean the remote clock jumped (an autopilot reboot): the estimate
-restarts and ``resets`` counts it.
+minute). It is converged after ``min_samples`` and ``settled`` when the window is full: the
+line through ~1 s of samples, extrapolated over 1 s gaps, was up to 100 ms off on a link whose
+legs take 0-10 ms, so requests stay fast until it is settled (the daemon's FAST_TIMESYNC_HZ).
+``jump_samples`` consecutive offsets further than ``jump_ns`` from the fit mean the remote clock
+jumped (an autopilot reboot): the estimate restarts and ``resets`` counts it.
 """
 
 import collections
@@ -83,6 +85,11 @@ class TimeSync:
     @property
     def converged(self):
         return len(self._samples) >= self.min_samples
+
+    @property
+    def settled(self):
+        """The window is full: its fit spans long enough to be extrapolated over slow requests."""
+        return len(self._samples) == self._samples.maxlen
 
     @property
     def offset_ns(self):

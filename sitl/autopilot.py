@@ -97,7 +97,7 @@ class Emulator:
         self.garbage_sent = 0
         self.acks = []
         self.k = 0
-        self.t_now = 0.0  # the autopilot's clock is the time of the sample it is at, even when late
+        self.t_now = 0.0  # the time of the sample it is at (its messages' stamps), even when late
         self.sock = None
         self.peer = None
         self.clock = None
@@ -284,8 +284,9 @@ class Emulator:
                 mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, int(land), 1, 0, 0, 0, 0, lat, lon, 0.0,
                 0))
         elif kind == "TIMESYNC":
-            if msg.tc1 == 0:  # the companion asks: answer on our clock
-                self.send(self.mav.timesync_encode(self.clock_us(self.t_now) * 1000, msg.ts1))
+            if msg.tc1 == 0:  # the companion asks: answer with our clock at its arrival, as
+                # ArduPilot does (timesync_receive_timestamp_ns), not at the sample we are at
+                self.send(self.mav.timesync_encode(self.clock_us(now) * 1000, msg.ts1))
             else:  # its answer to ours: a (simulated time, companion clock) pair
                 sent = self._timesync_sent.pop(msg.ts1, None)
                 if sent is not None and 0.0 <= (now - sent) / self.speed <= TIMESYNC_MAX_RTT_S:

@@ -1,5 +1,7 @@
 """TIMESYNC: the offset is learned from scripted exchanges, delays and reboots are handled."""
 
+import random
+
 import pytest
 
 from companion.timesync import TimeSync
@@ -56,17 +58,47 @@ def test_bad_parameters():
 @pytest.mark.parametrize("rate", [1.0 + 50e-6, 2.0, 0.5])
 def test_a_remote_clock_at_another_rate_is_followed(rate):
     # a crystal 50 ppm fast, and a simulator at 2x and 0.5x the wall clock: one request a second
-    # (5 a second for the first five, as the daemon does), 0.3 ms each way
+    # (5 a second until settled, as the daemon does), 0.3 ms each way
     ts = TimeSync()
     remote_at = lambda t_local: OFFSET + int(rate * t_local)  # noqa: E731
-    t, step = 10**9, 2 * 10**8
+    t = 10**9
     for k in range(70):
         tc1 = remote_at(t + 300_000)
         assert ts.on_reply(tc1, t, t + 600_000)
-        t += step if k < 5 else 10**9
+        assert ts.settled == (k >= 14)
+        t += 10**9 if ts.settled else 2 * 10**8
     assert ts.converged and ts.resets == 0 and ts.skew == pytest.approx(rate - 1.0, abs=1e-9)
     # our time of a remote instant 0.5 s after the last exchange: within 1 us (a constant offset
     # would be (rate - 1) * 0.5 s off at best: 25 us at 50 ppm, 0.5 s at 2x)
     t_local = t + 5 * 10**8
     assert abs(ts.local_from_remote_us(remote_at(t_local) // 1000) - t_local // 1000) <= 1
     assert abs(ts.remote_from_local_us(t_local // 1000) - remote_at(t_local) // 1000) <= 1
+
+
+def _worst_error_ms(seed, fast_until):
+    """40 s of exchanges on a jittery link (each way 0-10 ms, uniform: half the replies are over
+    the 10 ms round trip and refused), requested at 5 Hz until ``fast_until`` holds, then at 1 Hz;
+    the largest error of our time of a remote instant, at each reply and up to the next, ms."""
+    rng = random.Random(seed)
+    ts, t, worst = TimeSync(), 10**9, 0.0
+    while t < 41 * 10**9:
+        up, down = rng.uniform(0, 1e7), rng.uniform(0, 1e7)
+        ts.on_reply(int(t + up) + OFFSET, t, int(t + up + down))
+        step = 10**9 if fast_until(ts) else 2 * 10**8
+        for f in (0.0, 0.5, 1.0) if ts.converged else ():
+            t_local = int(t + f * step)
+            ours_us = ts.local_from_remote_us((t_local + OFFSET) // 1000)
+            worst = max(worst, abs(ours_us - t_local // 1000) / 1e3)
+        t += step
+    return worst
+
+
+def test_fast_requests_until_settled_keep_the_map_within_milliseconds_on_a_jittery_link():
+    # the daemon's rule: 5 Hz until the window of 15 is full. A path asymmetry is at most 5 ms
+    # (a 10 ms round trip), so 15 ms is three such samples' worth of fit error (measured: 11 ms
+    # at worst over 200 seeds, 6 ms at the 90th percentile)
+    assert max(_worst_error_ms(seed, lambda ts: ts.settled) for seed in range(50)) < 15.0
+    # the rule before it, 5 Hz only until converged (5 samples), extrapolated a line through
+    # ~1 s of samples over 1 s gaps: 104 ms off at worst over 200 seeds; a VPE's usec that far
+    # off is a position at the wrong time to PX4
+    assert max(_worst_error_ms(seed, lambda ts: ts.converged) for seed in range(50)) > 30.0
