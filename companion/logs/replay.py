@@ -16,6 +16,7 @@ record, with a warning naming the file and byte offset (exit status 3 from the c
 
 import binascii
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -134,6 +135,9 @@ def replay(folder, progress=None, on_call=None):
     folder = recording.session_folder(folder)
     header, records, truncated = read_core(folder)
     service = session_service(folder, header)
+    # the records are read once and kept to the end: out of the collector's sight, its full
+    # collections do not walk them (one took 0.04-0.1 s of a 1.1 s replay)
+    gc.freeze()
     prefetch = _Prefetch(records, service.settings)
     session = Session(service.settings, reset_counter=int(header["reset_counter"]),
                       **header.get("session_args", {}), solve=prefetch.solve)
@@ -141,6 +145,7 @@ def replay(folder, progress=None, on_call=None):
         return _replay_calls(folder, header, records, truncated, session, progress, on_call)
     finally:
         prefetch.close()
+        gc.unfreeze()
 
 
 def _replay_calls(folder, header, records, truncated, session, progress, on_call):
