@@ -6,10 +6,12 @@ detections), then replays it ``--runs`` times in this process and prints the med
 replay (config and calibration load included) and the calls alone, each as a multiple of real
 time, with ``--check``'s verdict. Run from the repo root::
 
-    python benchmarks/bench_replay.py [--seconds 100] [--runs 3] [--session DIR]
+    python benchmarks/bench_replay.py [--seconds 100] [--runs 3] [--session DIR | --sitl VEHICLE]
 
 ``--session DIR`` replays a session recorded before instead (``companion-sitl landing --record
-DIR``'s, say) and records nothing.
+DIR``'s, say) and records nothing; ``--sitl copter`` records the copter's SITL landing (the paper
+profile: 100 s of approach, the daemon, the emulated ArduCopter and the camera as processes)
+and replays that; ``--sitl plane``, the 45 s fixed-wing one.
 
 Prints figures; asserts nothing. (The recording takes ``--seconds`` of wall time.)
 """
@@ -50,15 +52,26 @@ def record(folder, seconds):
     return recording.session_folder(Path(folder) / "rec")
 
 
+def record_sitl(folder, vehicle):
+    subprocess.run([sys.executable, "-m", "sitl", "landing", "--vehicle", vehicle, "--record", str(folder)],
+                   check=True, stdout=subprocess.DEVNULL)
+    return recording.session_folder(folder)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=100.0, help="length of the recorded session")
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--session", type=Path, help="a recorded session (or a recording folder) to replay")
+    source = ap.add_mutually_exclusive_group()
+    source.add_argument("--session", type=Path, help="a recorded session (or a recording folder) to replay")
+    source.add_argument("--sitl", choices=("plane", "copter"), help="record this vehicle's SITL landing")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         if args.session is not None:
             session = recording.session_folder(args.session)
+        elif args.sitl is not None:
+            print(f"recording the {args.sitl}'s SITL landing (real time)...", flush=True)
+            session = record_sitl(Path(folder) / "rec", args.sitl)
         else:
             print(f"recording a {args.seconds:g} s session (real time)...", flush=True)
             session = record(Path(folder), args.seconds)
