@@ -17,6 +17,7 @@ Prints figures; asserts nothing. (The recording takes ``--seconds`` of wall time
 """
 
 import argparse
+import logging
 import signal
 import subprocess
 import sys
@@ -66,6 +67,7 @@ def main():
     source.add_argument("--session", type=Path, help="a recorded session (or a recording folder) to replay")
     source.add_argument("--sitl", choices=("plane", "copter"), help="record this vehicle's SITL landing")
     args = ap.parse_args()
+    logging.disable(logging.WARNING)  # the replayed session's own warnings (output stopped, ...)
     with tempfile.TemporaryDirectory() as folder:
         if args.session is not None:
             session = recording.session_folder(args.session)
