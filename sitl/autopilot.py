@@ -20,7 +20,7 @@ It records every message it receives and, at the end, compares the vision positi
 count, rate on the simulated clock, errors of the IMU point in the touchdown frame, wrong
 positions (Mahalanobis distance under the sent covariance above chi2_3(1 - 1e-9) = 44.8), vision
 attitude more than 10 deg from its own (what ArduPilot's pre-arm check refuses), MAVLink 1 frames,
-and every STATUSTEXT with its simulated arrival time.
+and every STATUSTEXT and companion TIMESYNC request with its simulated arrival time.
 
 **The state time of a VPE** (what truth it is compared with): its ``usec`` is on the companion's
 clock (the one it answers TIMESYNC with). Our own TIMESYNC requests give pairs (simulated time,
@@ -90,6 +90,7 @@ class Emulator:
         self.rx_while_booting = 0
         self._timesync_sent = {}  # our request's ts1 -> simulated send time
         self._timesync_pairs = []  # (simulated mid time, companion clock ns) of our exchanges
+        self.timesync_requests = []  # simulated arrival times of the companion's TIMESYNC requests
         self._imu_sent = []  # (simulated send time, sample time) of every IMU message
         self._rebooted = set()
         self._new_origin = False
@@ -286,6 +287,7 @@ class Emulator:
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # the companion asks: answer with our clock at its arrival, as
                 # ArduPilot does (timesync_receive_timestamp_ns), not at the sample we are at
+                self.timesync_requests.append(now)
                 self.send(self.mav.timesync_encode(self.clock_us(now) * 1000, msg.ts1))
             else:  # its answer to ours: a (simulated time, companion clock) pair
                 sent = self._timesync_sent.pop(msg.ts1, None)
@@ -341,7 +343,9 @@ class Emulator:
                "acks": [[n, r] for n, r in self.acks],
                "start_s": self.start_s, "end_s": self.start_s + float(self.t[-1]),
                "faults": [str(f) for f in self.faults], "reboots_s": sorted(self._rebooted),
-               "timesync_pairs": len(self._timesync_pairs), "garbage_sent": self.garbage_sent,
+               "timesync_pairs": len(self._timesync_pairs),
+               "timesync_requests_s": [round(t, 3) for t in self.timesync_requests],
+               "garbage_sent": self.garbage_sent,
                "rx_while_booting": self.rx_while_booting,
                "sources": self.sources(),
                "vpe_series": {"t_s": [], "t_state_s": [], "err_m": [], "sd_m": [], "d2": [],

@@ -40,6 +40,11 @@ def test_plane_lands_on_vision(tmp_path, imu, segment, flown_s):
     # positions are compared with truth at it (none wrong, above); "off" counts those that arrived
     # more than 100 ms after it (a backlog of a loaded machine) or ahead of it: at most 0.5 %
     assert r["vpe_usec_off"] <= 0.005 * r["vpe_count"], r["vpe_usec_off"]
+    # the daemon asks TIMESYNC at 5 Hz until its window of 15 replies is full, not only until 5
+    # are in (then 1 Hz: a line through 1 s of samples, extrapolated over 1 s gaps, was tens of ms
+    # off): 15 within 4 s of its first request (a loaded machine's refused replies only add more)
+    asked = r["timesync_requests_s"]
+    assert sum(t < asked[0] + 4.0 for t in asked) >= 15, asked[:20]
     texts = [s["text"] for s in r["statustext"]]
     assert any("fusing" in t for t in texts), texts  # what the daemon said reached the autopilot
 
