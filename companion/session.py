@@ -22,8 +22,9 @@ What it does, in order of the message flow:
   ``imu_message: auto`` it asks for HIGHRES_IMU and, if none has come after 3 s (ArduPilot builds
   it only with AP_MAVLINK_MSG_HIGHRES_IMU_ENABLED), for RAW_IMU, and uses HIGHRES_IMU whenever
   it comes;
-* time: TIMESYNC requests are answered with our clock; our own requests learn the offset; the
-  core runs on the autopilot's IMU clock, our outputs are stamped on ours;
+* time: TIMESYNC requests are answered with our clock; our own requests learn the offset (from
+  the autopilot's replies to them only: the system and component of its HEARTBEAT, a ts1 we
+  sent); the core runs on the autopilot's IMU clock, our outputs are stamped on ours;
 * initialisation: the SINS starts from the autopilot's solution while it is trusted (GPS_RAW_INT
   fix type >= 3 and, where EKF_STATUS_REPORT is sent, attitude, velocity and absolute horizontal
   position flagged good), re-aligning every ``realign_s`` until the phase leaves idle; the
@@ -93,6 +94,7 @@ DISAGREEING = frozenset({Reason.GATED, Reason.NO_CONSISTENT_SOLUTION, Reason.AMB
                          Reason.LANDMARK_AMBIGUOUS, Reason.NUMERICAL_FAULT})
 CAMERA_ALIGN_DT_S = (0.5, 2.0)  # two unique fixes this far apart start the SINS from the camera
 FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
+TIMESYNC_ASKED = 8  # our latest requests a reply may answer (1.6 s of them at 5 Hz, 8 s at 1 Hz)
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
@@ -209,6 +211,7 @@ class _Autopilot:
     origin: tuple | None = None  # (lat rad, lon rad, alt_msl_m)
     mission_seq: int | None = None  # MISSION_CURRENT's item
     mission_command: int | None = None  # that item's MAV_CMD (MISSION_ITEM_INT), None until known
+    component_id: int | None = None  # of its HEARTBEAT: the one whose TIMESYNC replies we take
 
 
 class Session:
@@ -229,6 +232,7 @@ class Session:
         self.codec = mavlink_io.Codec(settings.system_id or 1, signing_key=settings.signing_key,
                                       signing_timestamp=signing_timestamp, clock=self._unix_s)
         self.timesync = TimeSync()
+        self._timesync_asked = collections.deque(maxlen=TIMESYNC_ASKED)  # ts1 of our requests
         self.phases = PhaseMachine()
         self.estimator = None
         self.reset_counter = reset_counter
@@ -435,6 +439,7 @@ class Session:
     def timesync_request(self, now_ns):
         """Our TIMESYNC request ([bytes]); tick_second sends one, ``companion check`` more."""
         self._now_ns = now_ns
+        self._timesync_asked.append(int(now_ns))
         return [self.codec.timesync(0, now_ns)]
 
     def _output_instant(self, now_ns):
@@ -695,7 +700,7 @@ class Session:
             return []
         ap = self.ap
         first = ap.system_id is None
-        ap.system_id = msg.get_srcSystem()
+        ap.system_id, ap.component_id = msg.get_srcSystem(), msg.get_srcComponent()
         ap.autopilot, ap.vehicle_type, ap.custom_mode = msg.autopilot, msg.type, msg.custom_mode
         ap.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         out = []
@@ -717,8 +722,17 @@ class Session:
     def _on_timesync(self, msg, now_ns):
         reply = TimeSync.answer(msg.tc1, msg.ts1, now_ns)
         if reply is not None:
-            return [self.codec.timesync(*reply)]
-        self.timesync.on_reply(msg.tc1, msg.ts1, now_ns)
+            return [self.codec.timesync(*reply)]  # anyone may ask (PX4 maps our usec so)
+        # a reply: only the autopilot's, to one of our requests, is an offset of its clock from
+        # ours (a router carries others: mavros or MAVSDK answering our requests on their clocks,
+        # the autopilot answering theirs, with their ts1)
+        if msg.ts1 not in self._timesync_asked:
+            self._count("timesync_reply_not_ours")
+        elif (msg.get_srcSystem(), msg.get_srcComponent()) != (self.ap.system_id, self.ap.component_id):
+            self._count("timesync_reply_foreign")
+        else:
+            self._timesync_asked.remove(msg.ts1)
+            self.timesync.on_reply(msg.tc1, msg.ts1, now_ns)
         return []
 
     def _on_gps_raw_int(self, msg, now_ns):
@@ -975,7 +989,7 @@ class Session:
         # starts again (a new origin, perhaps): nothing is sent until it says them again
         ap = self.ap
         self.ap = _Autopilot(ap.system_id, ap.autopilot, ap.vehicle_type, ap.custom_mode, ap.armed,
-                             undulation_m=ap.undulation_m)
+                             undulation_m=ap.undulation_m, component_id=ap.component_id)
         self.timesync = TimeSync()  # its offset is that of the old boot
         self.imu_rate_hz, self._imu_window, self._imu_used = None, None, 0
         self._seen.clear()

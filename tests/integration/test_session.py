@@ -407,3 +407,31 @@ def test_an_autopilot_without_an_origin_gets_the_touchdown_point_when_configured
     r = requests[0]
     assert (r.latitude, r.longitude) == (550000000, 370000000)
     assert r.altitude == round((TOUCHDOWN[2] - UNDULATION) * 1000)  # GPS_RAW_INT's undulation
+
+
+def test_only_the_autopilots_replies_to_our_requests_set_the_clock_offset():
+    # a router carries TIMESYNC of other nodes: mavros or MAVSDK answering our requests on their
+    # own clocks, and the autopilot answering their requests (their ts1). Neither is an offset of
+    # the autopilot's clock from ours.
+    session = Session(settings())
+    ap, other = autopilot_packer(), mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    session.on_bytes(ap.heartbeat_encode(1, 3, 0x80 | 1, 10, 4).pack(ap), LOCAL_NS)
+    offset_ns = BOOT_US * 1000 - LOCAL_NS  # the autopilot's clock minus ours
+    for k in range(8):
+        now = LOCAL_NS + (k + 1) * 200_000_000
+        (request,) = session.timesync_request(now)
+        ts1 = mavlink.MAVLink(None).parse_char(request).ts1
+        assert ts1 == now
+        # another node answers first, 1 s off; the autopilot answers another node's request
+        session.on_bytes(other.timesync_encode(now + offset_ns + 10**9, ts1).pack(other), now + 100_000)
+        session.on_bytes(ap.timesync_encode(now + offset_ns, now - 3_000_000).pack(ap), now + 100_000)
+        session.on_bytes(ap.timesync_encode(now + offset_ns + 100_000, ts1).pack(ap), now + 200_000)
+    ts = session.timesync
+    assert ts.converged and ts.resets == 0 and ts.refused_rtt == 0
+    assert ts.offset_ns == offset_ns  # symmetric 0.1 ms legs: exact
+    c = session.counters
+    assert c["timesync_reply_foreign"] == 8 and c["timesync_reply_not_ours"] == 8
+    # a second reply to a request already answered (a duplicate through two router paths) is
+    # not a new sample
+    session.on_bytes(ap.timesync_encode(now + offset_ns + 100_000, ts1).pack(ap), now + 200_000)
+    assert c["timesync_reply_not_ours"] == 9
