@@ -73,7 +73,7 @@ from companion.estimator import Estimator
 from companion.phases import AUTOPILOT_PX4, AutopilotState, Phase, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
 from companion.reasons import Reason
-from companion.strapdown import ImuLimits, NavState, VerticalMode
+from companion.strapdown import ImuLimits, NavState, VerticalMode, kernels
 from companion.timesync import TimeSync
 from companion.vision import FixForm
 
@@ -227,6 +227,7 @@ class Session:
         did ahead: the same PsFix)."""
         self.settings = settings
         self._solve = solve
+        kernels()  # compiled now (up to ~1 s), not at the first alignment, inside the daemon's loop
         self._now_ns = 0  # the arrival time of the call being handled
         self._unix_offset_ns = int(unix_offset_ns)
         self.codec = mavlink_io.Codec(settings.system_id or 1, signing_key=settings.signing_key,

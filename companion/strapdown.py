@@ -25,13 +25,17 @@ sqrt(R/2g), about 570 s); ``hold`` keeps h and v_d at their values; ``aided`` cl
 critically damped second-order loop on an external ellipsoidal height (a barometer referred
 to the WGS-84 ellipsoid), with time constant ``aiding_time_constant``.
 
-:class:`Strapdown` is the per-sample path, written in scalar float code (per-operation numpy
-costs about 1 us a call); :func:`nav_step_reference` with :func:`coning_sculling` and
-:func:`increments_from_rates` is the plain vectorised reference it is tested against.
+:class:`Strapdown` is the per-sample path: its step, :func:`mechanise`, is a pure function in
+scalar float code (per-operation numpy costs about 1 us a call), compiled by numba where it is
+installed (:func:`kernels`, the same floats bit for bit); :func:`nav_step_reference` with
+:func:`coning_sculling` and :func:`increments_from_rates` is the plain vectorised reference it
+is tested against.
 """
 
 import dataclasses
 import enum
+import functools
+import logging
 import math
 import operator
 
@@ -39,6 +43,8 @@ import numpy as np
 
 from companion import earth, frames
 from companion.reasons import Reason
+
+log = logging.getLogger(__name__)
 
 
 class VerticalMode(enum.StrEnum):
@@ -117,11 +123,14 @@ class Strapdown:
         self._k1 = 2.0 / aiding_time_constant
         self._k2 = 1.0 / aiding_time_constant**2
         self.h_aid = None
+        self._vertical_code = _VERTICAL_CODES[self.vertical]
+        self._mechanise = kernels()
         self.t = float(nav.t)
-        self.lat, self.lon, self.h = float(nav.lat), float(nav.lon), float(nav.h)
-        self.vn, self.ve, self.vd = (float(v) for v in nav.v_eb_n)
         q = np.asarray(nav.q_nb, dtype=float)
-        self.q0, self.q1, self.q2, self.q3 = (float(c) for c in q / np.linalg.norm(q))
+        # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3) in Python floats: numpy scalars would slow
+        # every later step ~2x (a tuple, replaced at each step: a snapshot shares it)
+        self._nav = (float(nav.lat), float(nav.lon), float(nav.h), *map(float, nav.v_eb_n),
+                     *map(float, q / np.linalg.norm(q)))
         self.gyro_bias_b = (0.0, 0.0, 0.0)
         self.accel_bias_b = (0.0, 0.0, 0.0)
         # previous sample: rates (omega, f) or increments (dtheta, dv); None before the first
@@ -133,16 +142,25 @@ class Strapdown:
         # the limits as floats for the per-sample check
         self._gyro_range, self._accel_range = float(limits.gyro_range), float(limits.accel_range)
         self._max_gap = float(limits.max_gap)
-        # sin, cos and the radii's root at the latitude the last step ended at (the next one
-        # starts there); keyed by the latitude, so any other latitude recomputes them
-        self._earth_at = (math.nan,)
+
+    # the solution's components, read-only (rad, m, m/s NED, q_nb scalar first)
+    lat = property(lambda self: self._nav[0])
+    lon = property(lambda self: self._nav[1])
+    h = property(lambda self: self._nav[2])
+    vn = property(lambda self: self._nav[3])
+    ve = property(lambda self: self._nav[4])
+    vd = property(lambda self: self._nav[5])
+    q0 = property(lambda self: self._nav[6])
+    q1 = property(lambda self: self._nav[7])
+    q2 = property(lambda self: self._nav[8])
+    q3 = property(lambda self: self._nav[9])
 
     # -- public API ---------------------------------------------------------------------------
 
     def state(self):
         """The current :class:`NavState` (a copy)."""
-        return NavState(self.t, self.lat, self.lon, self.h, np.array([self.vn, self.ve, self.vd]),
-                        np.array([self.q0, self.q1, self.q2, self.q3]))
+        nav = self._nav
+        return NavState(self.t, nav[0], nav[1], nav[2], np.array(nav[3:6]), np.array(nav[6:10]))
 
     def push_rates(self, t, gx, gy, gz, ax, ay, az):
         """Integrate to time t (s) with instantaneous omega_ib_b (rad/s) and f_ib_b (m/s^2), in place.
@@ -163,32 +181,13 @@ class Strapdown:
             reason = self._check(t, gx, gy, gz, ax, ay, az, 1.0, prev is None)
             if reason is not _ACCEPTED:
                 return self._refuse(reason, t, (gx, gy, gz, ax, ay, az))
-        self._prev = (gx, gy, gz, ax, ay, az)
+        self._prev = sample = (gx, gy, gz, ax, ay, az)
         if prev is None:
             if T == 0.0:
                 self.counts[_ACCEPTED] += 1
                 return _ACCEPTED
-            prev = self._prev
-        bgx, bgy, bgz = self.gyro_bias_b
-        bax, bay, baz = self.accel_bias_b
-        # rates over the interval, bias-compensated, as increments of the linear model
-        w0x, w0y, w0z = (prev[0] - bgx) * T, (prev[1] - bgy) * T, (prev[2] - bgz) * T
-        w1x, w1y, w1z = (gx - bgx) * T, (gy - bgy) * T, (gz - bgz) * T
-        u0x, u0y, u0z = (prev[3] - bax) * T, (prev[4] - bay) * T, (prev[5] - baz) * T
-        u1x, u1y, u1z = (ax - bax) * T, (ay - bay) * T, (az - baz) * T
-        phx = 0.5 * (w0x + w1x) + (w0y * w1z - w0z * w1y) / 12.0
-        phy = 0.5 * (w0y + w1y) + (w0z * w1x - w0x * w1z) / 12.0
-        phz = 0.5 * (w0z + w1z) + (w0x * w1y - w0y * w1x) / 12.0
-        dwx, dwy, dwz = w1x - w0x, w1y - w0y, w1z - w0z
-        dux, duy, duz = u1x - u0x, u1y - u0y, u1z - u0z
-        # integral of alpha(tau) x f(tau): w0 x u0 / 2 + w0 x du / 3 + dw x u0 / 6 + dw x du / 8
-        # = w0 x (u0 / 2 + du / 3) + dw x (u0 / 6 + du / 8)
-        ax_, ay_, az_ = 0.5 * u0x + dux / 3.0, 0.5 * u0y + duy / 3.0, 0.5 * u0z + duz / 3.0
-        bx_, by_, bz_ = u0x / 6.0 + dux / 8.0, u0y / 6.0 + duy / 8.0, u0z / 6.0 + duz / 8.0
-        self._integrate(t, T, phx, phy, phz,
-                        0.5 * (u0x + u1x) + (w0y * az_ - w0z * ay_ + dwy * bz_ - dwz * by_),
-                        0.5 * (u0y + u1y) + (w0z * ax_ - w0x * az_ + dwz * bx_ - dwx * bz_),
-                        0.5 * (u0z + u1z) + (w0x * ay_ - w0y * ax_ + dwx * by_ - dwy * bx_))
+            prev = sample
+        self._step(t, True, T, prev, sample)
         return _ACCEPTED
 
     def push_increments(self, t, dthx, dthy, dthz, dvx, dvy, dvz):
@@ -207,12 +206,12 @@ class Strapdown:
         prev = self._prev
         self._prev = (x, y, z, u, v, w)
         if not self.coning_sculling:
-            self._integrate(t, T, x, y, z, u, v, w)
+            self._step(t, False, T, None, self._prev)
             return _ACCEPTED
         # rotation term dtheta x dv / 2 ...
         sx, sy, sz = 0.5 * (y * w - z * v), 0.5 * (z * u - x * w), 0.5 * (x * v - y * u)
         if prev is None:
-            self._integrate(t, T, x, y, z, u + sx, v + sy, w + sz)
+            self._step(t, False, T, None, (x, y, z, u + sx, v + sy, w + sz))
             return _ACCEPTED
         px, py, pz, pu, pv, pw = prev
         # ... two-sample coning dtheta_prev x dtheta / 12 and sculling
@@ -223,7 +222,7 @@ class Strapdown:
         sx += (py * w - pz * v + pv * z - pw * y) / 12.0
         sy += (pz * u - px * w + pw * x - pu * z) / 12.0
         sz += (px * v - py * u + pu * y - pv * x) / 12.0
-        self._integrate(t, T, phx, phy, phz, u + sx, v + sy, w + sz)
+        self._step(t, False, T, None, (phx, phy, phz, u + sx, v + sy, w + sz))
         return _ACCEPTED
 
 
@@ -238,28 +237,25 @@ class Strapdown:
         drn, dre, drd = map(float, dr_n)
         dvn, dve, dvd = map(float, dv_n)
         px, py, pz = map(float, psi_n)
-        lat, h = self.lat, self.h
+        lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = self._nav
         sl = math.sin(lat)
         d = 1.0 - _E2 * sl * sl
         R_E = _A / math.sqrt(d)
         R_N = R_E * (1.0 - _E2) / d
-        self.lat = lat = lat - drn / (R_N + h)
-        self.lon -= dre / ((R_E + h) * math.cos(lat))
-        self.h = h + drd
-        self.vn, self.ve, self.vd = self.vn - dvn, self.ve - dve, self.vd - dvd
+        lat = lat - drn / (R_N + h)
+        lon -= dre / ((R_E + h) * math.cos(lat))
         # q_nb <- q(-psi_n) * q_nb
         angle = math.sqrt(px * px + py * py + pz * pz)
         half = 0.5 * angle
         # sin(x)/x by its series where the division would lose digits (error < 1e-17 below 1e-4)
         k = 0.5 - angle * angle / 48.0 if angle < 1e-4 else math.sin(half) / angle
         r0, r1, r2, r3 = math.cos(half), -k * px, -k * py, -k * pz
-        q0, q1, q2, q3 = self.q0, self.q1, self.q2, self.q3
         p0 = r0 * q0 - r1 * q1 - r2 * q2 - r3 * q3
         p1 = r0 * q1 + r1 * q0 + r2 * q3 - r3 * q2
         p2 = r0 * q2 - r1 * q3 + r2 * q0 + r3 * q1
         p3 = r0 * q3 + r1 * q2 - r2 * q1 + r3 * q0
         n = 1.0 / math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
-        self.q0, self.q1, self.q2, self.q3 = p0 * n, p1 * n, p2 * n, p3 * n
+        self._nav = (lat, lon, h + drd, vn - dvn, ve - dve, vd - dvd, p0 * n, p1 * n, p2 * n, p3 * n)
         bx, by, bz = self.gyro_bias_b
         dx, dy, dz = map(float, dgyro_bias_b)
         self.gyro_bias_b = (bx + dx, by + dy, bz + dz)
@@ -269,8 +265,7 @@ class Strapdown:
 
     # h_aid is not state: it is an input, set before each sample by whoever aids (a restore must
     # not bring back an old one; the estimator's replay sets each sample's own)
-    _SNAPSHOT_FIELDS = ("t", "lat", "lon", "h", "vn", "ve", "vd", "q0", "q1", "q2", "q3",
-                        "gyro_bias_b", "accel_bias_b", "_prev", "_acc")
+    _SNAPSHOT_FIELDS = ("t", "_nav", "gyro_bias_b", "accel_bias_b", "_prev", "_acc")
 
     _get_snapshot_fields = operator.attrgetter(*_SNAPSHOT_FIELDS)
 
@@ -335,126 +330,29 @@ class Strapdown:
         self.counts[reason] += 1
         if reason is Reason.IMU_GAP:
             T = t - self.t
-            R_N, R_E = earth.radii(self.lat)
-            self.lat += self.vn * T / (R_N + self.h)
-            self.lon += self.ve * T / ((R_E + self.h) * math.cos(self.lat))
+            lat, lon, h, vn, ve, vd, *q_nb = self._nav
+            R_N, R_E = earth.radii(lat)
+            lat = float(lat + vn * T / (R_N + h))
+            lon = float(lon + ve * T / ((R_E + h) * math.cos(lat)))
             if self.vertical is not VerticalMode.HOLD:
-                self.h -= self.vd * T
-            self.lat, self.lon, self.h = float(self.lat), float(self.lon), float(self.h)
+                h -= vd * T
+            self._nav = (lat, lon, h, vn, ve, vd, *q_nb)
             self.t = t
             self._prev = sample
         return reason
 
-    def _integrate(self, t, T, phx, phy, phz, dvx, dvy, dvz):
-        """One step over T with rotation vector phi (rad) and velocity increment dv (m/s) in b(k-1)."""
-        # body rotation within the interval, third order: phi x (phi x dv) / 6 (Groves eq. 5.72)
-        cx, cy, cz = phy * dvz - phz * dvy, phz * dvx - phx * dvz, phx * dvy - phy * dvx
-        dvx += (phy * cz - phz * cy) / 6.0
-        dvy += (phz * cx - phx * cz) / 6.0
-        dvz += (phx * cy - phy * cx) / 6.0
-        lat, h = self.lat, self.h
-        vn, ve, vd = self.vn, self.ve, self.vd
-        q0, q1, q2, q3 = self.q0, self.q1, self.q2, self.q3
-        earth_at = self._earth_at
-        if earth_at[0] == lat:
-            _, sl, cl, s2, d, root = earth_at
-        else:
-            sl, cl = math.sin(lat), math.cos(lat)
-            s2 = sl * sl
-            d = 1.0 - _E2 * s2
-            root = math.sqrt(d)
-        R_E = _A / root
-        R_N = R_E * _ONE_E2 / d
-        inv_n, inv_e = 1.0 / (R_N + h), 1.0 / (R_E + h)
-        tl = sl / cl
-        # omega_in_n = omega_ie_n + omega_en_n (Groves eqs. 2.123, 5.44)
-        ie_n, ie_d = _OMEGA * cl, -_OMEGA * sl
-        en_n, en_d = ve * inv_e, ve * tl * inv_e
-        win_n = ie_n + en_n
-        win_e = -vn * inv_n
-        win_d = ie_d - en_d
-        # C_nb at t_{k-1}
-        a0, a1, a2, a3 = q0 * q0, q1 * q1, q2 * q2, q3 * q3
-        c00 = a0 + a1 - a2 - a3
-        c11 = a0 - a1 + a2 - a3
-        c22 = a0 - a1 - a2 + a3
-        b12, b03, b13, b02, b23, b01 = q1 * q2, q0 * q3, q1 * q3, q0 * q2, q2 * q3, q0 * q1
-        c01, c10 = 2.0 * (b12 - b03), 2.0 * (b12 + b03)
-        c02, c20 = 2.0 * (b13 + b02), 2.0 * (b13 - b02)
-        c12, c21 = 2.0 * (b23 - b01), 2.0 * (b23 + b01)
-        fn = c00 * dvx + c01 * dvy + c02 * dvz
-        fe = c10 * dvx + c11 * dvy + c12 * dvz
-        fd = c20 * dvx + c21 * dvy + c22 * dvz
-        hT = 0.5 * T
-        # the n frame turns by omega_in_n T over the interval
-        dvn = fn - hT * (win_e * fd - win_d * fe)
-        dve = fe - hT * (win_d * fn - win_n * fd)
-        dvd = fd - hT * (win_n * fe - win_e * fn)
-        # normal gravity (same formula as earth.gravity_n, inlined)
-        g0 = _G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
-        g_d = g0 * (1.0 - _TWO_OVER_A * (_ONE_F_M - _TWO_F * s2) * h + _THREE_OVER_A2 * h * h)
-        g_n = _TWO_GN * h * sl * cl
-        # Coriolis and transport: (2 omega_ie + omega_en) x v at the predicted mid-interval velocity
-        cn = 2.0 * ie_n + en_n
-        ce = win_e
-        cd = 2.0 * ie_d - en_d
-        mn = vn + 0.5 * (dvn + g_n * T)
-        me = ve + 0.5 * dve
-        md = vd + 0.5 * (dvd + g_d * T)
-        vn1 = vn + dvn + (g_n - (ce * md - cd * me)) * T
-        ve1 = ve + dve - (cd * mn - cn * md) * T
-        vd1 = vd + dvd + (g_d - (cn * me - ce * mn)) * T
-        # attitude: q_nb <- q(-omega_in_n T) * q_nb * q(phi)
-        a2 = phx * phx + phy * phy + phz * phz
-        if a2 < 1e-12:
-            # series of cos(a/2) and sin(a/2)/a: truncation error below 1e-26
-            r0, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
-        else:
-            a = math.sqrt(a2)
-            half = 0.5 * a
-            r0, k = math.cos(half), math.sin(half) / a
-        r1, r2, r3 = k * phx, k * phy, k * phz
-        p0 = q0 * r0 - q1 * r1 - q2 * r2 - q3 * r3
-        p1 = q0 * r1 + q1 * r0 + q2 * r3 - q3 * r2
-        p2 = q0 * r2 - q1 * r3 + q2 * r0 + q3 * r1
-        p3 = q0 * r3 + q1 * r2 - q2 * r1 + q3 * r0
-        # |omega_in T| < 1e-5 rad: second-order quaternion, error below 1e-20
-        m_hT = -hT
-        n1, n2, n3 = m_hT * win_n, m_hT * win_e, m_hT * win_d
-        n0 = 1.0 - 0.5 * (n1 * n1 + n2 * n2 + n3 * n3)
-        q0 = n0 * p0 - n1 * p1 - n2 * p2 - n3 * p3
-        q1 = n0 * p1 + n1 * p0 + n2 * p3 - n3 * p2
-        q2 = n0 * p2 - n1 * p3 + n2 * p0 + n3 * p1
-        q3 = n0 * p3 + n1 * p2 - n2 * p1 + n3 * p0
-        s = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-        # vertical channel
-        mode = self.vertical
-        if mode is _HOLD:
-            vd1, h1 = vd, h
-        else:
-            h1 = h - hT * (vd + vd1)
-            if mode is _AIDED and self.h_aid is not None:
-                err = h1 - self.h_aid
-                h1 -= self._k1 * err * T
-                vd1 += self._k2 * err * T
-        # position, trapezoidal (Groves eq. 5.56)
-        lat1 = lat + hT * (vn * inv_n + vn1 / (R_N + h1))
-        sl1 = math.sin(lat1)
-        cl1 = math.cos(lat1)
-        s21 = sl1 * sl1
-        d1 = 1.0 - _E2 * s21
-        root1 = math.sqrt(d1)
-        self._earth_at = (lat1, sl1, cl1, s21, d1, root1)
-        self.lon += hT * (ve * inv_e / cl + ve1 / ((_A / root1 + h1) * cl1))
-        self.lat, self.h = lat1, h1
-        self.vn, self.ve, self.vd = vn1, ve1, vd1
-        self.q0, self.q1, self.q2, self.q3 = q0 * s, q1 * s, q2 * s, q3 * s
+    def _step(self, t, rates, T, prev, sample):
+        """One step to t over T: ``rates``, the previous and this sample (rad/s, m/s^2); else
+        sample is (phi rad, dv m/s) in b(k-1). See :func:`mechanise`."""
+        aid = self.h_aid
+        code = self._vertical_code
+        if code == _AIDED_CODE and aid is None:
+            code, aid = _FREE_CODE, 0.0
+        self._nav, self._acc = self._mechanise(rates, T, prev or sample, sample, self.gyro_bias_b,
+                                               self.accel_bias_b, self._nav, code,
+                                               0.0 if aid is None else aid, self._k1, self._k2, self._acc)
         self.t = t
         self.counts[_ACCEPTED] += 1
-        u0, u1, u2, u3, u4, u5, u6, u7, u8, u9, u10, u11, u12 = self._acc
-        self._acc = (u0 + T, u1 + fn, u2 + fe, u3 + fd, u4 + c00 * T, u5 + c01 * T, u6 + c02 * T,
-                     u7 + c10 * T, u8 + c11 * T, u9 + c12 * T, u10 + c20 * T, u11 + c21 * T,
-                     u12 + c22 * T)
 
 
 _A, _E2, _OMEGA = earth.A, earth.E2, earth.OMEGA_IE
@@ -465,7 +363,170 @@ _NO_SUMS = (0.0,) * 13
 _ONE_E2 = 1.0 - _E2
 _TWO_GN = -8.08e-9 * 2.0  # twice the north gravity coefficient (earth.gravity_n)
 _ACCEPTED = Reason.ACCEPTED
-_HOLD, _AIDED = VerticalMode.HOLD, VerticalMode.AIDED
+# the vertical channel as the kernel takes it (aided without a height: free)
+_FREE_CODE, _HOLD_CODE, _AIDED_CODE = 0, 1, 2
+_VERTICAL_CODES = {VerticalMode.FREE: _FREE_CODE, VerticalMode.HOLD: _HOLD_CODE,
+                   VerticalMode.AIDED: _AIDED_CODE}
+
+
+def mechanise(rates, T, prev, sample, gyro_bias_b, accel_bias_b, nav, vertical_code, h_aid, k1, k2, sums):
+    """One mechanisation step over T (s), in scalar float code: the per-sample kernel of
+    :class:`Strapdown`, a pure function (compiled by :func:`kernels`).
+
+    rates: sample and prev are this and the previous sample (omega_ib_b rad/s, f_ib_b m/s^2:
+    six floats each, the biases gyro_bias_b, accel_bias_b (3,) taken out here), linear over the
+    interval; else sample is (phi rad, dv m/s) in b(k-1), coning and sculling applied, and prev
+    and the biases are not used. nav: (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3) at t_{k-1};
+    vertical_code: 0 free, 1 hold, 2 aided on h_aid (m) with the loop gains k1, k2; sums: the
+    covariance interval's 13 sums (see :meth:`Strapdown.take_interval_means`).
+    Returns (nav at t_k, sums with this step in them).
+    """
+    if rates:
+        gx, gy, gz, ax, ay, az = sample
+        p0, p1, p2, p3, p4, p5 = prev
+        bgx, bgy, bgz = gyro_bias_b
+        bax, bay, baz = accel_bias_b
+        # rates over the interval, bias-compensated, as increments of the linear model
+        w0x, w0y, w0z = (p0 - bgx) * T, (p1 - bgy) * T, (p2 - bgz) * T
+        w1x, w1y, w1z = (gx - bgx) * T, (gy - bgy) * T, (gz - bgz) * T
+        u0x, u0y, u0z = (p3 - bax) * T, (p4 - bay) * T, (p5 - baz) * T
+        u1x, u1y, u1z = (ax - bax) * T, (ay - bay) * T, (az - baz) * T
+        phx = 0.5 * (w0x + w1x) + (w0y * w1z - w0z * w1y) / 12.0
+        phy = 0.5 * (w0y + w1y) + (w0z * w1x - w0x * w1z) / 12.0
+        phz = 0.5 * (w0z + w1z) + (w0x * w1y - w0y * w1x) / 12.0
+        dwx, dwy, dwz = w1x - w0x, w1y - w0y, w1z - w0z
+        dux, duy, duz = u1x - u0x, u1y - u0y, u1z - u0z
+        # integral of alpha(tau) x f(tau): w0 x u0 / 2 + w0 x du / 3 + dw x u0 / 6 + dw x du / 8
+        # = w0 x (u0 / 2 + du / 3) + dw x (u0 / 6 + du / 8)
+        ax_, ay_, az_ = 0.5 * u0x + dux / 3.0, 0.5 * u0y + duy / 3.0, 0.5 * u0z + duz / 3.0
+        bx_, by_, bz_ = u0x / 6.0 + dux / 8.0, u0y / 6.0 + duy / 8.0, u0z / 6.0 + duz / 8.0
+        dvx = 0.5 * (u0x + u1x) + (w0y * az_ - w0z * ay_ + dwy * bz_ - dwz * by_)
+        dvy = 0.5 * (u0y + u1y) + (w0z * ax_ - w0x * az_ + dwz * bx_ - dwx * bz_)
+        dvz = 0.5 * (u0z + u1z) + (w0x * ay_ - w0y * ax_ + dwx * by_ - dwy * bx_)
+    else:
+        phx, phy, phz, dvx, dvy, dvz = sample
+    # body rotation within the interval, third order: phi x (phi x dv) / 6 (Groves eq. 5.72)
+    cx, cy, cz = phy * dvz - phz * dvy, phz * dvx - phx * dvz, phx * dvy - phy * dvx
+    dvx += (phy * cz - phz * cy) / 6.0
+    dvy += (phz * cx - phx * cz) / 6.0
+    dvz += (phx * cy - phy * cx) / 6.0
+    lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = nav
+    sl, cl = math.sin(lat), math.cos(lat)
+    s2 = sl * sl
+    d = 1.0 - _E2 * s2
+    root = math.sqrt(d)
+    R_E = _A / root
+    R_N = R_E * _ONE_E2 / d
+    inv_n, inv_e = 1.0 / (R_N + h), 1.0 / (R_E + h)
+    tl = sl / cl
+    # omega_in_n = omega_ie_n + omega_en_n (Groves eqs. 2.123, 5.44)
+    ie_n, ie_d = _OMEGA * cl, -_OMEGA * sl
+    en_n, en_d = ve * inv_e, ve * tl * inv_e
+    win_n = ie_n + en_n
+    win_e = -vn * inv_n
+    win_d = ie_d - en_d
+    # C_nb at t_{k-1}
+    a0, a1, a2, a3 = q0 * q0, q1 * q1, q2 * q2, q3 * q3
+    c00 = a0 + a1 - a2 - a3
+    c11 = a0 - a1 + a2 - a3
+    c22 = a0 - a1 - a2 + a3
+    b12, b03, b13, b02, b23, b01 = q1 * q2, q0 * q3, q1 * q3, q0 * q2, q2 * q3, q0 * q1
+    c01, c10 = 2.0 * (b12 - b03), 2.0 * (b12 + b03)
+    c02, c20 = 2.0 * (b13 + b02), 2.0 * (b13 - b02)
+    c12, c21 = 2.0 * (b23 - b01), 2.0 * (b23 + b01)
+    fn = c00 * dvx + c01 * dvy + c02 * dvz
+    fe = c10 * dvx + c11 * dvy + c12 * dvz
+    fd = c20 * dvx + c21 * dvy + c22 * dvz
+    hT = 0.5 * T
+    # the n frame turns by omega_in_n T over the interval
+    dvn = fn - hT * (win_e * fd - win_d * fe)
+    dve = fe - hT * (win_d * fn - win_n * fd)
+    dvd = fd - hT * (win_n * fe - win_e * fn)
+    # normal gravity (same formula as earth.gravity_n, inlined)
+    g0 = _G_EQUATOR * (1.0 + _K_SOMIGLIANA * s2) / root
+    g_d = g0 * (1.0 - _TWO_OVER_A * (_ONE_F_M - _TWO_F * s2) * h + _THREE_OVER_A2 * h * h)
+    g_n = _TWO_GN * h * sl * cl
+    # Coriolis and transport: (2 omega_ie + omega_en) x v at the predicted mid-interval velocity
+    cn = 2.0 * ie_n + en_n
+    ce = win_e
+    cd = 2.0 * ie_d - en_d
+    mn = vn + 0.5 * (dvn + g_n * T)
+    me = ve + 0.5 * dve
+    md = vd + 0.5 * (dvd + g_d * T)
+    vn1 = vn + dvn + (g_n - (ce * md - cd * me)) * T
+    ve1 = ve + dve - (cd * mn - cn * md) * T
+    vd1 = vd + dvd + (g_d - (cn * me - ce * mn)) * T
+    # attitude: q_nb <- q(-omega_in_n T) * q_nb * q(phi)
+    a2 = phx * phx + phy * phy + phz * phz
+    if a2 < 1e-12:
+        # series of cos(a/2) and sin(a/2)/a: truncation error below 1e-26
+        r0, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
+    else:
+        a = math.sqrt(a2)
+        half = 0.5 * a
+        r0, k = math.cos(half), math.sin(half) / a
+    r1, r2, r3 = k * phx, k * phy, k * phz
+    p0 = q0 * r0 - q1 * r1 - q2 * r2 - q3 * r3
+    p1 = q0 * r1 + q1 * r0 + q2 * r3 - q3 * r2
+    p2 = q0 * r2 - q1 * r3 + q2 * r0 + q3 * r1
+    p3 = q0 * r3 + q1 * r2 - q2 * r1 + q3 * r0
+    # |omega_in T| < 1e-5 rad: second-order quaternion, error below 1e-20
+    m_hT = -hT
+    n1, n2, n3 = m_hT * win_n, m_hT * win_e, m_hT * win_d
+    n0 = 1.0 - 0.5 * (n1 * n1 + n2 * n2 + n3 * n3)
+    q0 = n0 * p0 - n1 * p1 - n2 * p2 - n3 * p3
+    q1 = n0 * p1 + n1 * p0 + n2 * p3 - n3 * p2
+    q2 = n0 * p2 - n1 * p3 + n2 * p0 + n3 * p1
+    q3 = n0 * p3 + n1 * p2 - n2 * p1 + n3 * p0
+    s = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    # vertical channel
+    if vertical_code == _HOLD_CODE:
+        vd1, h1 = vd, h
+    else:
+        h1 = h - hT * (vd + vd1)
+        if vertical_code == _AIDED_CODE:
+            err = h1 - h_aid
+            h1 -= k1 * err * T
+            vd1 += k2 * err * T
+    # position, trapezoidal (Groves eq. 5.56)
+    lat1 = lat + hT * (vn * inv_n + vn1 / (R_N + h1))
+    sl1 = math.sin(lat1)
+    cl1 = math.cos(lat1)
+    s21 = sl1 * sl1
+    root1 = math.sqrt(1.0 - _E2 * s21)
+    lon += hT * (ve * inv_e / cl + ve1 / ((_A / root1 + h1) * cl1))
+    u0, u1, u2, u3, u4, u5, u6, u7, u8, u9, u10, u11, u12 = sums
+    return ((lat1, lon, h1, vn1, ve1, vd1, q0 * s, q1 * s, q2 * s, q3 * s),
+            (u0 + T, u1 + fn, u2 + fe, u3 + fd, u4 + c00 * T, u5 + c01 * T, u6 + c02 * T,
+             u7 + c10 * T, u8 + c11 * T, u9 + c12 * T, u10 + c20 * T, u11 + c21 * T, u12 + c22 * T))
+
+
+@functools.cache
+def kernels():
+    """:func:`mechanise` compiled by numba (~0.5 us a step, where the interpreter takes ~7 us),
+    or the Python function itself where numba is not installed: the same floats bit for bit
+    (both are IEEE double operations in the same order, nothing fused or reordered; tested), so a
+    session recorded with one replays identically with the other.
+
+    Compiled at the first call (~1 s; numba's cache, beside this module or in
+    ``NUMBA_CACHE_DIR``, makes it ~0.1 s): the daemon calls this before its loop starts, so that
+    the first alignment does not stall the loop. The signature is explicit, so any caller's ints
+    or numpy floats are converted rather than compiled again.
+    """
+    try:
+        import numba
+    except ImportError:
+        return mechanise
+    f64, tup = numba.float64, numba.types.UniTuple
+    signature = numba.types.Tuple((tup(f64, 10), tup(f64, 13)))(
+        numba.boolean, f64, tup(f64, 6), tup(f64, 6), tup(f64, 3), tup(f64, 3), tup(f64, 10), numba.int64,
+        f64, f64, f64, tup(f64, 13))
+    try:
+        return numba.njit(signature, cache=True)(mechanise)
+    except RuntimeError as exc:  # no folder to cache in (a read-only install, no home)
+        log.warning("the mechanisation is compiled at every start (~1 s): numba cannot cache it "
+                    "(%s); set NUMBA_CACHE_DIR to a writable folder", exc)
+        return numba.njit(signature)(mechanise)
 
 
 # -- the vectorised reference -----------------------------------------------------------------
@@ -506,7 +567,7 @@ def nav_step_reference(nav, phi, dv_b, t, *, vertical=VerticalMode.FREE, h_aid=N
 
     phi: (3,) rad and dv_b: (3,) m/s, in b(k-1) (from :func:`coning_sculling` or
     :func:`increments_from_rates`). Returns the NavState at t. Same algorithm as
-    :meth:`Strapdown._integrate`, for parity tests.
+    :func:`mechanise`, for parity tests.
     """
     T = t - nav.t
     v0 = nav.v_eb_n

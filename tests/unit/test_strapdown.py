@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from companion import eskf, frames
+from companion import eskf, frames, strapdown
 from companion.reasons import Reason
 from companion.strapdown import (ImuLimits, NavState, Strapdown, VerticalMode, coning_sculling,
                                  increments_from_rates, nav_step_reference)
@@ -267,3 +267,34 @@ def test_the_limits_are_inclusive_on_the_fast_path_and_the_checked_one():
     assert sd.push_rates(math.inf, *omega, *f) is Reason.NON_FINITE
     assert sd.push_rates(0.6, *omega, math.nan, *f[1:]) is Reason.NON_FINITE
     assert sd.push_rates(0.6, *omega, *f) is Reason.ACCEPTED
+
+
+def test_the_compiled_mechanisation_gives_the_interpreters_floats_bit_for_bit(rng):
+    # a session recorded where numba compiles the kernel must replay identically where the
+    # interpreter runs it (strapdown.kernels): equal, not close, on states and samples drawn
+    # over the flight envelope, both input forms, every vertical code, and rotations below the
+    # series' threshold
+    numba = pytest.importorskip("numba")
+    kernel = strapdown.kernels()
+    assert isinstance(kernel, numba.core.registry.CPUDispatcher)
+    for k in range(3000):
+        scale = 1e-9 if k % 7 == 0 else 1.0  # |phi|^2 < 1e-12: the series branch
+        q = rng.normal(size=4)
+        nav = (rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi), rng.uniform(-100.0, 5000.0),
+               *rng.normal(0.0, 30.0, 3), *(q / np.linalg.norm(q)))
+        args = (bool(k % 2), rng.uniform(1e-4, 0.05), tuple(rng.normal(0.0, 2.0, 6) * scale),
+                tuple(rng.normal(0.0, 2.0, 6) * scale), tuple(rng.normal(0.0, 1e-3, 3)),
+                tuple(rng.normal(0.0, 0.1, 3)), nav, k % 3, rng.uniform(-100.0, 5000.0), 0.4, 0.04,
+                tuple(rng.normal(0.0, 1.0, 13)))
+        args = tuple(tuple(np.asarray(a).tolist()) if isinstance(a, tuple) else a for a in args)
+        assert kernel(*args) == strapdown.mechanise(*args), k
+
+
+@pytest.mark.parametrize("increments", [False, True])
+def test_a_strapdown_on_the_interpreted_kernel_matches_the_compiled_one(increments, monkeypatch):
+    t = np.arange(2001) * 0.005
+    compiled = run(sine_motion(), t, increments=increments, vertical=VerticalMode.AIDED)
+    monkeypatch.setattr(strapdown, "kernels", lambda: strapdown.mechanise)
+    interpreted = run(sine_motion(), t, increments=increments, vertical=VerticalMode.AIDED)
+    assert interpreted._mechanise is strapdown.mechanise
+    assert interpreted.snapshot() == compiled.snapshot()
