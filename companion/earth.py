@@ -172,16 +172,23 @@ def ned_from_lla(lla, lla_ref):
     lla = np.asarray(lla, dtype=float)
     lat_r, lon_r, h_r = np.asarray(lla_ref, dtype=float).tolist()
     if lla.shape == (3,):
-        x, y, z = _ecef_point(*lla.tolist())
-        x_r, y_r, z_r = _ecef_point(lat_r, lon_r, h_r)
-        dx, dy, dz = x - x_r, y - y_r, z - z_r
-        sl, cl = math.sin(lat_r), math.cos(lat_r)
-        so, co = math.sin(lon_r), math.cos(lon_r)
-        # C_en(lat_r, lon_r).T @ d_e
-        return np.array([-sl * co * dx - sl * so * dy + cl * dz, -so * dx + co * dy,
-                         -cl * co * dx - cl * so * dy - sl * dz])
+        return np.array(ned_point(*lla.tolist(), (lat_r, lon_r, h_r)))
     d_e = ecef_from_lla(lla) - ecef_from_lla([lat_r, lon_r, h_r])
     return d_e @ C_en(lat_r, lon_r)
+
+
+def ned_point(lat, lon, h, lla_ref):
+    """:func:`ned_from_lla` of one point in float code: (north, east, down) m, a tuple.
+    lat, lon rad, h m; lla_ref: three floats (rad, rad, m)."""
+    lat_r, lon_r, h_r = lla_ref
+    x, y, z = _ecef_point(lat, lon, h)
+    x_r, y_r, z_r = _ecef_point(lat_r, lon_r, h_r)
+    dx, dy, dz = x - x_r, y - y_r, z - z_r
+    sl, cl = math.sin(lat_r), math.cos(lat_r)
+    so, co = math.sin(lon_r), math.cos(lon_r)
+    # C_en(lat_r, lon_r).T @ d_e
+    return (-sl * co * dx - sl * so * dy + cl * dz, -so * dx + co * dy,
+            -cl * co * dx - cl * so * dy - sl * dz)
 
 
 def lla_from_ned(r_n, lla_ref):

@@ -38,7 +38,7 @@ import math
 import numpy as np
 from scipy.special import chdtri
 
-from companion import earth, frames
+from companion import earth, frames, kernels
 from companion.reasons import Reason
 
 POS = slice(0, 3)
@@ -304,6 +304,59 @@ def propagate(P, Phi, Qd):
     """Covariance prediction ``Phi P Phi^T + Qd``, symmetrised. All (n, n); returns a new array."""
     P = Phi @ P @ Phi.T + Qd
     return 0.5 * (P + P.T)
+
+
+def pose_covariance(P, pitch, yaw, pos_floor_var):
+    """The covariances the vision messages carry, from the filter's P (15, 15): the upper
+    triangle (21,), row-major (MAVLink's layout), of the 6 x 6 covariance of (position m,
+    roll, pitch, yaw rad), with pos_floor_var m^2 added to the position variances; and the
+    velocity block (9,) row-major, (m/s)^2.
+
+    The attitude error psi_n is mapped to roll/pitch/yaw by the inverse Euler Jacobian J at
+    (pitch, yaw) rad (frames.rpy_from_theta_n_jacobian's, written here: the tests hold them
+    equal): ``T P_pa T^T`` with ``T = blockdiag(I, J)``. Scalar float code, compiled by
+    :func:`pose_covariance_kernel` (the output instant's numpy calls, 30 times a second, had
+    cost more than their own ~10 us: evicted from the caches, the rest ran slower)."""
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    T = np.zeros((6, 6))
+    T[0, 0] = T[1, 1] = T[2, 2] = T[5, 5] = 1.0
+    T[3, 3], T[3, 4] = cy / cp, sy / cp
+    T[4, 3], T[4, 4] = -sy, cy
+    T[5, 3], T[5, 4] = sp * cy / cp, sp * sy / cp
+    rows = (0, 1, 2, 6, 7, 8)  # position and attitude
+    TA = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            total = 0.0
+            for k in range(6):
+                total += T[i, k] * P[rows[k], rows[j]]
+            TA[i, j] = total
+    C = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            total = 0.0
+            for k in range(6):
+                total += TA[i, k] * T[j, k]
+            C[i, j] = total
+    for i in range(3):
+        C[i, i] += pos_floor_var
+    cov21 = (C[0, 0], C[0, 1], C[0, 2], C[0, 3], C[0, 4], C[0, 5], C[1, 1], C[1, 2], C[1, 3], C[1, 4],
+             C[1, 5], C[2, 2], C[2, 3], C[2, 4], C[2, 5], C[3, 3], C[3, 4], C[3, 5], C[4, 4], C[4, 5],
+             C[5, 5])
+    cov9 = (P[3, 3], P[3, 4], P[3, 5], P[4, 3], P[4, 4], P[4, 5], P[5, 3], P[5, 4], P[5, 5])
+    return cov21, cov9
+
+
+def _pose_covariance_signature(numba):
+    f64, tup = numba.float64, numba.types.UniTuple
+    return numba.types.Tuple((tup(f64, 21), tup(f64, 9)))(f64[:, :], f64, f64, f64)
+
+
+@functools.cache
+def pose_covariance_kernel():
+    """:func:`pose_covariance` compiled (:mod:`companion.kernels`)."""
+    return kernels.compiled(pose_covariance, _pose_covariance_signature)
 
 
 def chi2_gate(probability, dof):

@@ -639,22 +639,23 @@ class Codec:
             mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
             mavlink.MAV_STATE_ACTIVE))
 
-    def vision_position_estimate(self, usec, r_n, rpy, cov6, reset_counter):
+    def vision_position_estimate(self, usec, r_n, rpy, cov21, reset_counter):
         """VISION_POSITION_ESTIMATE bytes: usec (int, our TIMESYNC clock), r_n (3,) m NED of the IMU
-        point, rpy (3,) rad, cov6 (6, 6) of (x, y, z, roll, pitch, yaw), reset_counter (0-255)."""
+        point, rpy (3,) rad, cov21 (21,) the upper triangle of the covariance of (x, y, z, roll,
+        pitch, yaw), row-major (:func:`upper_triangle` of a 6 x 6), reset_counter (0-255)."""
         fields = (int(usec), *map(float, r_n), *map(float, rpy))
-        cov21, counter = upper_triangle(cov6), int(reset_counter) & 0xFF
+        counter = int(reset_counter) & 0xFF
         if self._key is None:
             return self._unsigned(_VPE, _VPE.unpacker.pack(*fields, *cov21, counter))
-        return self._pack(_VPE(*fields, cov21, counter))
+        return self._pack(_VPE(*fields, list(map(float, cov21)), counter))
 
-    def vision_speed_estimate(self, usec, v_n, cov3, reset_counter):
-        """VISION_SPEED_ESTIMATE bytes: v_n (3,) m/s NED, cov3 (3, 3) row-major."""
+    def vision_speed_estimate(self, usec, v_n, cov9, reset_counter):
+        """VISION_SPEED_ESTIMATE bytes: v_n (3,) m/s NED, cov9 (9,) its covariance (3 x 3) row-major."""
         fields = (int(usec), *map(float, v_n))
-        cov9, counter = np.asarray(cov3, dtype=float).reshape(9).tolist(), int(reset_counter) & 0xFF
+        counter = int(reset_counter) & 0xFF
         if self._key is None:
             return self._unsigned(_VSE, _VSE.unpacker.pack(*fields, *cov9, counter))
-        return self._pack(_VSE(*fields, cov9, counter))
+        return self._pack(_VSE(*fields, list(map(float, cov9)), counter))
 
     def _unsigned(self, cls, payload):
         """The unsigned frame of our message cls with this payload (its wire bytes), as pymavlink's

@@ -68,12 +68,12 @@ import operator
 
 import numpy as np
 
-from companion import earth, frames, mavlink_io
+from companion import earth, eskf, frames, mavlink_io
 from companion.estimator import Estimator
 from companion.phases import AUTOPILOT_PX4, AutopilotState, Phase, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
 from companion.reasons import Reason
-from companion.strapdown import ImuLimits, NavState, VerticalMode, kernels
+from companion.strapdown import ImuLimits, NavState, VerticalMode, mechanise_kernel
 from companion.timesync import TimeSync
 from companion.vision import FixForm
 
@@ -107,7 +107,6 @@ OUTPUT_MESSAGES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETR
 GPS_INPUT_SATELLITES = 10  # what GPS_INPUT claims: ArduPilot's EKF wants >= 6 to use a GNSS
 CODEC_PROBLEMS = tuple(name for name in mavlink_io.COUNTERS if name != "received")  # as health counters
 _codec_problems = operator.attrgetter(*CODEC_PROBLEMS)
-_POS_ATT = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])  # P's position and attitude block
 STREAMS = ("ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
            "SCALED_PRESSURE", "EKF_STATUS_REPORT", "MISSION_CURRENT", "GPS_GLOBAL_ORIGIN")
 
@@ -227,7 +226,9 @@ class Session:
         did ahead: the same PsFix)."""
         self.settings = settings
         self._solve = solve
-        kernels()  # compiled now (up to ~1 s), not at the first alignment, inside the daemon's loop
+        # the kernels compiled now (up to ~1 s each), not at the first alignment, in the daemon's loop
+        mechanise_kernel()
+        self._pose_covariance = eskf.pose_covariance_kernel()
         self._now_ns = 0  # the arrival time of the call being handled
         self._unix_offset_ns = int(unix_offset_ns)
         self.codec = mavlink_io.Codec(settings.system_id or 1, signing_key=settings.signing_key,
@@ -454,37 +455,34 @@ class Session:
             return out
         if self.settings.output_mode == "camera":
             return out
-        nav = self.estimator.nav()
+        est = self.estimator
+        solution = est.sins.solution  # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3)
         origin = self._output_origin()
-        r_n = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), origin)
-        rpy = frames.rpy_from_q(nav.q_nb)
-        _, pitch, yaw = rpy
-        # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian
-        T = np.eye(6)
-        T[3:, 3:] = frames.rpy_from_theta_n_jacobian(pitch, yaw)
-        cov6 = T @ self.estimator.P[_POS_ATT] @ T.T
-        # what the filter cannot know: camera calibration, mount and landmark survey errors, and
-        # the correlated part of the fixes' errors (a P3P bias at short range), as a floor
-        floor2 = self.settings.pos_sd_floor_m**2
-        cov6[0, 0] += floor2  # three scalar adds: a fancy-indexed one costs ~5 us
-        cov6[1, 1] += floor2
-        cov6[2, 2] += floor2
-        usec = self._local_usec(nav.t)
+        r_n = earth.ned_point(*solution[:3], origin)
+        rpy = frames.rpy_from_q(solution[6:])
+        # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian;
+        # what the filter cannot know (camera calibration, mount and landmark survey errors, the
+        # correlated part of the fixes' errors: a P3P bias at short range) as a floor
+        cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], self.settings.pos_sd_floor_m**2)
+        usec = self._local_usec(est.sins.t)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:
             return out
-        return out + [self._encode(name, usec, nav, rpy, r_n, cov6, origin)
+        return out + [self._encode(name, usec, solution, rpy, r_n, cov21, cov9, origin)
                       for name in self.settings.messages]
 
-    def _encode(self, name, usec, nav, rpy, r_n, cov6, origin):
-        """One output message of the fused solution (rpy: nav's roll, pitch, yaw; see docs/service.md for
-        who reads which)."""
+    def _encode(self, name, usec, solution, rpy, r_n, cov21, cov9, origin):
+        """One output message of the fused solution (Strapdown.solution; rpy: its roll, pitch,
+        yaw; r_n about the output origin; the pose covariance's upper triangle cov21 and the
+        velocity's cov9, see eskf.pose_covariance; docs/service.md says who reads which)."""
         c, P, rc = self.codec, self.estimator.P, self.reset_counter
         if name == "VISION_POSITION_ESTIMATE":
-            return c.vision_position_estimate(usec, r_n, rpy, cov6, rc)
+            return c.vision_position_estimate(usec, r_n, rpy, cov21, rc)
         if name == "VISION_SPEED_ESTIMATE":
-            return c.vision_speed_estimate(usec, nav.v_eb_n, P[3:6, 3:6], rc)
+            return c.vision_speed_estimate(usec, solution[3:6], cov9, rc)
+        nav = self.estimator.nav()
+        cov6 = np.array(mavlink_io.covariance_from_upper_triangle(cov21))
         C_bn = nav.C_nb.T
         if name == "ODOMETRY":
             twist = np.full((6, 6), 0.0)
@@ -515,7 +513,7 @@ class Session:
         (plus the floor) — independent of the autopilot's IMU, unlike the fused output."""
         if self.output_blocked():
             return []
-        r_n = earth.ned_from_lla(np.array([fix.lat, fix.lon, fix.h]), self._output_origin())
+        r_n = earth.ned_point(fix.lat, fix.lon, fix.h, self._output_origin())
         cov6 = np.array(fix.cov, dtype=float)
         cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
         self._count("tx_vision_position_estimate")
@@ -524,7 +522,8 @@ class Session:
             return []
         usec = self._local_usec(fix.t)
         rpy = frames.rpy_from_q(np.asarray(fix.q_nb))
-        return [self.codec.vision_position_estimate(usec, r_n, rpy, cov6, self.reset_counter)]
+        return [self.codec.vision_position_estimate(usec, r_n, rpy, mavlink_io.upper_triangle(cov6),
+                                                    self.reset_counter)]
 
     def _local_usec(self, t):
         """IMU time t s as a time on our clock (the one TIMESYNC answers with), us (nothing is sent
@@ -1061,12 +1060,13 @@ class Session:
         return out
 
     def _output_origin(self):
+        """The output frame's origin (lat, lon rad, ellipsoidal h m; floats), None while unknown."""
         if self.settings.output_frame == "touchdown":
-            return np.array(self.settings.touchdown_lla)
+            return tuple(map(float, self.settings.touchdown_lla))
         if self.ap.origin is None:
             return None
         lat, lon, alt_msl = self.ap.origin
-        return np.array([lat, lon, alt_msl + (self.ap.undulation_m or 0.0)])
+        return (float(lat), float(lon), float(alt_msl + (self.ap.undulation_m or 0.0)))
 
     def _C_wn(self, nav):
         """Local NED at the vehicle -> touchdown NED axes (a 1 km baseline turns them 0.009 deg)."""

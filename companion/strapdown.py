@@ -27,24 +27,21 @@ to the WGS-84 ellipsoid), with time constant ``aiding_time_constant``.
 
 :class:`Strapdown` is the per-sample path: its step, :func:`mechanise`, is a pure function in
 scalar float code (per-operation numpy costs about 1 us a call), compiled by numba where it is
-installed (:func:`kernels`, the same floats bit for bit); :func:`nav_step_reference` with
-:func:`coning_sculling` and :func:`increments_from_rates` is the plain vectorised reference it
-is tested against.
+installed (:func:`mechanise_kernel`; :mod:`companion.kernels`: the same floats bit for bit);
+:func:`nav_step_reference` with :func:`coning_sculling` and :func:`increments_from_rates` is the
+plain vectorised reference it is tested against.
 """
 
 import dataclasses
 import enum
 import functools
-import logging
 import math
 import operator
 
 import numpy as np
 
-from companion import earth, frames
+from companion import earth, frames, kernels
 from companion.reasons import Reason
-
-log = logging.getLogger(__name__)
 
 
 class VerticalMode(enum.StrEnum):
@@ -124,7 +121,7 @@ class Strapdown:
         self._k2 = 1.0 / aiding_time_constant**2
         self.h_aid = None
         self._vertical_code = _VERTICAL_CODES[self.vertical]
-        self._mechanise = kernels()
+        self._mechanise = mechanise_kernel()
         self.t = float(nav.t)
         q = np.asarray(nav.q_nb, dtype=float)
         # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3) in Python floats: numpy scalars would slow
@@ -143,7 +140,13 @@ class Strapdown:
         self._gyro_range, self._accel_range = float(limits.gyro_range), float(limits.accel_range)
         self._max_gap = float(limits.max_gap)
 
-    # the solution's components, read-only (rad, m, m/s NED, q_nb scalar first)
+    @property
+    def solution(self):
+        """(lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3): rad, m, m/s NED, q_nb scalar first;
+        floats (a tuple, the state itself: no copy)."""
+        return self._nav
+
+    # the solution's components, read-only
     lat = property(lambda self: self._nav[0])
     lon = property(lambda self: self._nav[1])
     h = property(lambda self: self._nav[2])
@@ -371,7 +374,7 @@ _VERTICAL_CODES = {VerticalMode.FREE: _FREE_CODE, VerticalMode.HOLD: _HOLD_CODE,
 
 def mechanise(rates, T, prev, sample, gyro_bias_b, accel_bias_b, nav, vertical_code, h_aid, k1, k2, sums):
     """One mechanisation step over T (s), in scalar float code: the per-sample kernel of
-    :class:`Strapdown`, a pure function (compiled by :func:`kernels`).
+    :class:`Strapdown`, a pure function (compiled by :func:`mechanise_kernel`).
 
     rates: sample and prev are this and the previous sample (omega_ib_b rad/s, f_ib_b m/s^2:
     six floats each, the biases gyro_bias_b, accel_bias_b (3,) taken out here), linear over the
@@ -501,32 +504,18 @@ def mechanise(rates, T, prev, sample, gyro_bias_b, accel_bias_b, nav, vertical_c
              u7 + c10 * T, u8 + c11 * T, u9 + c12 * T, u10 + c20 * T, u11 + c21 * T, u12 + c22 * T))
 
 
-@functools.cache
-def kernels():
-    """:func:`mechanise` compiled by numba (~0.5 us a step, where the interpreter takes ~7 us),
-    or the Python function itself where numba is not installed: the same floats bit for bit
-    (both are IEEE double operations in the same order, nothing fused or reordered; tested), so a
-    session recorded with one replays identically with the other.
-
-    Compiled at the first call (~1 s; numba's cache, beside this module or in
-    ``NUMBA_CACHE_DIR``, makes it ~0.1 s): the daemon calls this before its loop starts, so that
-    the first alignment does not stall the loop. The signature is explicit, so any caller's ints
-    or numpy floats are converted rather than compiled again.
-    """
-    try:
-        import numba
-    except ImportError:
-        return mechanise
+def _mechanise_signature(numba):
     f64, tup = numba.float64, numba.types.UniTuple
-    signature = numba.types.Tuple((tup(f64, 10), tup(f64, 13)))(
+    return numba.types.Tuple((tup(f64, 10), tup(f64, 13)))(
         numba.boolean, f64, tup(f64, 6), tup(f64, 6), tup(f64, 3), tup(f64, 3), tup(f64, 10), numba.int64,
         f64, f64, f64, tup(f64, 13))
-    try:
-        return numba.njit(signature, cache=True)(mechanise)
-    except RuntimeError as exc:  # no folder to cache in (a read-only install, no home)
-        log.warning("the mechanisation is compiled at every start (~1 s): numba cannot cache it "
-                    "(%s); set NUMBA_CACHE_DIR to a writable folder", exc)
-        return numba.njit(signature)(mechanise)
+
+
+@functools.cache
+def mechanise_kernel():
+    """:func:`mechanise` compiled (:mod:`companion.kernels`): ~0.5 us a step, where the
+    interpreter takes ~7 us."""
+    return kernels.compiled(mechanise, _mechanise_signature)
 
 
 # -- the vectorised reference -----------------------------------------------------------------

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from companion import earth, eskf, frames, vision
+from companion import earth, eskf, frames, mavlink_io, vision
 from companion.reasons import Reason
 from companion.strapdown import NavState, Strapdown
 from sitl.trajectory import Motion, Term
@@ -394,3 +394,37 @@ def test_residual_matches_the_dcm_formulation(rng):
             # angles to 4 ulp of pi, the DCM path's own rounding
             np.testing.assert_allclose(z[:-3], dr[rows], rtol=1e-14, atol=1e-12)
             np.testing.assert_allclose(z[-3:], dpsi, rtol=0.0, atol=2e-15)
+
+
+# -- the output's covariances ----------------------------------------------------------------
+
+def _random_P(rng):
+    A = rng.normal(size=(15, 15)) * rng.uniform(0.01, 10.0, 15)
+    return A @ A.T
+
+
+def test_pose_covariance_is_the_rpy_mapping_of_P_with_the_floor(rng):
+    for _ in range(50):
+        P = _random_P(rng)
+        pitch, yaw = rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi)
+        cov21, cov9 = eskf.pose_covariance(P, pitch, yaw, 0.04)
+        T = np.eye(6)
+        T[3:, 3:] = frames.rpy_from_theta_n_jacobian(pitch, yaw)
+        rows = [0, 1, 2, 6, 7, 8]
+        expected = T @ P[np.ix_(rows, rows)] @ T.T + np.diag([0.04] * 3 + [0.0] * 3)
+        # the same sums in another order (BLAS): rounding, ~1e-15 of the largest element
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(mavlink_io.covariance_from_upper_triangle(cov21), expected,
+                                   rtol=0, atol=1e-13 * scale)
+        assert cov9 == tuple(P[3:6, 3:6].ravel())
+
+
+def test_the_compiled_pose_covariance_gives_the_interpreters_floats_bit_for_bit(rng):
+    # as the mechanisation (companion.kernels): equal, not close
+    numba = pytest.importorskip("numba")
+    kernel = eskf.pose_covariance_kernel()
+    assert isinstance(kernel, numba.core.registry.CPUDispatcher)
+    for _ in range(300):
+        P = _random_P(rng)
+        args = (P, rng.uniform(-1.5, 1.5), rng.uniform(-math.pi, math.pi), rng.uniform(0.0, 1.0))
+        assert kernel(*args) == eskf.pose_covariance(*args)

@@ -58,7 +58,8 @@ def test_vision_position_estimate_layout_round_trips():
     codec = mavlink_io.Codec(1)
     cov = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     cov[0, 3] = cov[3, 0] = 0.5
-    data = codec.vision_position_estimate(1_000_000, (10.0, -20.0, -30.0), (0.1, -0.2, 3.0), cov, 258)
+    data = codec.vision_position_estimate(1_000_000, (10.0, -20.0, -30.0), (0.1, -0.2, 3.0),
+                                          mavlink_io.upper_triangle(cov), 258)
     ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     msg = ground.parse_buffer(data)[0]
     assert data[0] == 0xFD  # MAVLink 2: the covariance and reset_counter are extensions
@@ -74,7 +75,7 @@ def test_vision_position_estimate_layout_round_trips():
 def test_vision_speed_estimate_and_heartbeat():
     codec = mavlink_io.Codec(7)
     ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    vse = ground.parse_buffer(codec.vision_speed_estimate(5, (1.0, 2.0, 3.0), np.eye(3) * 0.04, 1))[0]
+    vse = ground.parse_buffer(codec.vision_speed_estimate(5, (1.0, 2.0, 3.0), np.eye(3).ravel() * 0.04, 1))[0]
     assert (vse.x, vse.y, vse.z) == (1.0, 2.0, 3.0)
     np.testing.assert_allclose(vse.covariance, [0.04, 0, 0, 0, 0.04, 0, 0, 0, 0.04], rtol=1e-6)
     hb = ground.parse_buffer(codec.heartbeat())[0]
@@ -445,11 +446,11 @@ def test_unsigned_outputs_are_the_bytes_pymavlink_packs(rng):
             rpy[1] = math.nan
         counter = k % 3
         reference.seq = codec._mav.seq
-        assert codec.vision_position_estimate(usec, r, rpy, cov, counter) == bytes(
+        assert codec.vision_position_estimate(usec, r, rpy, mavlink_io.upper_triangle(cov), counter) == bytes(
             reference.vision_position_estimate_encode(usec, *r, *rpy, mavlink_io.upper_triangle(cov),
                                                       counter).pack(reference))
         reference.seq = codec._mav.seq
-        assert codec.vision_speed_estimate(usec, r, cov[:3, :3], counter) == bytes(
+        assert codec.vision_speed_estimate(usec, r, cov[:3, :3].ravel(), counter) == bytes(
             reference.vision_speed_estimate_encode(usec, *r, cov[:3, :3].reshape(9).tolist(),
                                                    counter).pack(reference))
     assert codec._mav.seq == 600 % 256

@@ -219,8 +219,8 @@ def test_everything_we_send_verifies_with_the_key_at_the_autopilot():
     cov6 = [[float(i == j) for j in range(6)] for i in range(6)]
     frames = [c.heartbeat(), c.timesync(0, 5), *c.statustext(6, "hello"),
               c.set_message_interval(1, 27, 5000),
-              c.vision_position_estimate(1, (0, 0, 0), (0, 0, 0), cov6, 0),
-              c.vision_speed_estimate(1, (0, 0, 0), [[1, 0, 0], [0, 1, 0], [0, 0, 1]], 0),
+              c.vision_position_estimate(1, (0, 0, 0), (0, 0, 0), mavlink_io.upper_triangle(cov6), 0),
+              c.vision_speed_estimate(1, (0, 0, 0), (1, 0, 0, 0, 1, 0, 0, 0, 1), 0),
               c.odometry(1, (0, 0, 0), (1, 0, 0, 0), (0, 0, 0), None, cov6, cov6, 0),
               c.att_pos_mocap(1, (1, 0, 0, 0), (0, 0, 0), cov6),
               c.gps_input(1, 0.5, 0.1, 100.0, (0, 0, 0), 1.0, 2.0),

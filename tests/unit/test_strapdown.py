@@ -271,11 +271,11 @@ def test_the_limits_are_inclusive_on_the_fast_path_and_the_checked_one():
 
 def test_the_compiled_mechanisation_gives_the_interpreters_floats_bit_for_bit(rng):
     # a session recorded where numba compiles the kernel must replay identically where the
-    # interpreter runs it (strapdown.kernels): equal, not close, on states and samples drawn
+    # interpreter runs it (companion.kernels): equal, not close, on states and samples drawn
     # over the flight envelope, both input forms, every vertical code, and rotations below the
     # series' threshold
     numba = pytest.importorskip("numba")
-    kernel = strapdown.kernels()
+    kernel = strapdown.mechanise_kernel()
     assert isinstance(kernel, numba.core.registry.CPUDispatcher)
     for k in range(3000):
         scale = 1e-9 if k % 7 == 0 else 1.0  # |phi|^2 < 1e-12: the series branch
@@ -294,7 +294,7 @@ def test_the_compiled_mechanisation_gives_the_interpreters_floats_bit_for_bit(rn
 def test_a_strapdown_on_the_interpreted_kernel_matches_the_compiled_one(increments, monkeypatch):
     t = np.arange(2001) * 0.005
     compiled = run(sine_motion(), t, increments=increments, vertical=VerticalMode.AIDED)
-    monkeypatch.setattr(strapdown, "kernels", lambda: strapdown.mechanise)
+    monkeypatch.setattr(strapdown, "mechanise_kernel", lambda: strapdown.mechanise)
     interpreted = run(sine_motion(), t, increments=increments, vertical=VerticalMode.AIDED)
     assert interpreted._mechanise is strapdown.mechanise
     assert interpreted.snapshot() == compiled.snapshot()
