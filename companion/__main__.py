@@ -409,6 +409,7 @@ def _cmd_replay(args):
     import tqdm
 
     from companion.logs import recording, replay
+    from companion.session import compile_kernels
 
     logging.basicConfig(level="WARNING", stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -417,6 +418,8 @@ def _cmd_replay(args):
         print(f"companion replay: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     bar = tqdm.tqdm(unit=" records", desc="replay", file=sys.stderr, disable=None, leave=False)
+    loading = time.perf_counter()
+    compile_kernels()  # numba's import and the kernels' cache: start-up, not the replay's speed
     started = time.perf_counter()
 
     def progress(done):
@@ -427,7 +430,8 @@ def _cmd_replay(args):
     wall_s = time.perf_counter() - started
     span_s = replay.span_s(result)
     print(f"companion replay: {folder}: {result.calls} calls, {len(result.outputs)} outputs, "
-          f"{span_s:.1f} s of session in {wall_s:.2f} s ({span_s / max(wall_s, 1e-9):.0f}x real time)")
+          f"{span_s:.1f} s of session in {wall_s:.2f} s ({span_s / max(wall_s, 1e-9):.0f}x real time; "
+          f"the compiled kernels loaded in {started - loading:.2f} s before)")
     status = EXIT_OK
     if args.out is not None:
         replay.write_tlog(args.out, replay.replayed_tlog_packets(result, folder))

@@ -99,6 +99,8 @@ BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anyth
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
 HIGHRES_ABS_PRESSURE = 0x200  # HIGHRES_IMU.fields_updated bit 9: abs_pressure is filled
+# looked up at every IMU sample: an enum member's attribute lookup costs ~70 ns
+_ACCEPTED, _IMU_GAP, _IDLE = Reason.ACCEPTED, Reason.IMU_GAP, Phase.IDLE
 IMU_STALE_NS = 500_000_000  # no IMU message for this long (our clock): the output has stopped
 ARM_ATTITUDE_LIMIT_DEG = 10.0  # ArduPilot's pre-arm check of vision attitude against the AHRS
 IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the requested rate
@@ -213,6 +215,13 @@ class _Autopilot:
     component_id: int | None = None  # of its HEARTBEAT: the one whose TIMESYNC replies we take
 
 
+def compile_kernels():
+    """The core's scalar kernels (:mod:`companion.kernels`): (the mechanisation, the output's
+    pose covariance), compiled now if they were not (~1 s each, ~0.1 s from numba's cache).
+    A Session calls it when it is built; a command that times its work calls it before."""
+    return mechanise_kernel(), eskf.pose_covariance_kernel()
+
+
 class Session:
     """One link to one autopilot. Attributes: ``estimator`` (None until aligned), ``phases``,
     ``timesync``, ``reset_counter``, ``counters`` (str -> int)."""
@@ -226,9 +235,8 @@ class Session:
         did ahead: the same PsFix)."""
         self.settings = settings
         self._solve = solve
-        # the kernels compiled now (up to ~1 s each), not at the first alignment, in the daemon's loop
-        mechanise_kernel()
-        self._pose_covariance = eskf.pose_covariance_kernel()
+        # compiled now, not at the first alignment, in the daemon's loop
+        _, self._pose_covariance = compile_kernels()
         self._now_ns = 0  # the arrival time of the call being handled
         self._unix_offset_ns = int(unix_offset_ns)
         self.codec = mavlink_io.Codec(settings.system_id or 1, signing_key=settings.signing_key,
@@ -825,19 +833,20 @@ class Session:
             self._imu_stopped = False
         self._last_imu_us = sample.time_usec
         t = sample.time_usec * 1e-6
-        idle = self.phases.phase is Phase.IDLE
-        due = idle and t - self._last_align_t >= self.settings.realign_s
+        est = self.estimator
+        due = self.phases.phase is _IDLE and t - self._last_align_t >= self.settings.realign_s
         # align only on a stream at its rate: a pre-request trickle (2 Hz) would be all gaps
-        if (self.estimator is None or due) and self._trusted() and self._imu_at_rate():
+        if (est is None or due) and self._trusted() and self._imu_at_rate():
             out += self._align(t)
-        if self.estimator is not None:
+            est = self.estimator
+        if est is not None:
             self._update_baro_aid(t)
-            reason = self.estimator.on_imu(t, *sample.omega_ib_b, *sample.f_ib_b)
-            if reason is not Reason.ACCEPTED:
+            reason = est.on_imu(t, *sample.omega_ib_b, *sample.f_ib_b)
+            if reason is not _ACCEPTED:
                 self._count(f"imu_{reason.value}")
-            while self._future and self._future[0][0] * 1e-6 <= t + self.estimator.config.max_fix_age:
+            while self._future and self._future[0][0] * 1e-6 <= t + est.config.max_fix_age:
                 out += self._fuse_detection(*self._future.popleft(), now_ns)
-            integrated = reason in (Reason.ACCEPTED, Reason.IMU_GAP)  # the SINS is at t
+            integrated = reason is _ACCEPTED or reason is _IMU_GAP  # the SINS is at t
             if integrated and t >= self._next_output_t and self.estimator is not None:
                 out += self._output_instant(now_ns)
                 rate = self.settings.output_rate_hz
