@@ -7,11 +7,12 @@ in the same order (nothing fused or reordered: no ``fastmath``), so it gives the
 floats bit for bit, and a session recorded where numba runs replays identically where it does not
 (a platform without its wheels, 32-bit ARM): each kernel's tests hold the two equal.
 
-A kernel compiles at its first use (~1 s each); numba's cache, in ``__pycache__`` beside its
-module or in ``NUMBA_CACHE_DIR`` (the systemd unit's cache directory), makes later starts take
-~0.1 s. A Session compiles its kernels when it is built, so the daemon does it before its loop
-starts and the first alignment does not stall the loop. The signatures are explicit, so a
-caller's ints or numpy floats are converted, never compiled for again.
+A kernel compiles at its first use (the two: 1.5 s); numba's cache, in ``__pycache__`` beside
+its module or in ``NUMBA_CACHE_DIR`` (the systemd unit's cache directory), makes later starts
+take 0.3-0.4 s, most of it importing numba. A Session compiles its kernels when it is built
+(``session.compile_kernels``), so the daemon does it before its loop starts and the first
+alignment does not stall the loop. The signatures are explicit, so a caller's ints or numpy
+floats are converted, never compiled for again.
 """
 
 import logging
