@@ -48,7 +48,7 @@ from companion import earth, frames
 from companion.config import number, type_name, vector
 from companion.errors import ConfigError, InputFileError, OutputFileError
 from companion.reasons import Reason
-from companion.strapdown import ImuLimits, NavState, Strapdown, VerticalMode
+from companion.strapdown import COMPILED_FROM_SAMPLES, ImuLimits, NavState, Strapdown, VerticalMode
 
 IMU_COLUMNS = ("t_s", "gx", "gy", "gz", "ax", "ay", "az")
 IMU_HEADER = ",".join(IMU_COLUMNS)
@@ -659,7 +659,8 @@ def run_log(log, start, *, duration=None, vertical=VerticalMode.FREE, max_gap=DE
     k1 = int(np.searchsorted(t_all, t_end, side="right"))
     init, init_from = _initial_state(log, float(t_all[k0]), origin)
     limits = dataclasses.replace(_DEFAULT_LIMITS, max_gap=float(max_gap))
-    sd = Strapdown(init, increments=imu.increments, vertical=vertical, limits=limits)
+    sd = Strapdown(init, increments=imu.increments, vertical=vertical, limits=limits,
+                   compiled=k1 - k0 >= COMPILED_FROM_SAMPLES)
     push = sd.push_increments if imu.increments else sd.push_rates
     # Python floats: per-sample numpy scalars would cost more than the mechanisation
     t_list = t_all[k0:k1].tolist()

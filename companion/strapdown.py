@@ -103,6 +103,10 @@ class Strapdown:
         Apply the coning and sculling terms to increments (switch off only to measure them).
     aiding_time_constant : float
         Time constant (s) of the ``aided`` vertical loop.
+    compiled : bool
+        Step with :func:`mechanise_kernel` (numba's), else with :func:`mechanise` in the
+        interpreter: the same floats, ~6 us a sample slower, without numba's import and cache
+        load (~0.4 s), for a run known to be short (:data:`COMPILED_FROM_SAMPLES`).
 
     The gyro and accelerometer bias estimates ``gyro_bias_b`` and ``accel_bias_b`` (rad/s, m/s^2,
     body axes) are subtracted from every later sample; the filter sets them through
@@ -110,7 +114,7 @@ class Strapdown:
     """
 
     def __init__(self, nav, *, increments=False, vertical=VerticalMode.FREE, limits=ImuLimits(),
-                 coning_sculling=True, aiding_time_constant=5.0):
+                 coning_sculling=True, aiding_time_constant=5.0, compiled=True):
         self.increments = increments
         self.vertical = VerticalMode(vertical)
         self.limits = limits
@@ -121,7 +125,7 @@ class Strapdown:
         self._k2 = 1.0 / aiding_time_constant**2
         self.h_aid = None
         self._vertical_code = _VERTICAL_CODES[self.vertical]
-        self._mechanise = mechanise_kernel()
+        self._mechanise = mechanise_kernel() if compiled else mechanise
         self.t = float(nav.t)
         q = np.asarray(nav.q_nb, dtype=float)
         # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3) in Python floats: numpy scalars would slow
@@ -502,6 +506,11 @@ def mechanise(rates, T, prev, sample, gyro_bias_b, accel_bias_b, nav, vertical_c
     return ((lat1, lon, h1, vn1, ve1, vd1, q0 * s, q1 * s, q2 * s, q3 * s),
             (u0 + T, u1 + fn, u2 + fe, u3 + fd, u4 + c00 * T, u5 + c01 * T, u6 + c02 * T,
              u7 + c10 * T, u8 + c11 * T, u9 + c12 * T, u10 + c20 * T, u11 + c21 * T, u12 + c22 * T))
+
+
+# a run of fewer samples is faster in the interpreter: numba's import and cache load (~0.4 s)
+# repay themselves at ~6 us a sample from ~70 000 samples (6 min at 200 Hz)
+COMPILED_FROM_SAMPLES = 100_000
 
 
 def _mechanise_signature(numba):

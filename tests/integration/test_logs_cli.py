@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from companion import __main__ as companion_main
-from companion import earth, ins
+from companion import earth, ins, strapdown
 from companion.logs import readers
 from tests.scripted import console_script
 from tests.unit.test_readers import (
@@ -316,3 +316,23 @@ def test_real_tlog_analyze_reports_the_slow_imu_and_the_six_flights(tmp_path):
     # six AUTO flights, each armed (../shared/data/real-logs/README.md)
     assert text.count("| AUTO | yes |") == 6
     assert (tmp_path / "modes.png").exists() and not (tmp_path / "drift.png").exists()
+
+
+def test_a_short_log_steps_in_the_interpreter_with_the_same_floats(still, tmp_path, monkeypatch):
+    # below COMPILED_FROM_SAMPLES numba's import and cache load would cost more than they save:
+    # the interpreter runs the same kernel, and NAV.csv comes out the same, byte for byte
+    path, _ = still
+    log = readers.read_log(path)
+    made, out = [], {}
+
+    def strapdown_made(*args, **kwargs):
+        made.append(strapdown.Strapdown(*args, **kwargs))
+        return made[-1]
+
+    monkeypatch.setattr(ins, "Strapdown", strapdown_made)
+    for threshold in (0, 10**9):
+        monkeypatch.setattr(ins, "COMPILED_FROM_SAMPLES", threshold)
+        ins.run_log_file(log, tmp_path / f"nav{threshold}.csv", 1.0)
+        out[threshold] = (tmp_path / f"nav{threshold}.csv").read_bytes()
+    assert [sd._mechanise is strapdown.mechanise for sd in made] == [False, True]
+    assert out[0] == out[10**9] and len(out[0]) > 100_000
