@@ -102,6 +102,11 @@ HIGHRES_ABS_PRESSURE = 0x200  # HIGHRES_IMU.fields_updated bit 9: abs_pressure i
 # looked up at every IMU sample: an enum member's attribute lookup costs ~70 ns
 _ACCEPTED, _IMU_GAP, _IDLE = Reason.ACCEPTED, Reason.IMU_GAP, Phase.IDLE
 IMU_STALE_NS = 500_000_000  # no IMU message for this long (our clock): the output has stopped
+# an output whose state is older than this on our clock when it would go out (the backlog of a
+# stalled loop or link) is not sent: ArduPilot takes a vision message near its arrival (its jitter
+# correction, VISO_DELAY_MS), PX4 drops one behind its fusion horizon; a burst of them after a
+# 0.3 s stall put positions 3 m off at 10 m/s (test_fault_matrix: the stalled link)
+OUTPUT_LATE_US = 100_000
 ARM_ATTITUDE_LIMIT_DEG = 10.0  # ArduPilot's pre-arm check of vision attitude against the AHRS
 IMU_RATE_READY = 0.8  # companion check: the IMU must arrive at >= 80 % of the requested rate
 OUTPUT_MESSAGES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", "ATT_POS_MOCAP",
@@ -279,6 +284,7 @@ class Session:
         self._align_fix = None  # the first unique camera fix of a camera alignment
         self._go_around_sent = False
         self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
+        self._output_late = False  # the last output instant was a backlog's (said once)
         self.events = []  # JSON-ready records of what happened, for the recording
 
     # -- inputs ------------------------------------------------------------------------------
@@ -473,6 +479,15 @@ class Session:
         # correlated part of the fixes' errors: a P3P bias at short range) as a floor
         cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], self.settings.pos_sd_floor_m**2)
         usec = self._local_usec(est.sins.t)
+        if now_ns // 1000 - usec > OUTPUT_LATE_US:
+            # a backlog (the loop or the link stalled): this state is old news to the autopilot
+            if not self._output_late:
+                log.warning("vision output %.0f ms behind its state (a backlog): not sent until it "
+                            "catches up", (now_ns // 1000 - usec) * 1e-3)
+            self._output_late = True
+            self._count("output_late")
+            return out
+        self._output_late = False
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:

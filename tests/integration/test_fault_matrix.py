@@ -644,3 +644,18 @@ def test_garbage_and_malformed_mavlink_are_counted_and_every_real_message_still_
     assert c.get("imu_time_not_increasing", 0) == 0  # and none taken twice
     late = flown.arrivals()[flown.arrivals() > 5.0]
     assert abs((late.size - 1) / (late[-1] - late[0]) - 30.0) < 0.3
+
+
+def test_a_stalled_link_delivers_a_backlog_that_is_not_sent_as_stale_positions():
+    # Given the whole link silent for 0.4 s at 12 s, then its backlog at once (a stalled loop or
+    # router): the output instants of the backlog's states would go out up to 0.4 s old, which
+    # the autopilot takes near their arrival. Those more than OUTPUT_LATE_US old are not sent
+    # (counted, said once in the log), the newest are, and the output goes on after.
+    sess = Session(settings())
+    flown = fly(sess, retimed(events(), lambda t, kind: 12.4 if 12.0 <= t < 12.4 else t))
+    assert_safe(flown)
+    # 12 output instants in the 0.4 s; those of 12.0-12.3 s are > 0.1 s old at 12.4 s
+    assert 8 <= sess.counters["output_late"] <= 10, sess.counters.get("output_late")
+    arrivals = flown.arrivals()
+    assert ((arrivals > 12.4) & (arrivals < 13.0)).sum() >= 15  # 30 Hz on after the backlog
+    assert not flown.said("companion: vision output stopped")

@@ -34,6 +34,7 @@ def fly(session, rng, camera=None, record=None, local_ns=LOCAL_NS, **kw):
     ap, ground = autopilot_packer(), mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     s = session.settings
     sent, truth = [], []
+    reboot_at_s = kw.get("reboot_at_s")
 
     def deliver(outputs, now_ns, t):
         if record is not None:
@@ -41,7 +42,9 @@ def fly(session, rng, camera=None, record=None, local_ns=LOCAL_NS, **kw):
         for data in outputs:
             for out in ground.parse_buffer(data) or []:
                 if out.get_type() == "TIMESYNC" and out.tc1 == 0:  # our request: the autopilot answers
-                    remote_ns = BOOT_US * 1000 + int(t * 1e9) + 100_000
+                    # on its clock, which a reboot starts again from zero (as its IMU's)
+                    rebooted = reboot_at_s is not None and t >= reboot_at_s
+                    remote_ns = (0 if rebooted else BOOT_US * 1000) + int(t * 1e9) + 100_000
                     session.on_bytes(ap.timesync_encode(remote_ns, out.ts1).pack(ap), now_ns + 200_000)
                 elif out.get_type() == "VISION_POSITION_ESTIMATE":
                     sent.append(out)
