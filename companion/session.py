@@ -222,7 +222,7 @@ class _Autopilot:
 
 def compile_kernels():
     """The core's scalar kernels (:mod:`companion.kernels`): (the mechanisation, the output's
-    pose covariance), compiled now if they were not (~1 s each, ~0.1 s from numba's cache).
+    pose covariance), compiled now if they were not (1.5 s, 0.3-0.4 s from numba's cache).
     A Session calls it when it is built; a command that times its work calls it before."""
     return mechanise_kernel(), eskf.pose_covariance_kernel()
 
@@ -470,14 +470,6 @@ class Session:
         if self.settings.output_mode == "camera":
             return out
         est = self.estimator
-        solution = est.sins.solution  # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3)
-        origin = self._output_origin()
-        r_n = earth.ned_point(*solution[:3], origin)
-        rpy = frames.rpy_from_q(solution[6:])
-        # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian;
-        # what the filter cannot know (camera calibration, mount and landmark survey errors, the
-        # correlated part of the fixes' errors: a P3P bias at short range) as a floor
-        cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], self.settings.pos_sd_floor_m**2)
         usec = self._local_usec(est.sins.t)
         if now_ns // 1000 - usec > OUTPUT_LATE_US:
             # a backlog (the loop or the link stalled): this state is old news to the autopilot
@@ -488,6 +480,14 @@ class Session:
             self._count("output_late")
             return out
         self._output_late = False
+        solution = est.sins.solution  # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3)
+        origin = self._output_origin()
+        r_n = earth.ned_point(*solution[:3], origin)
+        rpy = frames.rpy_from_q(solution[6:])
+        # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian;
+        # what the filter cannot know (camera calibration, mount and landmark survey errors, the
+        # correlated part of the fixes' errors: a P3P bias at short range) as a floor
+        cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], self.settings.pos_sd_floor_m**2)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:
