@@ -82,7 +82,6 @@ def _check_records(folder, records):
     import base64
     import binascii
 
-
     events, n = [], None
     for i, record in enumerate(records):
         if "e" in record:
@@ -98,7 +97,9 @@ def _check_records(folder, records):
             problem = "no integer time 'n' or no argument list 'a'"
         else:
             for a in args:
-                if isinstance(a, dict):
+                # a blob is what replay._arg takes for one: a dict of the one key "b64"; any
+                # other dict is JSON data (on_frame_detection's detection record)
+                if isinstance(a, dict) and "b64" in a and len(a) == 1:
                     try:
                         base64.b64decode(a["b64"], validate=True)
                     except (KeyError, TypeError, binascii.Error):
