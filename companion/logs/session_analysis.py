@@ -25,17 +25,16 @@ import numpy as np
 from companion.errors import InputFileError, OutputFileError
 from companion.logs import readers, replay
 from companion.logs.report import GAP_FACTOR, Report
-from companion.logs.report import figure as _figure
 from companion.logs.report import fmt as _fmt
 from companion.logs.report import save as _save
+from companion.logs.session_figures import (NIS_BAND, NIS_WINDOW, SAMPLE_S, fixes_figure,  # noqa: F401
+                                            imu_session_figure, nav_figure, nis_figure, output_figure,
+                                            sigma_figure, timeline_figure)
+from companion.logs.session_report import STAMP_OFF_S, session_markdown
 
 
-SAMPLE_S = 0.1  # the estimator is sampled every this much IMU time
-NIS_BAND = (0.025, 0.975)  # the two-sided 95 % band of one NIS
-NIS_WINDOW = 10  # fixes in the running mean of the NIS
 WRONG_POSITION_PROBABILITY = 1.0 - 1e-9  # a wrong position: d^2 above chi2_3 of this (44.8)
 TRACK_MAX_GAP_S = 0.5  # the autopilot's estimate and truth are not interpolated over longer gaps
-STAMP_OFF_S = 0.02  # a VPE whose usec is further than this from its state's time is stamped off
 TRUTH_FILE = "truth.csv"
 TRUTH_COLUMNS = ("usec", "x_m", "y_m", "z_m")
 
@@ -455,18 +454,18 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         raise OutputFileError(f"{out_dir}: cannot create: {exc.strerror or exc}") from None
     name, nav_t = folder.name, sec(nav[:, 0])
     end_s = float(sec(result.last_ns)) if result.last_ns is not None else 0.0
-    figures = [_save(_timeline_figure(name, events, end_s), out_dir, "timeline.png")]
+    figures = [_save(timeline_figure(name, events, end_s), out_dir, "timeline.png")]
     if len(nav):
         r_td = earth.ned_from_lla(nav[:, 2:5], np.array(settings.touchdown_lla))
-        figures += [_save(_nav_figure(name, nav_t, r_td, nav), out_dir, "nav.png"),
-                    _save(_sigma_figure(name, nav_t, nav), out_dir, "sigma.png")]
+        figures += [_save(nav_figure(name, nav_t, r_td, nav), out_dir, "nav.png"),
+                    _save(sigma_figure(name, nav_t, nav), out_dir, "sigma.png")]
     if fixes:
-        figures += [_save(_nis_figure(name, fixes, nis), out_dir, "nis.png"),
-                    _save(_fixes_figure(name, fixes), out_dir, "fixes.png")]
-    figures.append(_save(_imu_session_figure(name, imu, settings.imu_rate_hz, sampler.timesync, sec),
+        figures += [_save(nis_figure(name, fixes, nis), out_dir, "nis.png"),
+                    _save(fixes_figure(name, fixes), out_dir, "fixes.png")]
+    figures.append(_save(imu_session_figure(name, imu, settings.imu_rate_hz, sampler.timesync, sec),
                          out_dir, "imu.png"))
     if len(sent["t"]):
-        figures.append(_save(_output_figure(name, sent, vs_ap, vs_truth, limit), out_dir, "output.png"))
+        figures.append(_save(output_figure(name, sent, vs_ap, vs_truth, limit), out_dir, "output.png"))
     stamp = np.abs(sent["stamp_error_s"])
     summary = {
         "session": str(folder), "span_s": replay.span_s(result), "calls": result.calls,
@@ -492,7 +491,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         "vs_truth": None if vs_truth is None else {k: v for k, v in vs_truth.items() if k not in ("e", "d2")},
         "wrong_position_d2": limit, "wrong_positions": wrong, "session_log": session_log,
         "status": status}
-    text = _session_markdown(summary, settings, events, figures, nav_t, nav, sent)
+    text = session_markdown(summary, settings, events, figures, nav_t, nav, sent)
     for target, content in ((os.path.join(out_dir, "summary.json"),
                              json.dumps(_plain(summary), indent=1, allow_nan=False)),
                             (os.path.join(out_dir, "report.md"), text)):
@@ -543,387 +542,3 @@ def _plain(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
-
-
-# -- session figures ------------------------------------------------------------------------------
-
-_T_LABEL = "t, s from the recording's start (companion's clock)"
-
-
-def _broken(t, y, gap_s=0.5):
-    """t (n,), y (n, ...) with a NaN row inserted where t jumps by more than gap_s (no line drawn
-    across an alignment's restart or a reset)."""
-    idx = np.flatnonzero(np.diff(t) > gap_s) + 1
-    return np.insert(t, idx, np.nan), np.insert(np.asarray(y, dtype=float), idx, np.nan, axis=0)
-
-
-def _phase_spans(events, end_s):
-    """[(phase, from s, to s)] from the phase events (the Session starts idle)."""
-    spans, phase, since = [], "idle", 0.0
-    for t, e in events:
-        if e.get("event") == "phase":
-            spans.append((phase, since, t))
-            phase, since = e["new"], t
-    spans.append((phase, since, max(end_s, since)))
-    return spans
-
-
-def _timeline_figure(name, events, end_s):
-    fig, (ax_p, ax_o) = _figure(2, f"{name}: phases, alignment, resets, output", fast=True)
-    spans = _phase_spans(events, end_s)
-    names = list(dict.fromkeys(p for p, _, _ in spans))
-    for p, t0, t1 in spans:
-        ax_p.barh(names.index(p), t1 - t0, left=t0, height=0.7, color=f"C{names.index(p)}")
-    ax_p.set_yticks(range(len(names)), names, fontsize=8)
-    for t, e in events:
-        if e.get("event") == "aligned":
-            ax_p.axvline(t, color="g", lw=0.8)
-            ax_p.annotate(f"aligned ({e.get('source')})", (t, len(names) - 0.5), fontsize=7, color="g")
-        elif e.get("event") == "reset":
-            ax_p.axvline(t, color="r", lw=1.2)
-            ax_p.annotate(f"reset: {e.get('why')}", (t, len(names) - 0.8), fontsize=7, color="r")
-    out = [(t, e) for t, e in events if e.get("event") == "output"]
-    ts = [0.0] + [t for t, _ in out] + [end_s]
-    on = [0] + [1 if e.get("state") == "started" else 0 for _, e in out]
-    ax_o.step(ts, on + on[-1:], where="post", color="C0")
-    for t, e in out:
-        if e.get("state") == "stopped":
-            ax_o.annotate(str(e.get("why")), (t, 0.5), fontsize=7, rotation=90, color="C3")
-    ax_o.set_yticks([0, 1], ["off", "on"])
-    ax_o.set_ylim(-0.2, 1.2)
-    ax_o.set_title("vision output (stops annotated with their reason)", fontsize=8)
-    ax_o.set_xlabel(_T_LABEL)
-    return fig
-
-
-def _nav_figure(name, t, r_td, nav):
-    fig, (ax_r, ax_v, ax_a) = _figure(3, f"{name}: the solution, every {SAMPLE_S:g} s of IMU time", fast=True)
-    tt, r = _broken(t, r_td)
-    _, v = _broken(t, nav[:, 5:8])
-    _, a = _broken(t, np.degrees(nav[:, 8:11]))
-    for i, axis in enumerate("NED"):
-        ax_r.plot(tt, r[:, i], label=f"r_{axis}")
-        ax_v.plot(tt, v[:, i], label=f"v_{axis}")
-    for i, axis in enumerate(("roll", "pitch", "yaw")):
-        ax_a.plot(tt, a[:, i], label=axis)
-    for ax, unit in ((ax_r, "position about the touchdown point (NED), m"), (ax_v, "v_eb_n, m/s"),
-                     (ax_a, "attitude (ZYX), deg")):
-        ax.set_ylabel(unit, fontsize=8)
-        ax.legend(loc="upper left", fontsize=7)
-        ax.grid(alpha=0.3)
-    ax_a.set_xlabel(_T_LABEL)
-    return fig
-
-
-def _sigma_figure(name, t, nav):
-    fig, axes = _figure(5, f"{name}: the filter's one-sigma, sqrt(diag P)", fast=True)
-    sd = nav[:, 11:26]
-    groups = ((0, 1.0, "position, m", "NED"), (3, 1.0, "velocity, m/s", "NED"),
-              (6, math.degrees(1.0), "attitude, deg", "NED"),
-              (9, math.degrees(1.0) * 3600, "gyro bias, deg/h", "xyz"),
-              (12, 1.0, "accel bias, m/s^2", "xyz"))
-    for ax, (i0, scale, unit, axes_names) in zip(axes, groups, strict=True):
-        tt, y = _broken(t, sd[:, i0:i0 + 3] * scale)
-        for j, axis in enumerate(axes_names):
-            # the biases' sigma moves by a few per cent: a log axis would be all tick labels
-            (ax.plot if i0 >= 9 else ax.semilogy)(tt, y[:, j], label=axis)
-        ax.set_ylabel(unit, fontsize=8)
-        ax.legend(loc="upper right", fontsize=7)
-        ax.grid(alpha=0.3, which="both")
-    axes[-1].set_xlabel(_T_LABEL)
-    return fig
-
-
-def _nis_figure(name, fixes, summary):
-    fig, (ax, ax_m) = _figure(2, f"{name}: NIS of the fixes (dof {summary['dof']})", fast=True)
-    t = np.array([tt for tt, _ in fixes])
-    nis = summary["values"]
-    accepted = np.array([e.get("reason") == "accepted" for _, e in fixes])
-    ok = np.isfinite(nis)
-    ax.semilogy(t[ok & accepted], nis[ok & accepted], ".", ms=4, label="accepted")
-    ax.semilogy(t[ok & ~accepted], nis[ok & ~accepted], "x", color="C3", ms=5, label="rejected (gated)")
-    lo, hi = summary["band_95"]
-    ax.axhline(lo, color="k", ls="--", lw=0.8, label=f"chi2 95 % band ({lo:.2f}, {hi:.2f})")
-    ax.axhline(hi, color="k", ls="--", lw=0.8)
-    ax.axhline(summary["gate"], color="C3", lw=0.8, label=f"gate {summary['gate']:.1f}")
-    ax.axhline(summary["dof"], color="gray", lw=0.6, label=f"dof {summary['dof']}")
-    ax.set_ylabel("NIS")
-    ax.legend(loc="upper right", fontsize=7)
-    v, tv = nis[ok & accepted], t[ok & accepted]
-    if len(v) >= NIS_WINDOW:
-        from scipy.stats import chi2
-
-        mean = np.convolve(v, np.ones(NIS_WINDOW) / NIS_WINDOW, mode="valid")
-        ax_m.semilogy(tv[NIS_WINDOW - 1:], mean, label=f"mean of the last {NIS_WINDOW} accepted")
-        m = summary["dof"] * NIS_WINDOW
-        for p in NIS_BAND:
-            ax_m.axhline(chi2.ppf(p, m) / NIS_WINDOW, color="k", ls="--", lw=0.8)
-        ax_m.axhline(summary["dof"], color="gray", lw=0.6)
-        ax_m.legend(loc="upper right", fontsize=7)
-    ax_m.set_ylabel(f"running mean NIS\n(95 % band of a mean of {NIS_WINDOW})", fontsize=8)
-    ax_m.set_xlabel(_T_LABEL + "; fixes at their arrival")
-    return fig
-
-
-def _fixes_figure(name, fixes):
-    fig, (ax, ax_c) = _figure(2, f"{name}: fix outcomes by reason", fast=True)
-    reasons = sorted({str(e.get("reason")) for _, e in fixes}, key=lambda r: (r != "accepted", r))
-    for k, reason in enumerate(reasons):
-        t = np.array([tt for tt, e in fixes if str(e.get("reason")) == reason])
-        ax.plot(t, np.full(len(t), k), "|", ms=8, color=f"C{k}")
-        ax_c.step(t, np.arange(1, len(t) + 1), where="post", color=f"C{k}", label=f"{reason} ({len(t)})")
-    ax.set_yticks(range(len(reasons)), reasons, fontsize=8)
-    ax_c.set_ylabel("cumulative count")
-    ax_c.legend(loc="upper left", fontsize=7)
-    ax_c.set_xlabel(_T_LABEL)
-    return fig
-
-
-def _imu_session_figure(name, imu, requested_hz, timesync, sec):
-    fig, (ax_dt, ax_r, ax_o, ax_rtt) = _figure(4, f"{name}: IMU and clock", fast=True)
-    imu_t, imu_dt = imu["t"], imu["dt"]
-    gap_s = GAP_FACTOR * imu.get("median_interval_s", math.nan)
-    if len(imu_dt):
-        ax_dt.semilogy(imu_t[1:], np.where(imu_dt > 0, imu_dt, np.nan) * 1e3, ".", ms=2,
-                       label="between samples, autopilot's clock")
-        ax_dt.semilogy(imu_t[1:], np.maximum(np.diff(imu_t), 1e-6) * 1e3, ".", ms=1, alpha=0.4,
-                       label="between arrivals, our clock")
-        ax_dt.axhline(gap_s * 1e3, color="r", lw=0.8, label=f"gap: > {GAP_FACTOR:g} x median")
-        ax_dt.legend(loc="upper right", fontsize=7)
-    ax_dt.set_ylabel("IMU interval, ms", fontsize=8)
-    ax_r.plot(imu["rate_t"], imu["rate"], ".-", ms=3, label="measured by the Session (each second)")
-    ax_r.axhline(requested_hz, color="gray", lw=0.8, label=f"requested {requested_hz:g} Hz")
-    ax_r.set_ylabel("IMU rate, Hz", fontsize=8)
-    ax_r.legend(loc="lower right", fontsize=7)
-    rows = [r for r in timesync if r[1]]
-    if rows:
-        t = sec([r[0] for r in rows])
-        off = np.array([r[2] for r in rows], dtype=float)
-        ax_o.step(t, (off - off[0]) * 1e-3, where="post")
-        ax_o.set_title(f"TIMESYNC offset (remote - local) minus {off[0] * 1e-9:.6f} s", fontsize=8)
-    ax_o.set_ylabel("offset change, us", fontsize=8)
-    rtt = [(r[0], r[3]) for r in timesync if r[3] is not None]
-    if rtt:
-        ax_rtt.plot(sec([r[0] for r in rtt]), np.array([r[1] for r in rtt]) * 1e-6, ".", ms=3)
-    ax_rtt.set_ylabel("TIMESYNC round trip, ms", fontsize=8)
-    ax_rtt.set_xlabel(_T_LABEL)
-    return fig
-
-
-def _output_figure(name, sent, vs_ap, vs_truth, limit):
-    rows = 4 if vs_truth is not None else 3
-    fig, axes = _figure(rows, f"{name}: what was sent (VISION_POSITION_ESTIMATE) against the "
-                              "autopilot's estimate" + (" and truth" if vs_truth else ""), fast=True)
-    t = sent["t"]
-    sd = np.sqrt(np.diagonal(sent["P"], axis1=1, axis2=2))
-    for i, axis in enumerate("NED"):
-        ax = axes[i]
-        if vs_ap is not None and "d" in vs_ap:
-            ax.plot(*_broken(t, vs_ap["d"][:, i]), lw=0.8, label="ours - autopilot's")
-        if vs_truth is not None:
-            ax.plot(*_broken(t, vs_truth["e"][:, i]), lw=0.8, label="ours - truth")
-        tt, s = _broken(t, 3 * sd[:, i])
-        ax.fill_between(tt, -s, s, color="gray", alpha=0.25, label="+-3 sigma sent")
-        ax.set_ylabel(f"{axis}, m")
-        ax.legend(loc="upper right", fontsize=7)
-        ax.grid(alpha=0.3)
-    if vs_truth is not None:
-        ax = axes[3]
-        ax.semilogy(t, vs_truth["d2"], ".", ms=3)
-        ax.axhline(limit, color="r", lw=0.8, label=f"wrong position: d^2 > {limit:.1f}")
-        ax.set_ylabel("Mahalanobis d^2 vs truth", fontsize=8)
-        ax.legend(loc="upper right", fontsize=7)
-    axes[-1].set_xlabel(_T_LABEL + "; at the send")
-    return fig
-
-
-def _event_rows(events):
-    """The timeline's rows [(t s, IMU t s or None, text)]: every event but the fixes, a run of
-    re-alignments from one source as one row."""
-    rows = []
-    for t, e in events:
-        kind, imu_t = e.get("event"), e.get("imu_t_s")
-        if kind == "fix":
-            continue
-        if kind == "aligned":
-            text = f"aligned from {e.get('source')}"
-            if rows and rows[-1][2].startswith(text):
-                count = int(rows[-1][3]) + 1
-                rows[-1] = (rows[-1][0], rows[-1][1], f"{text} (x{count}, the last at {t:.3f} s)", count)
-                continue
-            rows.append((t, imu_t, text, 1))
-            continue
-        if kind == "phase":
-            text = f"phase {e.get('old')} -> {e.get('new')}: {e.get('why')}"
-        elif kind == "reset":
-            text = f"**filter reset**: {e.get('why')} (reset counter {e.get('reset_counter')})"
-        elif kind == "output":
-            text = f"output {e.get('state')}" + (f": {e.get('why')}" if e.get("state") == "stopped" else "")
-            if e.get("height_m") is not None:
-                text += f" at {e['height_m']:.1f} m above the touchdown point"
-        else:
-            text = f"{kind}: {e}"
-        rows.append((t, imu_t, text, 1))
-    return rows
-
-
-def _session_markdown(s, settings, events, figures, nav_t, nav, sent):
-    names = {os.path.basename(f) for f in figures}
-
-    def fig(name, title):
-        return [f"![{title}]({name})", ""] if name in names else []
-
-    st = s["status"]
-    span = s["span_s"]
-    out = [f"# Session {os.path.basename(s['session'])}", "",
-           f"- folder: `{s['session']}`",
-           f"- {span:.1f} s on companion's clock, {s['calls']} calls ("
-           + ", ".join(f"{k} {v}" for k, v in sorted(s["calls_by_kind"].items())) + ")",
-           f"- replayed through today's core in {s['replay_wall_s']:.2f} s "
-           f"({span / max(s['replay_wall_s'], 1e-9):.0f}x real time); the events it made ({s['events']}) are "
-           + ("identical to the recorded ones" if s["events_identical"] else
-              "**not** those recorded (the code changed since the recording?): the figures of the "
-              "solution are today's code on the recorded inputs; the events are the recorded ones. "
-              f"First difference: {s['events_first_difference']}")]
-    out.append(f"- tlog: {s['tlog']['parts']} parts, {s['tlog']['messages']} messages"
-               + ("" if s["tlog"]["parts"] else " (**no tlog**: nothing on what was sent or received)"))
-    if s["handler_errors"]:
-        out.append(f"- **{s['handler_errors']} replayed calls raised** (see the log)")
-    if s["truncated"] is not None:
-        tr = s["truncated"]
-        out.append(f"- **truncated**: {tr['problem']} at byte {tr['offset']} of {tr['size']}: analysed up "
-                   "to the last whole record")
-    f = settings.filter
-    nis = s["nis"]
-    out += ["", "## Configuration", "",
-            "| output frame | mode | messages | rate | measurements (NIS dof) | gate | min fixes | "
-            "coast limit | sigma limit |", "|---|---|---|---:|---|---:|---:|---:|---:|",
-            f"| {settings.output_frame} | {settings.output_mode} | {', '.join(settings.messages)} | "
-            f"{settings.output_rate_hz:g} Hz | {f.fix_form.value} ({nis['dof']}) | "
-            f"{nis['gate']:.2f} (P = {f.gate_probability:g}) | {settings.min_fixes} | "
-            f"{settings.coast_limit_s:g} s | {settings.pos_sd_limit_m:g} m |", "",
-            "## Timeline", "", "t: seconds from the recording's start on companion's clock; IMU t: the "
-            "autopilot's IMU clock, s (empty before alignment).", "",
-            "| t, s | IMU t, s | what |", "|---:|---:|---|"]
-    out += [f"| {t:.3f} | {_fmt(it, 3)} | {text} |" for t, it, text, _ in _event_rows(events)]
-    last = next((e for _, e in reversed(events) if e.get("event") == "output"), None)
-    output = ("never started" if last is None else "on" if last.get("state") == "started"
-              else f"stopped ({last.get('why')})")
-    out += ["", f"At the end: phase **{st.get('phase')}**, output {output}, {st.get('resets', 0)} resets.",
-            ""] + fig("timeline.png", "timeline")
-    out += ["## Navigation", ""]
-    if len(nav):
-        last = nav[-1]
-        sd = last[11:26]
-        out += [f"{len(nav)} samples of the estimator from t = {nav_t[0]:.3f} to {nav_t[-1]:.3f} s. At the "
-                f"last (IMU t = {last[1]:.3f} s) its one-sigma: position {_fmt(sd[0])} / {_fmt(sd[1])} / "
-                f"{_fmt(sd[2])} m (N/E/D), velocity {_fmt(sd[3], 3)} / {_fmt(sd[4], 3)} / "
-                f"{_fmt(sd[5], 3)} m/s, "
-                f"attitude {_fmt(math.degrees(sd[6]), 3)} / {_fmt(math.degrees(sd[7]), 3)} / "
-                f"{_fmt(math.degrees(sd[8]), 3)} deg, gyro bias {_fmt(max(sd[9:12]) * 206264.8)} deg/h, "
-                f"accel bias {_fmt(max(sd[12:15]), 4)} m/s^2 (largest axis).", ""]
-        out += fig("nav.png", "solution") + fig("sigma.png", "sigma")
-    else:
-        out += ["The SINS never started (no alignment): nothing to sample.", ""]
-    counters = st.get("fixes", {})
-    out += ["## Fixes and NIS", "", "| outcome | fix events | Session counter `fix_<outcome>` |",
-            "|---|---:|---:|"]
-    for reason in sorted(set(s["fixes"]) | set(counters), key=lambda r: (r != "accepted", r)):
-        out.append(f"| {reason} | {s['fixes'].get(reason, 0)} | {counters.get(reason, 0)} |")
-    out += ["", "(`no_sins`, `held_for_imu` and `dropped_future_full` are counted, not fix events: a "
-            "held fix is fused, and counted by its outcome, once the IMU time reaches it.)", ""]
-    if nis.get("count"):
-        lo, hi = nis["band_95"]
-        mean = "" if "mean_accepted" not in nis else (
-            f"; mean of the {nis['accepted']} accepted {nis['mean_accepted']:.2f} (95 % band of such a "
-            f"mean: {nis['mean_band_95'][0]:.2f} to {nis['mean_band_95'][1]:.2f})")
-        out += [f"NIS of {nis['count']} fixes (those that reached the filter): median "
-                f"**{nis['median']:.2f}** (chi2_{nis['dof']} median {nis['chi2_median']:.2f}){mean}; "
-                f"{100 * nis['inside_band']:.1f} % inside the 95 % band of one NIS, {lo:.2f} to {hi:.2f}; "
-                f"{nis['above_gate']} above the gate {nis['gate']:.2f}. Below the band: the fixes are "
-                "better than their covariance says (R too large); above: worse, or the filter is "
-                "over-confident.", ""]
-    else:
-        out += ["No fix reached the filter: no NIS.", ""]
-    out += fig("nis.png", "NIS") + fig("fixes.png", "fixes")
-    imu, ts = s["imu"], s["timesync"]
-    out += ["## IMU and clock", "", f"{imu['message']}: {imu['samples']} samples in the tlog"]
-    if "rate_hz" in imu:
-        out[-1] += (f", median interval {imu['median_interval_s'] * 1e3:.3f} ms ({imu['rate_hz']:.1f} Hz) on "
-                    f"the autopilot's clock; {len(imu['gaps'])} intervals longer than {GAP_FACTOR:g} "
-                    "medians; "
-                    f"{imu['backwards']} with time not increasing; the longest wait between arrivals "
-                    f"{imu['max_arrival_gap_s'] * 1e3:.1f} ms.")
-        if imu["gaps"]:
-            out += ["", "| at t, s | gap, s |", "|---:|---:|"]
-            out += [f"| {t:.3f} | {g:.3f} |" for t, g in imu["gaps"][:10]]
-            if len(imu["gaps"]) > 10:
-                out.append(f"| ... | {len(imu['gaps']) - 10} more |")
-    lo_hz, hi_hz = imu["session_rate_hz"]
-    out += ["", f"Rate measured by the Session each second: {_fmt(lo_hz, 1)} to {_fmt(hi_hz, 1)} Hz "
-            f"(requested {settings.imu_rate_hz:g}). Counters: "
-            + (", ".join(f"`{k}` {v}" for k, v in sorted(imu["counters"].items())) or "none") + ".",
-            "", "TIMESYNC: " + (f"converged at t = {ts['converged_at_s']:.3f} s; offset (autopilot minus "
-            f"companion) {ts['offset_ns'] * 1e-9:.6f} s at the end, moving over "
-            f"{ts['offset_span_us']:.0f} us "
-            f"after convergence; round trip median {ts['rtt_median_ms']:.2f} ms, max "
-            f"{ts['rtt_max_ms']:.2f} ms; {ts.get('resets', 0)} restarts, {ts.get('refused_rtt', 0)} replies "
-            "refused (round trip too long)." if "converged_at_s" in ts else "never converged (the "
-            "outputs are stamped with their arrival time)."), ""] + fig("imu.png", "IMU and clock")
-    vpe = s["vpe"]
-    out += ["## What was sent", "", "Navigation outputs in the tlog: "
-            + (", ".join(f"{k} {v}" for k, v in sorted(s["outputs_sent"].items())) or "none") + "."]
-    if vpe["count"]:
-        age = vpe["state_age_s"]
-        out[-1] += (f" {vpe['count']} VISION_POSITION_ESTIMATE from t = {sent['t'][0]:.3f} to "
-                    f"{sent['t'][-1]:.3f} s; the state's age at the send (send time minus `usec`): median "
-                    f"{age[0] * 1e3:.2f} ms, max {age[2] * 1e3:.2f} ms.")
-        stamp = vpe["stamp_error_s"]
-        if stamp[0] is not None:
-            out[-1] += (f" `usec` against the state's own time (its IMU time through the TIMESYNC offset): "
-                        f"median {stamp[0] * 1e3:.2f} ms, max {stamp[2] * 1e3:.1f} ms; "
-                        f"**{vpe['stamp_off']}** stamped more than {STAMP_OFF_S * 1e3:.0f} ms off. "
-                        f"{vpe['before_timesync']} were sent before TIMESYNC converged, stamped with "
-                        "their arrival time: late by the link's delay, and by any stall.")
-        out += [""]
-        for title, key in (("the autopilot's estimate", "vs_autopilot"), ("truth", "vs_truth")):
-            v = s[key]
-            if v is None or "why_not" in v:
-                continue
-            h, z = v["horizontal_m"], v["vertical_m"]
-            what = v["source"] if key == "vs_autopilot" else f"`{v['file']}`"
-            out += [f"Against {title} ({what}): {v['compared']} compared; horizontal median {_fmt(h[0])} m, "
-                    f"95 % {_fmt(h[1])} m, max {_fmt(h[2])} m; vertical median {_fmt(z[0])} m, 95 % "
-                    f"{_fmt(z[1])} m, max {_fmt(z[2])} m.", ""]
-        if s["vs_autopilot"] is None or "why_not" in s["vs_autopilot"]:
-            why = (s["vs_autopilot"] or {}).get("why_not", "nothing to compare")
-            out += [f"Not compared with the autopilot's estimate: {why}.", ""]
-        out += fig("output.png", "output")
-    else:
-        out += ["", "No VISION_POSITION_ESTIMATE was sent.", ""]
-    out += ["## Wrong positions", ""]
-    limit = s["wrong_position_d2"]
-    if s["vs_truth"] is None:
-        out += ["Not computable: no `truth.csv` (columns `usec,x_m,y_m,z_m`) in the session folder or "
-                "its parent" + ("." if vpe["count"] else ", and nothing was sent."), ""]
-    elif not s["wrong_positions"]:
-        out += [f"**None** among {s['vs_truth']['compared']} positions compared with truth (a wrong "
-                f"position: Mahalanobis d^2 of its error under the sent 3 x 3 covariance above "
-                f"chi2_3(1 - 1e-9) = {limit:.1f}); the largest d^2 {_fmt(s['vs_truth']['d2_max'])}.", ""]
-    else:
-        out += [f"**{len(s['wrong_positions'])} wrong positions** among {s['vs_truth']['compared']} "
-                f"(d^2 above {limit:.1f}):", "", "| sent at t, s | usec | d^2 | error N, E, D, m |",
-                "|---:|---:|---:|---|"]
-        out += [f"| {t:.3f} | {usec} | {_fmt(d2, 1)} | {', '.join(f'{x:.2f}' for x in e)} |"
-                for t, usec, d2, e in s["wrong_positions"][:20]]
-        out.append("")
-    if s["session_log"]:
-        out += ["## The Session's log (warnings, as the live run logged them)", "", "```text"]
-        more = len(s["session_log"]) - 30
-        out += s["session_log"][:30] + ([f"... {more} more"] if more > 0 else [])
-        out += ["```", ""]
-    out += ["## Not in the recording", "", "The innovation vector of each fix: the events hold its NIS "
-            "only.", ""]
-    return "\n".join(out)
-
-
