@@ -243,6 +243,20 @@ def pressure_altitude_m(pressure_hpa):
     return 44330.77 * (1.0 - (pressure_hpa / 1013.25) ** 0.190263)
 
 
+# HEARTBEAT types that are never an autopilot, whatever their autopilot field says: ground
+# stations, companion computers and the peripherals that send heartbeats of their own
+NOT_A_VEHICLE = frozenset(getattr(mavlink, f"MAV_TYPE_{name}") for name in (
+    "GCS", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION", "FLARM", "SERVO",
+    "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH") if hasattr(mavlink, f"MAV_TYPE_{name}"))
+
+
+def is_autopilot_heartbeat(msg):
+    """Whether a HEARTBEAT says its sender is an autopilot (MAV_AUTOPILOT not INVALID, MAV_TYPE
+    a vehicle, not a GCS or a peripheral). The Session takes the first such sender (its system
+    and component) as *the* autopilot for good; see docs/security.md, "Whom we believe"."""
+    return msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.type not in NOT_A_VEHICLE
+
+
 def termios_speed(baud):
     """The termios speed constant of a baud rate (int), or None if the platform has none."""
     import termios
@@ -444,6 +458,7 @@ class Codec:
             signing.sign_outgoing = True
             signing.timestamp = max(int(signing_timestamp), signing_timestamp_from_unix(clock()))
         self._statustext_id = 0
+        self.highres_sender = None  # (system, component) highres_imu's fast path is for; None: any
         self.bad_data = 0
         self.received = 0
         self.unknown_dropped = 0
@@ -499,11 +514,12 @@ class Codec:
         """The message that comes 200 times a second, without a message object: (ImuSample or
         the Reason it is none, fields_updated, abs_pressure hPa, time_usec) if data is exactly one
         HIGHRES_IMU frame that :meth:`feed` would decode and accept (whole, unsigned, no key, CRC
-        good, nothing pending), counted as received; None otherwise, and data is untouched: feed
-        it."""
+        good, nothing pending) and, when :attr:`highres_sender` (system, component) is set, sent
+        by it; counted as received. None otherwise, and data is untouched: feed it."""
         parser = self._parser
         if (self._key is not None or len(data) < _V2_HEADER + 2 or data[7] != _HIGHRES_IMU_ID
-                or data[8] or data[9] or parser.buf_index != len(parser.buf)):
+                or data[8] or data[9] or parser.buf_index != len(parser.buf)
+                or (self.highres_sender is not None and (data[5], data[6]) != self.highres_sender)):
             return None
         frame = _whole_frame(bytes(data))
         if frame is None:

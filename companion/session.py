@@ -252,6 +252,9 @@ class Session:
         self.estimator = None
         self.reset_counter = reset_counter
         self.counters = {}
+        self._autopilot_ids = None  # (system, component) of the first autopilot HEARTBEAT, for good
+        self._other_senders = set()  # senders not the autopilot already logged (bounded)
+        self._other_autopilots = set()  # second autopilots already said (bounded)
         self._camera_height = settings.filter.fix_form is FixForm.XYZ_ATT  # the fixes measure height
         self._C_we = earth.C_en(*settings.touchdown_lla[:2]).T  # ECEF -> touchdown NED axes
         self._codec_problems = None  # the codec's problem counters last copied into counters
@@ -301,7 +304,8 @@ class Session:
     def on_bytes(self, data, now_ns):
         """Bytes from the autopilot's link; returns the bytes to send back (a list)."""
         self._now_ns = now_ns
-        imu = self.codec.highres_imu(data)
+        # the fast path only for the autopilot's frames: the rest goes through on_message's rule
+        imu = None if self._autopilot_ids is None else self.codec.highres_imu(data)
         if imu is not None:  # the 200 Hz stream: the same steps as on_message, without its object
             self._received("HIGHRES_IMU", "rx_highres_imu")
             out = self._highres(*imu, now_ns)
@@ -322,14 +326,38 @@ class Session:
     def _unix_s(self):
         return (self._now_ns + self._unix_offset_ns) * 1e-9
 
+    # The one sender rule (docs/security.md, "Whom we believe"): only the autopilot - the system
+    # and component of the first HEARTBEAT that says it is one (mavlink_io.is_autopilot_heartbeat),
+    # kept for good (its reboot is the same autopilot) - feeds the Session. Anyone's HEARTBEAT is
+    # looked at (to find the autopilot, to report a second one); anyone's TIMESYNC (a request is
+    # answered, a reply is checked for its sender by _on_timesync). Everything else from anyone
+    # else, and everything before the autopilot's first HEARTBEAT, is counted and ignored.
+    _ANY_SENDER = frozenset({"HEARTBEAT", "TIMESYNC"})
+    _SENDERS_SAID = 16  # senders not the autopilot that are logged (once each); the rest only counted
+
     def on_message(self, msg, now_ns):
         kind = msg.get_type()
+        if kind not in self._ANY_SENDER and (msg.get_srcSystem(), msg.get_srcComponent()) != self._autopilot_ids:
+            return self._not_autopilot(msg)
         route = self._routes.get(kind)
         if route is None:  # the first of its kind: its counter and handler, looked up once
             route = self._routes[kind] = (f"rx_{kind.lower()}", getattr(self, f"_on_{kind.lower()}", None))
         counter, handler = route
         self._received(kind, counter)
         return handler(msg, now_ns) if handler is not None else []
+
+    def _not_autopilot(self, msg):
+        """A message the sender rule refuses: counted (one counter each way), its sender said once."""
+        if self._autopilot_ids is None:
+            self._count("ignored_before_autopilot")
+            return []
+        self._count("ignored_not_autopilot")
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src not in self._other_senders and len(self._other_senders) < self._SENDERS_SAID:
+            self._other_senders.add(src)
+            log.warning("messages of system %d component %d ignored: not the autopilot (%d/%d)", *src,
+                        *self._autopilot_ids)
+        return []
 
     def _received(self, kind, counter):
         self.counters[counter] = self.counters.get(counter, 0) + 1
@@ -719,11 +747,17 @@ class Session:
     # -- message handlers ---------------------------------------------------------------------
 
     def _on_heartbeat(self, msg, now_ns):
-        if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type == MAV_TYPE_GCS:
-            return []
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        is_autopilot = mavlink_io.is_autopilot_heartbeat(msg)
+        first = self._autopilot_ids is None and is_autopilot
+        if src != self._autopilot_ids and not first:
+            return self._other_heartbeat(src, is_autopilot)
+        if not is_autopilot:
+            return []  # the autopilot's own, saying it is none (a bad frame that passed the CRC)
         ap = self.ap
-        first = ap.system_id is None
-        ap.system_id, ap.component_id = msg.get_srcSystem(), msg.get_srcComponent()
+        if first:
+            self._autopilot_ids = self.codec.highres_sender = src
+        ap.system_id, ap.component_id = src
         ap.autopilot, ap.vehicle_type, ap.custom_mode = msg.autopilot, msg.type, msg.custom_mode
         ap.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         out = []
@@ -734,6 +768,20 @@ class Session:
                                     f"on system {ap.system_id}")
             out += self._stream_requests()
         return out + self._update_phase()
+
+    def _other_heartbeat(self, src, is_autopilot):
+        """A HEARTBEAT from another sender: a ground station or a peripheral is counted; a second
+        autopilot is also said (once each, bounded): it is not followed."""
+        if not is_autopilot or self._autopilot_ids is None:
+            self._count("ignored_not_autopilot" if self._autopilot_ids else "ignored_before_autopilot")
+            return []
+        self._count("second_autopilot_heartbeat")
+        if src in self._other_autopilots or len(self._other_autopilots) >= self._SENDERS_SAID:
+            return []
+        self._other_autopilots.add(src)
+        log.warning("a second autopilot on system %d component %d: ignored (the autopilot is %d/%d)",
+                    *src, *self._autopilot_ids)
+        return self.statustext(f"companion: second autopilot {src[0]}/{src[1]} ignored")
 
     def _on_command_ack(self, msg, now_ns):
         # only the commands we send get a counter each: a flood of others is one counter, not

@@ -659,3 +659,128 @@ def test_a_stalled_link_delivers_a_backlog_that_is_not_sent_as_stale_positions()
     arrivals = flown.arrivals()
     assert ((arrivals > 12.4) & (arrivals < 13.0)).sum() >= 15  # 30 Hz on after the backlog
     assert not flown.said("companion: vision output stopped")
+
+
+# -- issue 14: who may feed the navigation (docs/security.md, "Whom we believe") ---------------
+
+
+@functools.cache
+def clean_flight():
+    return fly(Session(settings()), events())
+
+
+def foreign_messages(evs, packer, *, every_s=0.1, t0=2.0, imu_hz=50):
+    """evs with a foreign sender's messages (packer's system and component) from t0: a far
+    GPS_GLOBAL_ORIGIN, EXTENDED_SYS_STATE ON_GROUND, a trusted GNSS solution 2 km off, an
+    attitude upside down, SCALED_PRESSURE at sea level, MISSION_CURRENT, COMMAND_ACK, every
+    every_s; HIGHRES_IMU on its own clock at imu_hz. Returns (events, messages injected)."""
+    out, n, next_slow, next_imu = [], 0, t0, t0
+    lat, lon = int(56.0e7), int(38.0e7)
+    for t, kind, payload in evs:
+        while next_slow <= t:
+            tms = int(next_slow * 1000) + 777_000
+            for msg in (packer.gps_global_origin_encode(lat, lon, 0),
+                        packer.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_ON_GROUND),
+                        packer.gps_raw_int_encode(tms * 1000, 3, lat, lon, 100_000, 100, 100, 1000, 0, 12),
+                        packer.global_position_int_encode(tms, lat, lon, 100_000, 0, 1000, 0, 0, 0),
+                        packer.attitude_quaternion_encode(tms, 0.0, 1.0, 0.0, 0.0, 0, 0, 0),
+                        packer.scaled_pressure_encode(tms, 1013.25, 0.0, 2000),
+                        packer.ekf_status_report_encode(0x1FF, 0, 0, 0, 0, 0),
+                        packer.mission_current_encode(7),
+                        packer.command_ack_encode(511, 0)):
+                out.append((next_slow, "bytes", msg.pack(packer)))
+                n += 1
+            next_slow += every_s
+        while next_imu <= t:
+            msg = packer.highres_imu_encode(int(next_imu * 1e6) + 123_456_789, 0, 0, -9.8, 0.3, 0, 0,
+                                            0, 0, 0, 1000, 0, 0, 20, 0x3F)
+            out.append((next_imu, "bytes", msg.pack(packer)))
+            n += 1
+            next_imu += 1.0 / imu_hz
+        out.append((t, kind, payload))
+    return out, n
+
+
+@pytest.mark.parametrize("sender", [(42, 1), (1, 154)], ids=["other_system", "other_component"])
+def test_a_foreign_senders_messages_are_counted_and_ignored(sender):
+    # Given a foreign sender (system 42; or a gimbal, component 154 of the autopilot's system)
+    # sending, unsigned, an EKF origin 100 km off, ON_GROUND, a trusted GNSS 100 km off and an
+    # IMU on its own clock (issue 14 item 1: the VPE moved 1100 m, the output stopped as landed,
+    # 392 filter resets); Then none of it reaches the navigation: the same output as without it,
+    # nothing wrong or stale, every message counted as ignored, the sender said once in the log
+    packer = mavlink.MAVLink(None, srcSystem=sender[0], srcComponent=sender[1])
+    evs, injected = foreign_messages(events(), packer)
+    flown = fly(Session(settings()), evs)
+    assert_safe(flown)
+    c = flown.session.counters
+    assert c["ignored_not_autopilot"] == injected
+    assert not c.get("resets") and flown.session.phases.phase.value == "fusing"
+    assert flown.session.ap.origin == clean_flight().session.ap.origin
+    clean = clean_flight()
+    assert len(flown.vpe) == len(clean.vpe)
+    assert [m.x for _, m in flown.vpe] == [m.x for _, m in clean.vpe]  # not moved by a metre, nor a bit
+    assert c["rx_highres_imu"] == clean.session.counters["rx_highres_imu"]
+
+
+def test_a_second_autopilot_is_reported_not_followed():
+    # Given the autopilot (1/1), then from 3 s another autopilot's HEARTBEAT (system 42, an
+    # ArduCopter) and a GCS's (issue 14 item 2: the latest HEARTBEAT redirected our stream
+    # requests to 42); Then the autopilot stays 1/1, our requests go to system 1, the second
+    # autopilot is said once (STATUSTEXT and log) and counted at every HEARTBEAT
+    other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    evs = []
+    for t, kind, payload in events():
+        evs.append((t, kind, payload))
+        if kind == "mavlink" and payload.get_type() == "HEARTBEAT" and t >= 3.0:
+            evs.append((t, "bytes", other.heartbeat_encode(2, 3, 0x80 | 1, 4, 4).pack(other)))
+            evs.append((t, "bytes", gcs.heartbeat_encode(6, 8, 0, 0, 4).pack(gcs)))
+    sess = Session(settings())
+    flown = fly(sess, evs)
+    assert_safe(flown)
+    beats = sum(1 for t, kind, p in events() if kind == "mavlink" and p.get_type() == "HEARTBEAT" and t >= 3.0)
+    assert sess.ap.system_id == 1 and sess.ap.component_id == 1 and sess.ap.vehicle_type == 1
+    assert sess.counters["second_autopilot_heartbeat"] == beats
+    assert sess.counters["ignored_not_autopilot"] == beats  # the GCS's
+    assert flown.said("companion: second autopilot 42/1 ignored") == [3.0]
+    ground = mavlink.MAVLink(None)
+    sess.ap.mission_seq, sess.ap.mission_command = 3, None  # so that a MISSION_REQUEST_INT goes too
+    sess._seen.clear()  # every stream asked for again
+    targets = {m.target_system for data in sess.tick_second(LOCAL_NS + 30 * 10**9)
+               for m in ground.parse_buffer(data) or [] if hasattr(m, "target_system")}
+    assert targets == {1}
+
+
+def test_only_a_heartbeat_of_an_autopilot_makes_the_autopilot_and_nothing_counts_before_it():
+    # Given, before the autopilot's first HEARTBEAT, a GCS's and a companion's HEARTBEAT and a
+    # foreign IMU stream; Then neither is the autopilot, nothing before the autopilot's first
+    # HEARTBEAT is used (counted), and after it the flight is as without them
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    mavros = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    early = [(0.0, "bytes", gcs.heartbeat_encode(6, 8, 0, 0, 4).pack(gcs)),
+             (0.0, "bytes", mavros.heartbeat_encode(18, 0, 0, 0, 4).pack(mavros)),
+             (0.0, "bytes", gcs.gps_global_origin_encode(0, 0, 0).pack(gcs))]
+    sess = Session(settings())
+    flown = fly(sess, early + events())
+    assert_safe(flown)
+    assert (sess.ap.system_id, sess.ap.component_id) == (1, 1)
+    assert sess.counters["ignored_before_autopilot"] == 3
+    assert len(flown.vpe) == len(clean_flight().vpe)
+
+
+def test_a_reboot_of_the_autopilot_is_the_same_autopilot():
+    # Given the autopilot rebooting (its clock back to 0 at 10 s) while a second autopilot
+    # (system 42) sends HEARTBEATs all along; Then after the reboot the autopilot is still 1/1
+    # (its reboot is not a new autopilot, and the reset does not make 42 one)
+    other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+    evs = []
+    for t, kind, payload in events(reboot_at_s=10.0):
+        evs.append((t, kind, payload))
+        if kind == "mavlink" and payload.get_type() == "HEARTBEAT":
+            evs.append((t, "bytes", other.heartbeat_encode(1, 3, 0x80 | 1, 10, 4).pack(other)))
+    sess = Session(settings())
+    flown = fly(sess, evs)
+    assert not flown.wrong() and sess.counters["resets"] == 1
+    assert (sess.ap.system_id, sess.ap.component_id) == (1, 1)
+    assert sess.counters["second_autopilot_heartbeat"] == sum(p[:2] == b"\xfd\x09" for _, kind, p in evs
+                                                              if kind == "bytes")
