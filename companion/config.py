@@ -465,7 +465,7 @@ _SERVICE_SECTIONS = {
     "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
     "output": ("rate_hz", "mode", "messages", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m",
                "min_fixes", "max_rejected_streak", "coast_limit_s", "decision_height_m", "go_around",
-               "set_origin"),
+               "set_origin", "local_frame"),
     "service": ("state_dir", "log_interval_s", "status_socket"),
     "recording": ("dir", "max_part_mb", "max_total_mb", "frames_every"),
 }
@@ -644,6 +644,8 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
         imu_rate_hz=_positive(mav, "imu_rate_hz", path, 200.0, "mavlink"),
         output_rate_hz=_positive(out, "rate_hz", path, 30.0, "output"),
         output_frame=_choice(out, "frame", path, "ekf_origin", "output", ("ekf_origin", "touchdown")),
+        local_frame=_choice(out, "local_frame", path, "auto", "output",
+                            ("auto", "px4", "ardupilot", "tangent")),
         detection_sigma_px=_positive(cam, "detection_sigma_px", path, 0.5, "camera"),
         pos_sd_limit_m=_positive(out, "pos_sd_limit_m", path, 10.0, "output"),
         pos_sd_floor_m=_non_negative(out, "pos_sd_floor_m", path, 0.2, "output"),

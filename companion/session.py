@@ -68,7 +68,7 @@ import operator
 
 import numpy as np
 
-from companion import earth, eskf, frames, mavlink_io
+from companion import earth, eskf, frames, local_frame, mavlink_io
 from companion.estimator import Estimator
 from companion.phases import AUTOPILOT_PX4, AutopilotState, Phase, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
@@ -160,6 +160,8 @@ class ServiceSettings:
     touchdown_lla: (lat, lon rad, ellipsoidal h m) of the landmark frame's origin; camera, mount,
     landmark_map: photogrammetry objects; filter: FilterConfig; imu_message: "auto",
     "HIGHRES_IMU" or "RAW_IMU"; imu_rate_hz, output_rate_hz; output_frame: "ekf_origin" or "touchdown";
+    local_frame: the ekf_origin frame's arithmetic, "auto" (the autopilot's own, from its HEARTBEAT),
+    "px4", "ardupilot" or "tangent" (companion.local_frame);
     detection_sigma_px: centroid one-sigma; pos_sd_limit_m: largest position sigma we send;
     pos_sd_floor_m: added (in quadrature) to the sent position sigma for unmodelled errors;
     min_fixes: accepted fixes before the first output; max_rejected_streak (of fixes the filter or
@@ -183,6 +185,7 @@ class ServiceSettings:
     imu_rate_hz: float = 200.0
     output_rate_hz: float = 30.0
     output_frame: str = "ekf_origin"
+    local_frame: str = "auto"
     detection_sigma_px: float = 0.5
     pos_sd_limit_m: float = 10.0
     pos_sd_floor_m: float = 0.2
@@ -510,7 +513,7 @@ class Session:
         self._output_late = False
         solution = est.sins.solution  # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3)
         origin = self._output_origin()
-        r_n = earth.ned_point(*solution[:3], origin)
+        r_n = self._output_point(*solution[:3], origin)
         rpy = frames.rpy_from_q(solution[6:])
         # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian;
         # what the filter cannot know (camera calibration, mount and landmark survey errors, the
@@ -554,7 +557,7 @@ class Session:
         # LANDING_TARGET: the touchdown point from the IMU point; PX4 takes it in local NED
         # (absolute), ArduPilot's precision landing relative, in body FRD
         r_tn = earth.ned_from_lla(np.array(self.settings.touchdown_lla), np.array([nav.lat, nav.lon, nav.h]))
-        r_to = earth.ned_from_lla(np.array(self.settings.touchdown_lla), origin)
+        r_to = np.array(self._output_point(*self.settings.touchdown_lla, origin))
         frame = (mavlink_io.mavlink.MAV_FRAME_LOCAL_NED if self.ap.autopilot == AUTOPILOT_PX4
                  else mavlink_io.mavlink.MAV_FRAME_BODY_FRD)
         return c.landing_target(usec, C_bn @ r_tn, r_to, frame=frame)
@@ -564,7 +567,7 @@ class Session:
         (plus the floor) — independent of the autopilot's IMU, unlike the fused output."""
         if self.output_blocked():
             return []
-        r_n = earth.ned_point(fix.lat, fix.lon, fix.h, self._output_origin())
+        r_n = self._output_point(fix.lat, fix.lon, fix.h, self._output_origin())
         cov6 = np.array(fix.cov, dtype=float)
         cov6[:3, :3] += self.settings.pos_sd_floor_m**2 * np.eye(3)
         self._count("tx_vision_position_estimate")
@@ -1139,6 +1142,16 @@ class Session:
             return None
         lat, lon, alt_msl = self.ap.origin
         return (float(lat), float(lon), float(alt_msl + (self.ap.undulation_m or 0.0)))
+
+    def _output_point(self, lat, lon, h, origin):
+        """The point (lat, lon rad, h m) as NED m about origin in the output frame: the touchdown
+        frame's tangent plane, or the EKF origin's in the autopilot's own arithmetic (PX4's map
+        projection, ArduPilot's Location: companion.local_frame), which is how it reads our numbers
+        and where it puts its mission's landing point."""
+        if self.settings.output_frame == "touchdown":
+            return earth.ned_point(lat, lon, h, origin)
+        frame = local_frame.frame_for_autopilot(self.ap.autopilot, self.settings.local_frame)
+        return local_frame.ned_from_lla(frame, lat, lon, h, origin)
 
     def _C_wn(self, nav):
         """Local NED at the vehicle -> touchdown NED axes (a 1 km baseline turns them 0.009 deg)."""

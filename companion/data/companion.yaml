@@ -50,6 +50,10 @@ output:
   messages: [VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE]   # at each instant; also ODOMETRY,
                            # ATT_POS_MOCAP, GPS_INPUT, LANDING_TARGET (docs/service.md: who reads which)
   frame: ekf_origin        # NED about the autopilot's EKF origin (GPS_GLOBAL_ORIGIN) | touchdown
+  local_frame: auto        # ekf_origin's arithmetic: auto = the autopilot's own, from its HEARTBEAT
+                           # (PX4: its map projection, 6371 km sphere; ArduPilot: its Location
+                           # arithmetic, 6378.1 km; any other stack: tangent) | px4 | ardupilot |
+                           # tangent (the WGS-84 tangent plane) - docs/autopilot-setup.md
   set_origin: false        # true: an autopilot without an EKF origin gets the touchdown point
                            # (SET_GPS_GLOBAL_ORIGIN, MSL through its GPS undulation, every 5 s)
   shadow: false            # true: compute and log, send no vision (first flights)

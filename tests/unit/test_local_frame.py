@@ -79,8 +79,8 @@ def test_px4_frame_is_the_azimuthal_equidistant_projection(lat0_deg):
 
 @pytest.mark.parametrize("lat0_deg", LATITUDES_DEG)
 def test_ardupilot_frame_is_its_location_arithmetic(lat0_deg):
-    origin = tuple(math.radians(round(math.degrees(a) * 1e7) * 1e-7) for a in (math.radians(lat0_deg),
-                                                                                  math.radians(37.0))) + (150.0,)
+    grid = (math.radians(round(d * 1e7) * 1e-7) for d in (lat0_deg, 37.0))  # a GPS_GLOBAL_ORIGIN
+    origin = (*grid, 150.0)
     _, points = _points(lat0_deg)
     for lla, d in points:
         n, e, down = local_frame.ned_ardupilot_from_lla(*lla, origin)
@@ -139,3 +139,71 @@ def test_the_frame_follows_the_heartbeat_unless_configured():
         local_frame.ned_from_lla("enu", 0.0, 0.0, 0.0, (0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="frame"):
         local_frame.lla_from_ned("enu", 0.0, 0.0, 0.0, (0.0, 0.0, 0.0))
+
+
+# -- the Session's output in the autopilot's frame ---------------------------------------------------
+
+def _session_vpes(monkeypatch, autopilot, **kw):
+    """The scripted approach's VPEs (6 s of it, ~1 km from the origin = the touchdown point) from a
+    Session whose autopilot says it is ``autopilot`` (MAV_AUTOPILOT) in its HEARTBEAT."""
+    from companion.session import Session
+    from tests.integration import test_session as ts
+
+    original = ts.approach_events
+
+    def as_autopilot(*args, **kwargs):
+        for t, kind, payload in original(*args, **kwargs):
+            if kind == "mavlink" and payload.get_type() == "HEARTBEAT":
+                payload.autopilot = autopilot
+            yield t, kind, payload
+
+    monkeypatch.setattr(ts, "approach_events", as_autopilot)
+    session = Session(ts.settings(**kw))
+    sent, _ = ts.fly(session, np.random.default_rng(7), duration_s=6.0, gnss_lost_s=100.0)
+    assert len(sent) > 30
+    return session, sent
+
+
+def test_the_session_sends_the_same_point_in_each_autopilots_frame(monkeypatch):
+    """The same flight (the same seed, so the same solution) to a PX4, an ArduPilot and a generic
+    autopilot: three sets of numbers, one point - each read back through its frame's inverse
+    agrees with the others to < 1 mm; and output.local_frame overrides the HEARTBEAT."""
+    runs = {}
+    for name, autopilot, kw in (("px4", 12, {}), ("ardupilot", 3, {}), ("tangent", 0, {}),
+                                ("px4 as configured", 3, {"local_frame": "px4"})):
+        session, sent = _session_vpes(monkeypatch, autopilot, **kw)
+        origin = session._output_origin()
+        frame = name.split()[0]
+        runs[name] = (np.array([[m.x, m.y, m.z] for m in sent]),
+                      np.array([earth.ecef_from_lla(np.array(local_frame.lla_from_ned(frame, m.x, m.y, m.z, origin)))
+                                for m in sent]))
+    numbers_px4, ecef_px4 = runs["px4"]
+    for name, (numbers, ecef) in runs.items():
+        assert numbers.shape == numbers_px4.shape, name
+        assert np.abs(ecef - ecef_px4).max() < 1e-3, name  # float32 on the wire: ~0.1 mm at 1 km
+    # ... while the numbers differ by what the frames differ (a km out: a metre and more)
+    assert np.abs(runs["px4"][0] - runs["tangent"][0]).max() > 1.0
+    assert np.abs(runs["ardupilot"][0] - runs["tangent"][0])[:, 2].max() > 0.05  # the curvature drop
+    assert np.array_equal(runs["px4 as configured"][0], numbers_px4)
+
+
+def test_the_touchdown_frame_is_unchanged(monkeypatch):
+    """output.frame: touchdown stays the tangent plane at the touchdown point, whatever the autopilot."""
+    _, sent_px4 = _session_vpes(monkeypatch, 12, output_frame="touchdown")
+    _, sent_ap = _session_vpes(monkeypatch, 3, output_frame="touchdown")
+    a = np.array([[m.x, m.y, m.z] for m in sent_px4])
+    assert np.array_equal(a, np.array([[m.x, m.y, m.z] for m in sent_ap]))
+
+
+def test_the_config_key(tmp_path):
+    from companion import config
+    from companion.errors import ConfigError
+
+    shipped = config.DEFAULT_SERVICE.read_text()
+    assert "local_frame: auto" in shipped
+    assert config.load_service(config.DEFAULT_SERVICE).settings.local_frame == "auto"
+    path = tmp_path / "c.yaml"
+    path.write_text(shipped.replace("local_frame: auto", "local_frame: enu"))
+    with pytest.raises(ConfigError) as exc:
+        config.load_service(path)
+    assert exc.value.key == "output.local_frame"
