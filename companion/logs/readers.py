@@ -158,7 +158,12 @@ class Truncation:
 @dataclasses.dataclass(frozen=True, slots=True)
 class AutopilotLog:
     """What :func:`read_log` returns. gps: Track of (fix type, satellites) or None; notes:
-    sentences about what was converted, chosen or dropped (for the report)."""
+    sentences about what was converted, chosen or dropped (for the report). info: what the log
+    says of itself (``hardware``, ``firmware``, ``vehicle``, ``sitl``: True, False or None when
+    it cannot tell, ``reference``: what the solution is). messages: the autopilot's text messages
+    ((t s, severity name, text)). extra: the records of the autopilot's vision fusion and of its
+    IMU's health, by message or topic name: dict of column arrays, ``t`` among them
+    (:mod:`companion.logs.autopilot_vision` reads them)."""
 
     path: str
     format: str
@@ -168,6 +173,30 @@ class AutopilotLog:
     gps: Track | None
     notes: tuple
     truncated: Truncation | None
+    info: dict = dataclasses.field(default_factory=dict)
+    messages: tuple = ()
+    extra: dict = dataclasses.field(default_factory=dict)
+
+
+# syslog severities (MAVLink MAV_SEVERITY, ULog's log level '0'..'7')
+SEVERITIES = ("emergency", "alert", "critical", "error", "warning", "notice", "info", "debug")
+# DataFlash records kept in AutopilotLog.extra (vision received, EKF3 innovations and test
+# ratios, events such as the source-set changes, vibration); the ULog topics likewise
+DF_EXTRA = ("VISP", "VISV", "VISO", "XKF3", "XKF4", "EV", "VIBE")
+_FIRMWARE = re.compile(r"(Ardu\w+|APM:\w+) V")  # ArduPilot's first text: "ArduCopter V4.5.1 (...)"
+ULOG_EXTRA = ("vehicle_visual_odometry", "estimator_innovation_test_ratios", "estimator_innovations",
+              "estimator_status_flags", "estimator_status", "vehicle_imu_status", "ekf2_innovations")
+
+
+def _columns(rows, t):
+    """[dict] records -> dict of arrays of their numeric fields, with t (n,) s."""
+    out = {"t": np.asarray(t, dtype=float)}
+    for key in rows[0] if rows else ():
+        try:
+            out[key] = np.array([r.get(key) for r in rows], dtype=float)
+        except (TypeError, ValueError):
+            continue
+    return out
 
 
 def read_log(path):
@@ -358,7 +387,8 @@ def read_dataflash(path, data):
         except Exception as exc:  # pymavlink raises bare Exception (a bad FMT): the file's fault
             raise _bad(path, 0, f"pymavlink cannot read its formats: {exc}") from None
         stack.callback(reader.filehandle.close)
-        rows = {k: [] for k in ("IMU", "IMT", "ATT", "POS", "XKF1", "NKF1", "MODE", "GPS", "ARM")}
+        rows = {k: [] for k in ("IMU", "IMT", "ATT", "POS", "XKF1", "NKF1", "MODE", "GPS", "ARM", "MSG",
+                                "VER", "PARM", *DF_EXTRA)}
         mode_names = None
         while True:
             try:
@@ -372,7 +402,13 @@ def read_dataflash(path, data):
             if kind not in rows:
                 continue
             d = m.to_dict()
-            if d.get("I", d.get("C", 0)) != 0:
+            if kind == "PARM":  # only whether the simulator's parameters are there
+                if str(d.get("Name", "")).startswith("SIM_") and not rows["PARM"]:
+                    rows["PARM"].append(d)
+                continue
+            if kind in ("MSG", "EV", "VIBE") and "TimeUS" not in d:
+                continue
+            if kind != "VIBE" and d.get("I", d.get("C", 0)) != 0:
                 continue  # instance 0 (IMU, GPS) and EKF core 0 only
             if kind == "MODE" and mode_names is None:
                 mode_names = mavutil.mode_mapping_bynumber(reader.mav_type) or {}
@@ -413,8 +449,19 @@ def read_dataflash(path, data):
     names = [mode_names.get(int(n), f"Mode({int(n)})") for n in col("MODE", "ModeNum")[:, 0]]
     gps = _track(times("GPS"), col("GPS", "Status", "NSats"), "GPS Status/NSats") \
         if rows["GPS"] else None
+    texts = [str(r.get("Message", "")) for r in rows["MSG"]]
+    ver = rows["VER"][0] if rows["VER"] else {}
+    info = {"firmware": ver.get("FWS") or next((x for x in texts if re.match(_FIRMWARE, x)), None),
+            "hardware": next((x.split(" ")[0] for x in texts if re.match(r"\w+ [0-9A-F]{8,} ", x)), None)
+            or (f"board type {ver['BT']}" if "BT" in ver else None),
+            "vehicle": f"MAV_TYPE {reader.mav_type}" if getattr(reader, "mav_type", None) else None,
+            "sitl": bool(rows["PARM"]) or any("SITL" in x for x in texts),
+            "reference": "the autopilot's EKF (POS, XKF1/NKF1, ATT)"}
+    messages = tuple(((r["TimeUS"] - t0) * 1e-6, None, str(r.get("Message", ""))) for r in rows["MSG"])
+    extra = {k: _columns(rows[k], times(k)) for k in DF_EXTRA if rows[k]}
     return AutopilotLog(path, "DataFlash", imu, Solution(pos, "msl", vel, att),
-                        _mode_changes(mode_t, names, armed), gps, tuple(notes), truncated)
+                        _mode_changes(mode_t, names, armed), gps, tuple(notes), truncated, info,
+                        messages, extra)
 
 
 # -- ULog ---------------------------------------------------------------------------------------
@@ -478,7 +525,7 @@ def read_ulog(path, data):
     notes = []
     try:
         with _quiet(notes, "pyulog"):
-            ulog = ULog(io.BytesIO(data[:good]), _ULOG_TOPICS)
+            ulog = ULog(io.BytesIO(data[:good]), _ULOG_TOPICS + list(ULOG_EXTRA))
     except (ULogException, struct.error, ValueError) as exc:
         raise _bad(path, 16, f"pyulog cannot read it: {exc}") from None
     topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
@@ -543,8 +590,23 @@ def read_ulog(path, data):
         gps = _track(times("vehicle_gps_position"),
                      col("vehicle_gps_position", "fix_type", "satellites_used"),
                      "vehicle_gps_position fix_type/satellites_used")
+    meta = ulog.msg_info_dict
+    hardware = meta.get("ver_hw")
+    info = {"hardware": hardware, "firmware": " ".join(str(meta[k]) for k in ("sys_name", "ver_sw")
+                                                          if meta.get(k)) or None,
+            "vehicle": None, "sitl": None if hardware is None else "SITL" in str(hardware).upper(),
+            "reference": "the autopilot's EKF (vehicle_global_position, vehicle_local_position, "
+                         "vehicle_attitude)"}
+    messages = []
+    for m in ulog.logged_messages:
+        level = int(m.log_level) - ord("0") if isinstance(m.log_level, int) else None
+        messages.append(((m.timestamp - t0) * 1e-6,
+                         SEVERITIES[level] if level is not None and 0 <= level < 8 else None, m.message))
+    extra = {k: {"t": times(k), **{n: v.astype(float) for n, v in topics[k].items()
+                                   if np.issubdtype(v.dtype, np.number) or v.dtype == bool}}
+             for k in ULOG_EXTRA if k in topics}
     return AutopilotLog(path, "ULog", imu, Solution(pos, height, vel, att), modes, gps,
-                        tuple(notes), truncated)
+                        tuple(notes), truncated, info, tuple(messages), extra)
 
 
 # -- tlog ---------------------------------------------------------------------------------------
@@ -581,7 +643,8 @@ def read_tlog(path, data):
               mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
               mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_RAW_IMU,
               mavlink.MAVLINK_MSG_ID_SCALED_IMU, mavlink.MAVLINK_MSG_ID_SCALED_IMU2,
-              mavlink.MAVLINK_MSG_ID_SCALED_IMU3}
+              mavlink.MAVLINK_MSG_ID_SCALED_IMU3, mavlink.MAVLINK_MSG_ID_STATUSTEXT,
+              mavlink.MAVLINK_MSG_ID_VIBRATION}
     mav = mavlink.MAVLink(None)
     size, ofs = len(data), 0
     msgs = []  # (receive time s, message)
@@ -631,7 +694,7 @@ def read_tlog(path, data):
     # message type, as time_usec may be UNIX time where time_boot_ms is boot time
     offsets = {}
     for rx, m in msgs:
-        if m.get_type() != "HEARTBEAT":
+        if m.get_type() not in ("HEARTBEAT", "STATUSTEXT"):  # no time field: at their receive time
             kind, lag = m.get_type(), rx - boot_s(m) - rx0
             offsets[kind] = min(offsets.get(kind, lag), lag)
     imu_rows, refused = [], {}
@@ -670,8 +733,23 @@ def read_tlog(path, data):
     gps = _track([boot_s(m) + offsets[m.get_type()] for _, m in gps_msgs],
                  [(m.fix_type, m.satellites_visible) for _, m in gps_msgs],
                  "GPS_RAW_INT fix_type/satellites_visible") if gps_msgs else None
+    texts = tuple((rx - rx0, SEVERITIES[m.severity] if 0 <= m.severity < 8 else None, m.text)
+                  for rx, m in by_type.get("STATUSTEXT", []))
+    beat = heartbeats[0] if heartbeats else None
+    info = {"hardware": None, "firmware": next((x for _, _, x in texts if re.match(_FIRMWARE, x)),
+                                               None),
+            "vehicle": None if beat is None else f"MAV_TYPE {beat.type}, MAV_AUTOPILOT {beat.autopilot}",
+            "sitl": None, "reference": "the autopilot's EKF (GLOBAL_POSITION_INT, ATTITUDE)"}
+    info["hardware"] = next((x.split(" ")[0] for _, _, x in texts if re.match(r"\w+ [0-9A-F]{8,} ", x)), None)
+    vib = by_type.get("VIBRATION", [])
+    extra = {}
+    if vib:
+        extra["VIBRATION"] = {"t": np.array([rx - rx0 for rx, _ in vib]),
+                              **{k: np.array([getattr(m, k) for _, m in vib], dtype=float)
+                                 for k in ("vibration_x", "vibration_y", "vibration_z", "clipping_0",
+                                           "clipping_1", "clipping_2")}}
     return AutopilotLog(path, "tlog", imu, Solution(pos, "msl", vel, att), modes, gps,
-                        tuple(notes), truncated)
+                        tuple(notes), truncated, info, texts, extra)
 
 
 # -- the ansfl CSV pair -------------------------------------------------------------------------
@@ -759,8 +837,11 @@ def read_ansfl(path, data):
     notes = (f"ground truth: {gt_path}",
              "IMU axes: Xsens x forward, y left, z up -> FRD (x, -y, -z); Gyr deg/s -> rad/s",
              f"time: IMU time 0 = GT time(millisecond) {gt[0, 0]:.0f}")
+    info = {"hardware": "Xsens DOT strapped to a DJI Phantom 4 RTK (the ansfl dataset)",
+            "firmware": None, "vehicle": "quadrotor", "sitl": False,
+            "reference": "RTK ground truth (the GT file), not an autopilot's estimate"}
     return AutopilotLog(path, "ansfl", imu, Solution(pos, "msl", vel, att), (), None, notes,
-                        truncated)
+                        truncated, info)
 
 
 _READERS = {"DataFlash": read_dataflash, "ULog": read_ulog, "tlog": read_tlog, "ansfl": read_ansfl}
