@@ -34,6 +34,15 @@ approach at 30 Hz in real time):
   bytes from ``rng``, exact variance, tails cut at 2.9 sigma - 7x faster than drawing normals),
   8-bit rounding, JPEG compression (4:2:0 or 4:4:4 chroma).
 
+* **A textured world** (:class:`Ground`, optional; the default is the plain olive ground
+  above): the waves of the texture, a second material (grass and soil: a band-limited mixing
+  field of long waves, ``0.5 + 0.5 tanh(field / softness)``, so a patchwork at several scales
+  that fades to the mean far away) and a grey runway strip (edges smoothed over the footprint
+  of a grid sample), all on the ground's half-resolution grid.
+* **Rolling shutter** (``patch_poses`` of :meth:`Renderer.render`): each patch painted at the
+  camera pose of the row it lies on (the caller gives the pose per patch); the ground at the
+  frame's pose (its texture's shear does not move a centroid).
+
 Deterministic: the same pose, patches, effects and rng state give the same frame.
 """
 
@@ -143,6 +152,27 @@ _FINISH_ROWS = 32  # frame rows per band of the finishing: two float32 arrays of
 _SAMPLE_BUDGET = 100_000  # sub-samples per patch: 16 x 16 per rim pixel, fewer if it is long
 
 
+@dataclasses.dataclass(frozen=True)
+class Ground:
+    """A textured ground (the default renderer has none of this: the plain olive ground).
+
+    texture: waves (wavelength m, direction deg, amplitude DN, channel weights B, G, R), as
+    ``_TEXTURE``; base_bgr: (3,) the first material (e.g. grass); soil_bgr: (3,) the second
+    material or None; mix_waves: waves (wavelength m, direction deg, amplitude, phase rad) of the
+    field that chooses between them (sum > 0: soil), mix_softness: its tanh scale; runway: None
+    or (heading_deg, width_m, from_m, to_m, bgr (3,)): a strip through the map origin along the
+    heading, from_m..to_m along it; runway_texture: fraction of the ground texture on the strip.
+    """
+
+    texture: tuple = _TEXTURE
+    base_bgr: tuple = tuple(float(c) for c in _GROUND_BGR)
+    soil_bgr: tuple | None = None
+    mix_waves: tuple = ()
+    mix_softness: float = 0.3
+    runway: tuple | None = None
+    runway_texture: float = 0.3
+
+
 class Renderer:
     """Renders frames of one camera (fixed K, distortion, size).
 
@@ -157,14 +187,17 @@ class Renderer:
         Down coordinate of the flat ground in the map frame, m.
     haze_m : float or None
         Distance over which contrast falls by e (None: clear air).
+    ground : Ground or None
+        A textured ground (None: the plain one, exactly as before :class:`Ground` existed).
     """
 
-    def __init__(self, K, dist, width_px, height_px, *, ground_d=0.0, haze_m=8000.0):
+    def __init__(self, K, dist, width_px, height_px, *, ground_d=0.0, haze_m=8000.0, ground=None):
         self.K = np.asarray(K, dtype=float)
         self.dist = np.asarray(dist, dtype=float)
         self.width_px, self.height_px = int(width_px), int(height_px)
         self.ground_d = float(ground_d)
         self.haze_m = haze_m
+        self.ground = ground
         self.f_px = 0.5 * (self.K[0, 0] + self.K[1, 1])
         H, W = self.height_px, self.width_px
         # full-resolution rays, for the patches: x, y (H, W) of [x, y, 1]
@@ -195,7 +228,7 @@ class Renderer:
                                      self.K, self.dist, None, None, _UNDISTORT_CRITERIA)
         return xy.reshape(-1, 2)
 
-    def render(self, r_cw_w, C_wc, patches, effects=Effects(), rng=None):
+    def render(self, r_cw_w, C_wc, patches, effects=Effects(), rng=None, patch_poses=None):
         """One BGR frame.
 
         Parameters
@@ -209,6 +242,9 @@ class Renderer:
         effects : Effects
         rng : numpy Generator or None
             Needed only if effects.noise_sd > 0.
+        patch_poses : sequence of (r_cw_w (3,), C_wc (3, 3)) or None
+            The camera pose each patch is painted at (a rolling shutter: the pose when its
+            rows were exposed); None: all at the frame's pose.
 
         Returns
         -------
@@ -219,7 +255,14 @@ class Renderer:
         r_cw_w = np.asarray(r_cw_w, dtype=float)
         C_wc = np.asarray(C_wc, dtype=float)
         ground = self._ground(r_cw_w, C_wc)
-        boxes = [(p, b) for p in patches if (b := self._patch_box(p, r_cw_w, C_wc)) is not None]
+        if patch_poses is None:
+            poses = [(r_cw_w, C_wc)] * len(patches)
+        else:
+            poses = [(np.asarray(r, dtype=float), np.asarray(C, dtype=float)) for r, C in patch_poses]
+            if len(poses) != len(patches):
+                raise ValueError(f"patch_poses: expected {len(patches)} poses, got {len(poses)}")
+        boxes = [(p, b, pose) for p, pose in zip(patches, poses, strict=True)
+                 if (b := self._patch_box(p, *pose)) is not None]
         sigma = float(effects.blur_sd_px)
         # blur is linear: blur(ground + paint) = blur(ground) + blur(paint - ground), the first
         # on the ground's half-resolution grid (rms 0.2 DN from blurring the full frame), the
@@ -228,14 +271,14 @@ class Renderer:
         delta = None
         if boxes:
             pad = int(math.ceil(4.0 * sigma)) + 1 if sigma > 0.0 else 0
-            u0 = max(min(b[0] for _, b in boxes) - pad, 0)
-            v0 = max(min(b[1] for _, b in boxes) - pad, 0)
-            u1 = min(max(b[2] for _, b in boxes) + pad, self.width_px)
-            v1 = min(max(b[3] for _, b in boxes) + pad, self.height_px)
+            u0 = max(min(b[0] for _, b, _ in boxes) - pad, 0)
+            v0 = max(min(b[1] for _, b, _ in boxes) - pad, 0)
+            u1 = min(max(b[2] for _, b, _ in boxes) + pad, self.width_px)
+            v1 = min(max(b[3] for _, b, _ in boxes) + pad, self.height_px)
             bare = self._upsampled(ground, u0, v0, u1, v1)
             painted = bare.copy()
-            for patch, box in boxes:
-                self._paint(painted, patch, r_cw_w, C_wc, box, (u0, v0))
+            for patch, box, (r_p, C_p) in boxes:
+                self._paint(painted, patch, r_p, C_p, box, (u0, v0))
             painted -= bare
             delta = (u0, v0, u1, v1, painted if sigma <= 0.0 else cv2.GaussianBlur(painted, (0, 0), sigma))
         # the full frame in bands of rows that stay in the cache (the frame's float32 passes are
@@ -313,6 +356,10 @@ class Renderer:
         foot_min = float(foot.min())
         # texture per channel: the sum of the waves, plus the departures of blue and red from
         # the (1, 1, 1) channel weights
+        if self.ground is not None:
+            shade = self._textured(dn, de, foot, foot2, r_cw_w)
+            self._finish_band(planes, j0, j1, shade, slant, valid)
+            return
         shade = [np.zeros_like(foot) for _ in range(3)]
         for lam_w, ang, amp, wgt in _TEXTURE:
             k = 2.0 * math.pi / lam_w
@@ -339,6 +386,67 @@ class Renderer:
                 ch *= t
                 ch += np.float32(HAZE_BGR[c])
             np.copyto(planes[c][j0:j1], ch, where=valid)
+
+    @staticmethod
+    def _waves(dn, de, foot2, foot_min, r_cw_w, waves):
+        """Sum of band-limited sinusoids amp sin(k (c n + s e) + phase) over ground points
+        (dn, de relative to the camera), each faded by exp(-(k foot)^2 / 8); float32 like dn."""
+        out = np.zeros_like(dn)
+        for lam_w, ang, amp, phase in waves:
+            k = 2.0 * math.pi / lam_w
+            if foot_min * k >= _CUT_K_FOOT:
+                continue
+            ca, sa = math.cos(math.radians(ang)), math.sin(math.radians(ang))
+            phase0 = math.fmod(k * (ca * float(r_cw_w[0]) + sa * float(r_cw_w[1])) + phase, 2.0 * math.pi)
+            wave = np.sin(cv2.addWeighted(dn, k * ca, de, k * sa, phase0))
+            wave *= np.exp(foot2 * np.float32(-0.125 * k * k))
+            out += np.float32(amp) * wave
+        return out
+
+    def _textured(self, dn, de, foot, foot2, r_cw_w):
+        """The textured ground's colour (three float32 planes, before haze) at ground points
+        dn, de (m, relative to the camera) with sample footprint foot (m)."""
+        g = self.ground
+        foot_min = float(foot.min())
+        shade = [np.zeros_like(foot) for _ in range(3)]
+        for lam_w, ang, amp, wgt in g.texture:
+            wave = self._waves(dn, de, foot2, foot_min, r_cw_w, ((lam_w, ang, 1.0, 0.0),))
+            for c in range(3):
+                shade[c] += np.float32(amp * wgt[c]) * wave
+        base = [np.full_like(foot, np.float32(g.base_bgr[c])) for c in range(3)]
+        if g.soil_bgr is not None and g.mix_waves:
+            field = self._waves(dn, de, foot2, foot_min, r_cw_w, g.mix_waves)
+            a = np.tanh(field * np.float32(1.0 / g.mix_softness)) * np.float32(0.5) + np.float32(0.5)
+            for c in range(3):
+                base[c] += a * np.float32(g.soil_bgr[c] - g.base_bgr[c])
+        for c in range(3):
+            shade[c] += base[c]
+        if g.runway is not None:
+            heading_deg, width_m, from_m, to_m, bgr = g.runway
+            ch, sh = math.cos(math.radians(heading_deg)), math.sin(math.radians(heading_deg))
+            n0, e0 = float(r_cw_w[0]), float(r_cw_w[1])
+            along = cv2.addWeighted(dn, ch, de, sh, ch * n0 + sh * e0)
+            across = np.abs(cv2.addWeighted(dn, -sh, de, ch, -sh * n0 + ch * e0))
+            inv = cv2.divide(1.0, np.maximum(foot, np.float32(0.05)))
+            m = np.clip((np.float32(0.5 * width_m) - across) * inv + np.float32(0.5), 0.0, 1.0)
+            m *= np.clip((along - np.float32(from_m)) * inv + np.float32(0.5), 0.0, 1.0)
+            m *= np.clip((np.float32(to_m) - along) * inv + np.float32(0.5), 0.0, 1.0)
+            for c in range(3):
+                # the strip: its grey with a fraction of the ground's texture on it
+                strip = (shade[c] - base[c]) * np.float32(g.runway_texture) + np.float32(bgr[c])
+                shade[c] += m * (strip - shade[c])
+        return shade
+
+    def _finish_band(self, planes, j0, j1, shade, slant, valid):
+        """Haze on the band's colour planes (in place) and into planes where valid."""
+        t = None if self.haze_m is None else np.exp(slant * np.float32(-1.0 / self.haze_m))
+        for c in range(3):
+            ch = shade[c]
+            if t is not None:  # haze + t (ground - haze)
+                ch -= np.float32(HAZE_BGR[c])
+                ch *= t
+                ch += np.float32(HAZE_BGR[c])
+            np.copyto(planes[c][j0:j1], np.maximum(ch, np.float32(0.0)), where=valid)
 
     def _upsampled(self, ground, u0, v0, u1, v1):
         """The box [u0, u1) x [v0, v1) of the full-frame bilinear upsampling of ground (the

@@ -211,7 +211,7 @@ _TURBULENCE = {"roll": ((np.radians(2.0), 0.2, 0.0),), "pitch": ((np.radians(1.0
 
 
 def landing_approach(touchdown_lla, profile, *, range_m=1000.0, heading_deg=0.0,
-                     wind_ned_mps=(0.0, 0.0), turbulence=True):
+                     wind_ned_mps=(0.0, 0.0), turbulence=True, oscillation=None):
     """Glide slope from range_m (horizontal, to the touchdown point), then flare and touchdown.
 
     touchdown_lla: (3,) lat, lon rad, ellipsoidal h m: where the wheels touch, the landmark
@@ -219,7 +219,9 @@ def landing_approach(touchdown_lla, profile, *, range_m=1000.0, heading_deg=0.0,
     heading; wind_ned_mps: (north, east) wind, m/s, which crabs the aircraft (yaw = track +
     crab) at constant ground speed (to 1e-4: lat and lon advance at constant rates). Turbulence
     adds small attitude oscillations (roll 2 deg at 0.2 Hz, pitch 1 deg at 0.15 Hz, yaw 1 deg at
-    0.1 Hz) so that the attitude states are excited as on a real aircraft.
+    0.1 Hz) so that the attitude states are excited as on a real aircraft. oscillation: None, or
+    {"roll"|"pitch"|"yaw": ((amp rad, freq_hz, phase rad), ...)}, sines added to those (the
+    randomised world's fast attitude oscillation, :mod:`sitl.world`).
     Returns (Motion, t_td), touchdown at t_td = range_m / speed.
     """
     lat0, lon0, h0 = (float(c) for c in touchdown_lla)
@@ -235,6 +237,12 @@ def landing_approach(touchdown_lla, profile, *, range_m=1000.0, heading_deg=0.0,
                          profile.sink_td_mps, t_td)
     crab = float(np.arctan2(east_rate - wind_ned_mps[1], north_rate - wind_ned_mps[0])) - track
     sines = _TURBULENCE if turbulence else {"roll": (), "pitch": (), "yaw": ()}
+    if oscillation:
+        unknown = set(oscillation) - {"roll", "pitch", "yaw"}
+        if unknown:
+            raise ValueError(f"oscillation: unknown axes {sorted(unknown)}; use roll, pitch, yaw")
+        sines = {k: tuple(v) + tuple(tuple(float(x) for x in s) for s in oscillation.get(k, ()))
+                 for k, v in sines.items()}
     motion = Motion(lat, lon, height, roll=Term(0.0, 0.0, sines["roll"]),
                     pitch=FlightPathPitch(height, V, np.radians(profile.aoa_deg), Term(sines=sines["pitch"])),
                     yaw=Term(track + crab, 0.0, sines["yaw"]))
