@@ -32,8 +32,10 @@ import datetime
 import hashlib
 import json
 import logging
+import os
 import pathlib
 import queue
+import re
 import shutil
 import struct
 import threading
@@ -46,6 +48,9 @@ from companion import config
 log = logging.getLogger(__name__)
 
 FORMAT = 1
+# the name Recorder gives a session folder: what _trim may ever delete, with a header that says so
+SESSION_NAME = re.compile(r"\d{8}T\d{6}Z-r\d{3}(-\d+)?")
+_HEADER_MAX_BYTES = 65536  # the first line of core-0000.jsonl: a header is ~1 kB
 QUEUE_RECORDS = 20000  # ~ 60 s of 200 Hz IMU plus everything else: a slow card is absorbed
 _STOP = object()
 
@@ -72,6 +77,33 @@ def code_sha256():
     return digest.hexdigest()
 
 
+def private_open(path, mode="wb"):
+    """open(path, mode) for writing, created 0600 whatever the umask: a session holds the
+    flight's positions and what the link said (docs/security.md)."""
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if "a" in mode else os.O_TRUNC)
+    return os.fdopen(os.open(path, flags, 0o600), mode)
+
+
+def is_session_folder(path):
+    """Whether path is a session folder this recorder made: a real folder (not a link) named as
+    :data:`SESSION_NAME`, whose ``core-0000.jsonl`` is a regular file starting with a session
+    header line (``{"h": {"format": ...}}``). Only those are ever deleted to keep the recording
+    root under ``max_total_mb``: ``recording.dir`` may be a folder that holds other things."""
+    path = pathlib.Path(path)
+    if not SESSION_NAME.fullmatch(path.name) or path.is_symlink() or not path.is_dir():
+        return False
+    core = path / "core-0000.jsonl"
+    try:
+        if core.is_symlink() or not core.is_file():
+            return False
+        with open(core, "rb") as f:
+            line = f.readline(_HEADER_MAX_BYTES)
+        header = json.loads(line)["h"]
+        return isinstance(header, dict) and header.get("format") == FORMAT
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
+        return False
+
+
 def session_config(service, folder):
     """Write ``folder/config/companion.yaml`` (and copies of the files it names) for replay:
     the run's config with the calibration and landmark files it used copied beside it (the
@@ -79,7 +111,7 @@ def session_config(service, folder):
     file (if any) named by its absolute path. Returns (the path, the SHA-256 of the calibration
     copy: bytes OpenCV parsed when the service started)."""
     cfg_dir = pathlib.Path(folder) / "config"
-    cfg_dir.mkdir(parents=True, exist_ok=True)
+    cfg_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
     data = yaml.safe_load(service.path.read_text()) or {}
     camera = data.get("camera") or {}
     defaults = {"calibration": config.DEFAULT_CALIBRATION, "landmarks": config.DEFAULT_LANDMARKS}
@@ -87,6 +119,7 @@ def session_config(service, folder):
         name = camera.get(key)
         source = default if name is None else (service.path.parent / name).resolve()
         shutil.copyfile(source, cfg_dir / f"{key}{source.suffix}")
+        os.chmod(cfg_dir / f"{key}{source.suffix}", 0o600)
         camera[key] = f"{key}{source.suffix}"
     calibration_sha256 = file_sha256(cfg_dir / camera["calibration"])
     data["camera"] = camera
@@ -99,7 +132,8 @@ def session_config(service, folder):
     # socket path too long)
     data["service"] = {**(data.get("service") or {}), "state_dir": "state", "status_socket": "status.sock"}
     path = cfg_dir / "companion.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    with private_open(path, "w") as f:
+        f.write(yaml.safe_dump(data, sort_keys=False))
     return path, calibration_sha256
 
 
@@ -131,7 +165,7 @@ class Recorder:
             while folder.exists():
                 n += 1
                 folder = self.root / f"{stamp:%Y%m%dT%H%M%SZ}-r{reset_counter:03d}-{n}"
-            folder.mkdir()
+            folder.mkdir(mode=0o700)
             config_path, calibration_sha256 = session_config(service, folder)
         except (OSError, yaml.YAMLError) as exc:
             self._fail(f"cannot start the recording in {self.root}: {exc}")
@@ -231,11 +265,12 @@ class Recorder:
                         self._parts["tlog"].write(stamp + packet)
                 elif stream == "frame":
                     if frames_csv is None:
-                        (self.folder / "frames").mkdir(exist_ok=True)
-                        frames_csv = open(self.folder / "frames" / "frames.csv", "a")  # noqa: SIM115
+                        (self.folder / "frames").mkdir(mode=0o700, exist_ok=True)
+                        frames_csv = private_open(self.folder / "frames" / "frames.csv", "a")
                         frames_csv.write("time_usec,file\n")
                     name = f"{payload[0]}.jpg"
-                    (self.folder / "frames" / name).write_bytes(payload[1])
+                    with private_open(self.folder / "frames" / name) as f:
+                        f.write(payload[1])
                     frames_csv.write(f"{payload[0]},{name}\n")
                     frames_csv.flush()
                 else:
@@ -259,8 +294,9 @@ class Recorder:
         self._trim()
 
     def _trim(self):
-        """Delete the oldest other sessions while the root is over max_total_bytes."""
-        sessions = sorted(p for p in self.root.iterdir() if p.is_dir() and p != self.folder)
+        """Delete the oldest other sessions while the root is over max_total_bytes: only session
+        folders (:func:`is_session_folder`); nothing else in the root is ours to delete or count."""
+        sessions = sorted(p for p in self.root.iterdir() if p != self.folder and is_session_folder(p))
         total = _size(self.folder) + sum(_size(p) for p in sessions)
         while total > self.max_total_bytes and sessions:
             oldest = sessions.pop(0)
@@ -284,7 +320,7 @@ class _Part:
     def next(self):
         self.close()
         self.index += 1
-        self.file = open(self.folder / f"{self.stem}-{self.index:04d}{self.suffix}", "wb")  # noqa: SIM115
+        self.file = private_open(self.folder / f"{self.stem}-{self.index:04d}{self.suffix}")
         self.size = 0
 
     def write(self, data):
@@ -328,7 +364,15 @@ class Framer:
 
 
 def _size(folder):
-    return sum(f.stat().st_size for f in pathlib.Path(folder).rglob("*") if f.is_file())
+    """Bytes of the regular files under folder (links not followed)."""
+    total = 0
+    for f in pathlib.Path(folder).rglob("*"):
+        try:
+            st = f.lstat()
+        except OSError:
+            continue
+        total += st.st_size if not f.is_symlink() and f.is_file() else 0
+    return total
 
 
 def session_folder(path):

@@ -169,3 +169,40 @@ def test_a_cut_recording_replays_to_its_last_record_and_a_corrupt_one_is_refused
 
     r = companion("replay", tmp_path / "nothing-here")
     assert r.returncode == 2 and "not a recorded session" in r.stderr
+
+
+def test_over_max_total_mb_only_our_older_sessions_are_deleted(tmp_path):
+    # Given a recording root that is also someone's folder (issue 14 item 3: every folder in it
+    # was deleted by name order once the root passed max_total_mb): other folders, one named as
+    # a session but without our header, a link to a folder outside, and two real old sessions
+    from tests.scripted import loopback_config
+
+    service = config.load_service(loopback_config(tmp_path, "udpin:127.0.0.1:14550", 14551))
+    root = tmp_path / "rec"
+    root.mkdir()
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "data.bin").write_bytes(bytes(300_000))
+    keep = {"0photos": b"x" * 300_000, "20200101T000000Z-r000": b"not a header\n" * 30_000,
+            "zzz": b"y" * 300_000}
+    for name, data in keep.items():
+        (root / name).mkdir()
+        (root / name / "core-0000.jsonl").write_bytes(data)
+    (root / "20200101T000001Z-r000-2").symlink_to(outside)
+    header = json.dumps({"h": {"format": recording.FORMAT}}).encode() + b"\n"
+    for name in ("20210101T000000Z-r000", "20210101T000001Z-r001"):
+        (root / name).mkdir()
+        (root / name / "core-0000.jsonl").write_bytes(header + bytes(300_000))
+    rec = recording.Recorder(root, service, 0, max_part_mb=0.05, max_total_mb=0.2)
+    for k in range(400):  # ~100 kB: a rotation, then the trim
+        rec.call("on_bytes", [b"\xfd" * 200], k)
+    rec.close()
+    # Then the two sessions are gone, everything else is there as it was
+    assert not (root / "20210101T000000Z-r000").exists() and not (root / "20210101T000001Z-r001").exists()
+    for name, data in keep.items():
+        assert (root / name / "core-0000.jsonl").read_bytes() == data
+    assert (outside / "data.bin").stat().st_size == 300_000 and (root / "20200101T000001Z-r000-2").is_symlink()
+    assert rec.failed is None and rec.folder.exists()
+    # and ours is private: the flight's positions are in it
+    assert rec.folder.stat().st_mode & 0o777 == 0o700
+    assert all(p.stat().st_mode & 0o077 == 0 for p in rec.folder.rglob("*"))
