@@ -1,4 +1,4 @@
-"""``companion-sitl autopilot``: an emulated ArduPlane / ArduCopter speaking MAVLink 2 over UDP.
+"""``companion-sitl autopilot``: an emulated ArduPlane / ArduCopter (or PX4) speaking MAVLink 2 over UDP.
 
 Driven by the simulator's truth and IMU model on the simulated clock (:mod:`sitl.clock`), it sends
 what an ArduPilot SITL sends a companion and checks what comes back:
@@ -16,6 +16,14 @@ what an ArduPilot SITL sends a companion and checks what comes back:
 The flown segment is ``[start_s, start_s + duration]`` of the approach; simulated time 0 is its
 start (the autopilot's clock reads ``BOOT_US`` there).
 
+**Its local frame.** An autopilot reads a VISION_POSITION_ESTIMATE's x, y, z as NED metres about
+its EKF origin in its own arithmetic, and puts its mission's landing point there too:
+ArduPilot's Location arithmetic, or PX4's map projection with ``autopilot="px4"`` (which also
+says MAV_AUTOPILOT_PX4 in HEARTBEAT, in AUTO.LAND) (:mod:`companion.local_frame`, tested against
+independent formulas). LOCAL_POSITION_NED is in that frame; each VPE is read back to a point on
+the earth through it before it is compared with truth, so the errors below are what the
+autopilot would land with.
+
 It records every message it receives and, at the end, compares the vision positions with truth:
 count, rate on the simulated clock, errors of the IMU point in the touchdown frame, wrong
 positions (Mahalanobis distance under the sent covariance above chi2_3(1 - 1e-9) = 44.8), vision
@@ -29,7 +37,8 @@ median over the pairs, so the map is right at any speed. A ``usec`` that maps ou
 ``USEC_WINDOW_S`` of the VPE's arrival is counted (``vpe_usec_off``: the companion stamped a time
 that is not its state's, e.g. through a TIMESYNC offset gone stale) and that VPE is compared at
 the time of the last IMU sample sent before it arrived (the state it can at most know).
-Truth side: imports only companion.frames and companion.earth (and pymavlink, to speak).
+Truth side: imports only companion.frames, companion.earth and companion.local_frame (pure
+geometry with known-answer tests) (and pymavlink, to speak).
 """
 
 import math
@@ -39,7 +48,7 @@ import statistics
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion import earth, frames
+from companion import earth, frames, local_frame
 from sitl.clock import GARBAGE_HZ, BootClock, active
 
 BOOT_US = 10_000_000  # the autopilot's clock at the start of the approach
@@ -51,6 +60,10 @@ WRONG_POSITION = 44.8
 USEC_WINDOW_S = (-0.02, 0.1)
 TIMESYNC_MAX_RTT_S = 0.01  # wall seconds, as the daemon's own TimeSync
 VEHICLES = {"plane": (mavlink.MAV_TYPE_FIXED_WING, 10), "copter": (mavlink.MAV_TYPE_QUADROTOR, 9)}
+# (HEARTBEAT autopilot, custom_mode of the landing or None: the vehicle's own) per emulated stack;
+# PX4's custom_mode: main mode AUTO (4) << 16 | sub-mode LAND (6) << 24 (px4_custom_mode.h)
+AUTOPILOTS = {"ardupilot": (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, None),
+              "px4": (mavlink.MAV_AUTOPILOT_PX4, (4 << 16) | (6 << 24))}
 DEFAULT_INTERVALS_S = {"HEARTBEAT": 1.0, "EXTENDED_SYS_STATE": 1.0, "MISSION_CURRENT": 1.0,
                        "ATTITUDE": 0.1, "ATTITUDE_QUATERNION": 0.1, "GLOBAL_POSITION_INT": 0.1,
                        "LOCAL_POSITION_NED": 0.1, "GPS_RAW_INT": 0.2, "SCALED_PRESSURE": 0.1,
@@ -64,10 +77,12 @@ class Emulator:
     v (n, 3), C (n, 3, 3)) at the IMU base rate, t in simulated seconds from the segment's start;
     t_td: touchdown time on the approach, s; start_s: the approach time at simulated 0; faults:
     :class:`sitl.clock.Fault` (those of the autopilot are acted on); speed: the clock's speed
-    (for the TIMESYNC map); rng: draws the garbage bytes."""
+    (for the TIMESYNC map); rng: draws the garbage bytes; autopilot: "ardupilot" or "px4", the
+    stack it says it is and whose local frame it reads vision in."""
 
     def __init__(self, truth, t_td, touchdown_lla, *, vehicle="plane", imu="highres", gnss_lost_s=10.0,
-                 origin_offset_n_m=-300.0, start_s=0.0, faults=(), speed=1.0, rng=None):
+                 origin_offset_n_m=-300.0, start_s=0.0, faults=(), speed=1.0, rng=None,
+                 autopilot="ardupilot"):
         self.t, self.omega, self.f, self.lla, self.v, self.C = truth
         self.t_td = t_td
         self.start_s = float(start_s)
@@ -77,6 +92,13 @@ class Emulator:
         self.boot = BootClock(BOOT_US, self.faults)
         self.touchdown = np.asarray(touchdown_lla, dtype=float)
         self.vehicle_type, self.custom_mode = VEHICLES[vehicle]
+        if autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot must be one of {tuple(AUTOPILOTS)}, got {autopilot!r}")
+        self.autopilot = autopilot
+        self.mav_autopilot, landing_mode = AUTOPILOTS[autopilot]
+        if landing_mode is not None:
+            self.custom_mode = landing_mode
+        self.local_frame = autopilot  # its local frame's arithmetic (companion.local_frame.FRAMES)
         self.imu_message = "HIGHRES_IMU" if imu == "highres" else "RAW_IMU"
         self.gnss_lost_s = gnss_lost_s
         # the EKF origin: where the autopilot armed, a little before the runway
@@ -164,7 +186,7 @@ class Emulator:
         landed = self.start_s + t > self.t_td
         boot_ms = self.clock_us(t) // 1000
         if name == "HEARTBEAT":
-            self.send(mav.heartbeat_encode(self.vehicle_type, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            self.send(mav.heartbeat_encode(self.vehicle_type, self.mav_autopilot,
                                            mavlink.MAV_MODE_FLAG_SAFETY_ARMED | 1, self.custom_mode, 4))
         elif name == "EXTENDED_SYS_STATE":
             self.send(mav.extended_sys_state_encode(0, 1 if landed else 4))
@@ -192,7 +214,7 @@ class Emulator:
             v_cm = (int(round(c * 100)) for c in v)
             self.send(mav.global_position_int_encode(boot_ms, lat, lon, msl, rel, *v_cm, 0))
         elif name == "LOCAL_POSITION_NED":
-            r = earth.ned_from_lla(lla, self.origin)
+            r = self.ned_local(lla, self.origin)
             self.send(mav.local_position_ned_encode(boot_ms, *r, *v))
         elif name == "GPS_RAW_INT":
             fix = 3 if t < self.gnss_lost_s else 0
@@ -330,6 +352,16 @@ class Emulator:
     def origin_at(self, t):
         return [o for t0, o in self.origins if t0 <= t][-1]
 
+    def ned_local(self, lla, origin):
+        """A point (lat, lon rad, h m; (3,)) as NED m in this autopilot's local frame about origin."""
+        origin = tuple(map(float, origin))
+        return np.array(local_frame.ned_from_lla(self.local_frame, *map(float, lla), origin))
+
+    def lla_local(self, r_n, origin):
+        """NED m (3,) in this autopilot's local frame about origin, as the point on the earth it names."""
+        origin = tuple(map(float, origin))
+        return np.array(local_frame.lla_from_ned(self.local_frame, *map(float, r_n), origin))
+
     def report(self, motion):
         """The comparison of what came back with truth (a dict; see the module docstring)."""
         vpe = [(t, m) for t, m in self.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
@@ -337,7 +369,8 @@ class Emulator:
         out = {"vpe_count": len(vpe), "vse_count": len(vse), "vpe_rate_hz": None, "pos_err_rms_m": None,
                "pos_err_touchdown_m": None, "att_err_rms_deg": None, "first_vpe_range_m": None,
                "wrong_positions": 0, "attitude_beyond_10deg": 0, "mavlink1_frames": 0,
-               "vpe_usec_off": 0, "vpe_max_gap_s": None,
+               "vpe_usec_off": 0, "vpe_max_gap_s": None, "local_frame": self.local_frame,
+               "tangent_plane_offset_max_m": None, "tangent_plane_offset_last_m": None,
                "statustext": [{"t_s": round(t, 4), "severity": m.severity, "text": m.text}
                               for t, m in self.received if m.get_type() == "STATUSTEXT"],
                "acks": [[n, r] for n, r in self.acks],
@@ -361,10 +394,11 @@ class Emulator:
         out["vpe_usec_off"] = int(off.sum())
         t_end = min(self.t_td, self.start_s + float(self.t[-1])) if not self.reaches_touchdown else self.t_td
         lla, _, _, C = motion.truth(np.clip(self.start_s + t_state, self.start_s, t_end))
-        errors, att_errors = [], []
+        errors, att_errors, tangent_offsets = [], [], []
         series = out["vpe_series"]
         for k, (arrival, m) in enumerate(vpe):
-            lla_sent = earth.lla_from_ned(np.array([m.x, m.y, m.z]), self.origin_at(arrival))
+            # the point the autopilot takes the VPE for: its numbers through its own local frame
+            lla_sent = self.lla_local(np.array([m.x, m.y, m.z]), self.origin_at(arrival))
             e = earth.ned_from_lla(lla_sent, self.touchdown) - earth.ned_from_lla(lla[k], self.touchdown)
             c = m.covariance
             P = np.array([[c[0], c[1], c[2]], [c[1], c[6], c[7]], [c[2], c[7], c[11]]])
@@ -382,9 +416,13 @@ class Emulator:
                 out["mavlink1_frames"] += 1
             errors.append(np.linalg.norm(e))
             att_errors.append(math.degrees(angle))
-            # the true IMU point in the frame the VPE is in (the EKF origin's NED), at its state time
-            r_true = earth.ned_from_lla(lla[k], self.origin_at(arrival))
+            # the true IMU point in the frame the VPE should be in (this autopilot's local frame about
+            # its EKF origin), at its state time; and how far the tangent plane's numbers name from it
+            r_true = self.ned_local(lla[k], self.origin_at(arrival))
             out["vpe_truth"].append([int(m.usec), *(round(float(x), 4) for x in r_true)])
+            tangent_offsets.append(np.linalg.norm(
+                earth.ned_from_lla(self.lla_local(earth.ned_from_lla(lla[k], self.origin_at(arrival)),
+                                                  self.origin_at(arrival)), lla[k])))
             sd = math.sqrt(max(np.linalg.eigvalsh(P).max(), 0.0)) if np.isfinite(P).all() else math.nan
             for key, value in (("t_s", arrival), ("t_state_s", t_state[k]), ("err_m", errors[-1]),
                                ("sd_m", sd), ("d2", d2), ("reset_counter", int(m.reset_counter)),
@@ -393,6 +431,10 @@ class Emulator:
         errors = np.array(errors)
         out["pos_err_rms_m"] = float(np.sqrt(np.mean(errors**2)))
         out["att_err_rms_deg"] = float(np.sqrt(np.mean(np.square(att_errors))))
+        # a VPE on the WGS-84 tangent plane (what companion sent before it wrote the autopilot's
+        # frame), read by this autopilot: this far from where it is, worst and last
+        out["tangent_plane_offset_max_m"] = float(max(tangent_offsets))
+        out["tangent_plane_offset_last_m"] = float(tangent_offsets[-1])
         r_td = earth.ecef_from_lla(self.touchdown)
         out["first_vpe_range_m"] = float(np.linalg.norm(earth.ecef_from_lla(lla[0]) - r_td))
         t_approach = self.start_s + t_state

@@ -1,9 +1,12 @@
 """The emulated autopilot answers TIMESYNC as ArduPilot does: with its clock at the request's
-arrival, not at the sample it is at (a late emulator's replies were offsets tens of ms off)."""
+arrival, not at the sample it is at (a late emulator's replies were offsets tens of ms off); it
+reads vision in its own local frame (ArduPilot's Location arithmetic, PX4's map projection)."""
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion import earth, local_frame
 from sitl.autopilot import BOOT_US, Emulator
 
 
@@ -32,3 +35,85 @@ def test_timesync_is_answered_with_the_clock_at_arrival_even_when_late():
     reply = mavlink.MAVLink(None).parse_char(emulator.sock.sent[-1])
     assert reply.get_type() == "TIMESYNC" and reply.ts1 == 123_456
     assert reply.tc1 == (BOOT_US + 300_000) * 1000  # 0.3 s after the start, on its boot clock
+
+
+# -- its local frame ----------------------------------------------------------------------------------
+
+class _Still:
+    """A motion that stays at one point, level, facing north."""
+
+    def __init__(self, lla):
+        self.lla = np.asarray(lla, dtype=float)
+
+    def truth(self, t):
+        n = np.size(t)
+        return np.tile(self.lla, (n, 1)), np.zeros((n, 3)), None, np.tile(np.eye(3), (n, 1, 1))
+
+
+def _vpe(emulator, r_n, usec=1):
+    cov = [0.0] * 21
+    for i in (0, 6, 11, 15, 18, 20):
+        cov[i] = 0.04
+    msg = mavlink.MAVLink_vision_position_estimate_message(usec, *r_n, 0.0, 0.0, 0.0, cov, 0)
+    msg.pack(emulator.mav)  # gives it its wire bytes, as a received one has
+    return msg
+
+
+def _scored(autopilot, offset_from_origin_n_e):
+    """The report of one VPE at the true point, once in the autopilot's frame and once in the
+    tangent plane, at a point offset_from_origin_n_e (m) from the EKF origin, 55 deg N."""
+    touchdown = np.array([np.radians(55.0), np.radians(37.0), 150.0])
+    t = np.array([0.0, 0.005, 0.01])
+    emulator = Emulator((t, np.zeros((3, 3)), np.zeros((3, 3)), np.tile(touchdown, (3, 1)), np.zeros((3, 3)),
+                         np.tile(np.eye(3), (3, 1, 1))), t_td=10.0, touchdown_lla=touchdown,
+                        autopilot=autopilot)
+    emulator.sock, emulator.peer = _Link(), None
+    point = earth.lla_from_ned(np.array([*offset_from_origin_n_e, -50.0]), emulator.origin)
+    motion = _Still(point)
+    reports = {}
+    for name, r_n in (("own", emulator.ned_local(point, emulator.origin)),
+                      ("tangent", earth.ned_from_lla(point, emulator.origin))):
+        emulator.received = [(0.0, _vpe(emulator, r_n))]
+        reports[name] = emulator.report(motion)
+    return emulator, reports
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_it_reads_vision_in_its_own_local_frame(autopilot):
+    emulator, reports = _scored(autopilot, (1500.0, 800.0))
+    own, tangent = reports["own"], reports["tangent"]
+    assert own["local_frame"] == autopilot
+    assert own["pos_err_rms_m"] < 1e-3  # float32 on the wire: ~0.1 mm at 1.7 km
+    # the tangent plane's numbers name another point: metres at 1.7 km, and the report says how far
+    assert tangent["pos_err_rms_m"] > 0.5
+    assert tangent["pos_err_rms_m"] == pytest.approx(own["tangent_plane_offset_max_m"], abs=1e-3)
+    r_true = emulator.ned_local(_Still(earth.lla_from_ned(np.array([1500.0, 800.0, -50.0]),
+                                                          emulator.origin)).lla, emulator.origin)
+    assert np.allclose(own["vpe_truth"][0][1:], r_true, atol=1e-4)  # truth.csv: in its own frame
+
+
+def test_it_says_what_it_is_in_its_heartbeat_and_local_position():
+    for autopilot, mav_autopilot, mode in (("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 10),
+                                           ("px4", mavlink.MAV_AUTOPILOT_PX4, (4 << 16) | (6 << 24))):
+        emulator = _emulator_as(autopilot)
+        emulator.send_named("HEARTBEAT", 0.0)
+        hb = mavlink.MAVLink(None).parse_char(emulator.sock.sent[-1])
+        assert (hb.autopilot, hb.custom_mode) == (mav_autopilot, mode)
+        emulator.send_named("LOCAL_POSITION_NED", 0.0)
+        lpn = mavlink.MAVLink(None).parse_char(emulator.sock.sent[-1])
+        expected = local_frame.ned_from_lla(autopilot, *emulator.lla[0], tuple(emulator.origin))
+        assert np.allclose([lpn.x, lpn.y, lpn.z], expected, atol=1e-3)
+    with pytest.raises(ValueError, match="autopilot"):
+        _emulator_as("inav")
+
+
+def _emulator_as(autopilot):
+    t = np.array([0.0, 0.005, 0.01])
+    touchdown = np.array([np.radians(55.0), np.radians(37.0), 150.0])
+    lla = earth.lla_from_ned(np.array([2000.0, -300.0, -80.0]), touchdown)
+    emulator = Emulator((t, np.zeros((3, 3)), np.zeros((3, 3)), np.tile(lla, (3, 1)), np.zeros((3, 3)),
+                         np.tile(np.eye(3), (3, 1, 1))), t_td=10.0,
+                        touchdown_lla=[np.radians(55.0), np.radians(37.0), 150.0], autopilot=autopilot)
+    emulator.sock, emulator.peer = _Link(), None
+    emulator.clock = None
+    return emulator

@@ -174,9 +174,8 @@ def test_the_session_sends_the_same_point_in_each_autopilots_frame(monkeypatch):
         session, sent = _session_vpes(monkeypatch, autopilot, **kw)
         origin = session._output_origin()
         frame = name.split()[0]
-        runs[name] = (np.array([[m.x, m.y, m.z] for m in sent]),
-                      np.array([earth.ecef_from_lla(np.array(local_frame.lla_from_ned(frame, m.x, m.y, m.z, origin)))
-                                for m in sent]))
+        points = [local_frame.lla_from_ned(frame, m.x, m.y, m.z, origin) for m in sent]
+        runs[name] = (np.array([[m.x, m.y, m.z] for m in sent]), earth.ecef_from_lla(np.array(points)))
     numbers_px4, ecef_px4 = runs["px4"]
     for name, (numbers, ecef) in runs.items():
         assert numbers.shape == numbers_px4.shape, name
