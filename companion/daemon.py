@@ -243,6 +243,7 @@ class Daemon:
         self.endpoint = service.connection
         self.check_mode = check
         settings = dataclasses.replace(service.settings, shadow=True) if check else service.settings
+        self.counters = {}  # before anything that counts: the state folder's errors below
         self._saved_reset_counter = None
         reset_counter = 0 if check else self._bump_reset_counter()
         self.unix_offset_ns = time.time_ns() - _now_ns()
@@ -250,7 +251,6 @@ class Daemon:
         self.session = Session(settings, reset_counter=reset_counter,
                                signing_timestamp=self.signing_timestamp, unix_offset_ns=self.unix_offset_ns)
         self.stop = asyncio.Event()
-        self.counters = {}
         self.started_ns = _now_ns()
         self._link = None
         self._tcp_writer = None
@@ -398,6 +398,7 @@ class Daemon:
                 raise OSError(f"another companion serves {path}")
             _unlink_socket(path)  # a stale socket left by a killed instance
             server = await asyncio.start_unix_server(self._status_client, path=str(path))
+            os.chmod(path, 0o660)  # the state of the flight: the service's user and group only
         except OSError as exc:
             log.error("no status socket at %s (companion status will not work): %s", path, exc)
             return None
@@ -663,9 +664,11 @@ class Daemon:
         not kept across a restart)."""
         path = self.service.state_dir / name
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")
-            tmp.write_text(f"{value}\n")
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # ours alone, whatever the umask
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{value}\n")
             os.replace(tmp, path)
         except OSError as exc:
             self.count("state_write_errors")

@@ -196,3 +196,27 @@ def test_sighup_is_refused_said_and_counted_and_the_config_is_kept(sighup):
     rate = (after.size - 1) / (after[-1] - after[0])
     assert after[-1] - after[0] > 2.5 and 27.0 <= rate <= 33.0, rate
     assert not [a for a, t, m in vpe if is_wrong(m, truth_ned(t)[0])]
+
+
+def test_an_unwritable_state_dir_is_logged_and_counted_and_the_daemon_starts(tmp_path, caplog):
+    # Given service.state_dir under a regular file (issue 14 item 4: the reset counter's error
+    # path ran before the daemon's counters existed: AttributeError, exit 1, a restart loop)
+    from companion.daemon import Daemon
+
+    (tmp_path / "afile").write_text("")
+    cfg = loopback_config(tmp_path, "udpin:127.0.0.1:14550", 14551,
+                          "service: {state_dir: afile/state, status_socket: status.sock}")
+    daemon = Daemon(config.load_service(cfg))
+    # Then it starts at reset_counter 0 (not kept across a restart), the error counted and logged
+    assert daemon.session.reset_counter == 0 and daemon.counters["state_write_errors"] == 1
+    assert "cannot persist reset_counter" in caplog.text
+
+
+def test_the_state_files_are_ours_alone(tmp_path):
+    from companion.daemon import Daemon
+
+    cfg = loopback_config(tmp_path, "udpin:127.0.0.1:14550", 14551,
+                          "service: {state_dir: state, status_socket: status.sock}")
+    Daemon(config.load_service(cfg))
+    assert (tmp_path / "state").stat().st_mode & 0o777 == 0o700
+    assert (tmp_path / "state" / "reset_counter").stat().st_mode & 0o777 == 0o600
