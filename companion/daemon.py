@@ -307,6 +307,8 @@ class Daemon:
                 self._serial.write(data)
             elif self._link is not None:
                 self._link.write(data)
+            else:  # the TCP link, while it is reconnected
+                self.count("link_tx_dropped")
 
     def status(self):
         """The Session's status with the daemon's own counters and uptime."""
@@ -436,13 +438,36 @@ class Daemon:
         return None
 
     async def _read_tcp(self):
+        """The TCP link: read until the peer closes or resets it, then reconnect every RECONNECT_S
+        (said once, counted: ``link_errors``, ``link_reopen_failed``, ``link_reconnects``), as the
+        serial link reopens; the service goes on meanwhile (a clean close exiting 0 would not be
+        restarted by ``Restart=on-failure``, a reset exiting 1 would be a restart loop)."""
+        ep = self.endpoint
         while not self.stop.is_set():
-            data = await self._tcp_reader.read(65536)
-            if not data:
-                log.warning("TCP link closed by the autopilot side")
-                self.stop.set()
-                return
-            self.receive(data)
+            if self._tcp_reader is None:
+                try:
+                    self._tcp_reader, self._tcp_writer = await asyncio.wait_for(
+                        asyncio.open_connection(ep.host, ep.port), timeout=5 * RECONNECT_S)
+                except (OSError, TimeoutError) as exc:
+                    self.count("link_reopen_failed")
+                    log.debug("TCP link %s: cannot reconnect: %s", ep, exc)
+                    await self._sleep(RECONNECT_S)
+                    continue
+                self.count("link_reconnects")
+                log.info("TCP link %s reconnected", ep)
+            try:
+                data = await self._tcp_reader.read(65536)
+                why = None if data else "closed by the peer"
+            except OSError as exc:  # ConnectionResetError, a timeout of the kernel's keepalive
+                why = f"{type(exc).__name__}: {exc}"
+            if why is None:
+                self.receive(data)
+                continue
+            self.count("link_errors")
+            log.warning("TCP link %s %s; reconnecting every %.0f s", ep, why, RECONNECT_S)
+            writer, self._tcp_reader, self._tcp_writer = self._tcp_writer, None, None
+            writer.close()
+            await self._sleep(RECONNECT_S)
 
     async def _every(self, period_s, tick):
         loop = asyncio.get_running_loop()

@@ -220,3 +220,57 @@ def test_the_state_files_are_ours_alone(tmp_path):
     Daemon(config.load_service(cfg))
     assert (tmp_path / "state").stat().st_mode & 0o777 == 0o700
     assert (tmp_path / "state" / "reset_counter").stat().st_mode & 0o777 == 0o600
+
+
+def test_a_tcp_link_reset_or_closed_by_the_peer_is_reconnected(tmp_path):
+    # Given `companion run` on a TCP link (issue 14 item 5: a reset killed it, exit 1; a clean
+    # close exited 0, which Restart=on-failure does not restart); When the autopilot's end resets
+    # the connection, then closes it cleanly; Then the daemon reconnects each time (its HEARTBEAT
+    # comes on the new connection), says and counts it, and stops with exit 0 on SIGTERM
+    import socket
+    import struct
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.settimeout(30)
+    port = server.getsockname()[1]
+    cfg = loopback_config(tmp_path, f"tcp:127.0.0.1:{port}", free_port(),
+                          "service: {state_dir: state, log_interval_s: 1.0, status_socket: status.sock}")
+    proc = start_daemon(cfg, tmp_path / "daemon.log")
+    ground = mavlink.MAVLink(None)
+    ground.robust_parsing = True
+
+    def heartbeat_on(conn):
+        conn.settimeout(30)
+        while True:
+            data = conn.recv(4096)
+            assert data, "the daemon closed the link"
+            if any(m.get_type() == "HEARTBEAT" for m in ground.parse_buffer(data) or []):
+                return
+
+    try:
+        conn, _ = server.accept()
+        heartbeat_on(conn)
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        conn.close()  # a reset (RST)
+        conn, _ = server.accept()
+        heartbeat_on(conn)
+        conn.close()  # a clean close (FIN)
+        conn, _ = server.accept()
+        heartbeat_on(conn)
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        server.close()
+    log_text = (tmp_path / "daemon.log").read_text()
+    assert "Traceback" not in log_text, log_text[-3000:]
+    assert log_text.count("reconnecting every 1 s") == 2 and log_text.count("reconnected") >= 2
+    counters = logged_counters(log_text)
+    assert counters["link_errors"] == 2 and counters["link_reconnects"] == 2
