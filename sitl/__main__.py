@@ -7,6 +7,9 @@ landing
     processes on loopback (:func:`sitl.landing.run`); the main job.
 autopilot, camera
     The emulated autopilot and camera on their own (``landing`` starts them).
+campaign
+    A Monte Carlo of landings over a randomised world, each flown in process
+    (:func:`sitl.campaign.run`).
 reproduce
     The paper's two scenarios (and ours) as a seeded Monte Carlo with report.json, figures and
     compare.md (:func:`sitl.reproduce.run`).
@@ -64,6 +67,26 @@ def build_parser():
     land.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
     land.add_argument("--frame-rate-hz", type=positive_number, default=10.0, help="camera frames, Hz")
     land.set_defaults(handler=_cmd_landing)
+    land.add_argument("--world", choices=("nominal", "random"), default="nominal",
+                      help="nominal: today's world (the daemon told the scenario's IMU); random: the "
+                           "world drawn from --seed (sitl/world.py: calibration, timing, layout, ground, "
+                           "distractors, a real-board IMU; the daemon keeps the shipped defaults but "
+                           "for what a user configures) (default: %(default)s)")
+    camp = commands.add_parser(
+        "campaign", help="a Monte Carlo of landings over a randomised world, in process",
+        description="Fly N landings, each over the world of seed S + i, in process on a simulated "
+                    "clock: the emulated autopilot's MAVLink into the product's Session, rendered "
+                    "frames through its detector; print a table and the overall figures "
+                    "(availability, position RMS, error at the last VPE, wrong positions, resets, "
+                    "stopped runs). Exit 0 when no wrong position was sent.")
+    camp.add_argument("--runs", type=whole_count, default=10, help="landings (default: %(default)s)")
+    camp.add_argument("--world", choices=("nominal", "random"), default="random")
+    camp.add_argument("--seed", type=int, default=1, help="the first run's world seed (default: %(default)s)")
+    camp.add_argument("--profile", choices=("paper", "fixed-wing"), default=None,
+                      help="approach profile of every run (default: drawn by each world)")
+    camp.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
+    camp.add_argument("--workers", type=whole_count, default=2, help="processes (default: %(default)s)")
+    camp.set_defaults(handler=_cmd_campaign)
     soak = commands.add_parser(
         "soak", help="approaches back to back against one companion run, with random faults",
         description="One companion run serves approach after approach (images and detections "
@@ -91,6 +114,7 @@ def build_parser():
                          help="once ready, create PATH.<command>.ready and start at the Unix time "
                               "written into PATH (how landing starts its processes together)")
         _segment_and_faults(sub)
+        sub.add_argument("--world", choices=("nominal", "random"), default="nominal")
         sub.add_argument("--report", default=None, metavar="OUT.json")
         if name == "autopilot":
             sub.add_argument("--companion", required=True, metavar="HOST:PORT",
@@ -129,6 +153,11 @@ def build_parser():
                    help="the paper's 5 (x, y, heading, pitch, roll) or 6 with height "
                         "(default: %(default)s)")
     r.add_argument("--workers", type=whole_count, default=2, help="processes (default: %(default)s)")
+    r.add_argument("--world", choices=("nominal", "random"), default="nominal",
+                   help="with --ps image: random renders each run's frames in the world of its own "
+                        "seed (sitl/world.py: true camera and mount off the nominal, timing errors, "
+                        "layout, textured ground, distractors; the IMU stays the scenario's) "
+                        "(default: %(default)s)")
     r.set_defaults(handler=_cmd_reproduce)
     d = commands.add_parser(
         "demo", help="fly the paper's landing approach through the estimator",
@@ -191,7 +220,8 @@ def _cmd_landing(args):
                             speed=args.speed, seed=args.seed, imu=args.imu, gnss_lost_s=args.gnss_lost_s,
                             json_out=args.json, camera=args.camera, record_dir=args.record,
                             router=args.router, faults=args.fault, start_s=args.start_s,
-                            duration_s=args.duration_s, frame_rate_hz=args.frame_rate_hz)
+                            duration_s=args.duration_s, frame_rate_hz=args.frame_rate_hz,
+                            world=args.world)
     except (ValueError, CompanionError) as exc:
         print(f"companion-sitl landing: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -218,12 +248,15 @@ def _cmd_autopilot(args):
     try:
         peer = landing.parse_hostport(args.companion)
         motion, t_td, truth = landing.flight(args.profile, args.scenario, args.seed, start_s=args.start_s,
-                                             duration_s=args.duration_s)
+                                             duration_s=args.duration_s, world=args.world)
     except (ValueError, CompanionError) as exc:
         print(f"companion-sitl autopilot: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    gnss_lost_s = args.gnss_lost_s
+    if args.world == "random":  # the world's GNSS loss, from the segment's start
+        gnss_lost_s = max(landing.world_of(args.world, args.seed, args.profile).gnss_lost_s - args.start_s, 0.0)
     emulator = autopilot.Emulator(truth, t_td, landing.TOUCHDOWN, vehicle=args.vehicle, imu=args.imu,
-                                  gnss_lost_s=args.gnss_lost_s, start_s=args.start_s, faults=args.fault,
+                                  gnss_lost_s=gnss_lost_s, start_s=args.start_s, faults=args.fault,
                                   speed=args.speed,
                                   rng=np.random.default_rng(np.random.SeedSequence(args.seed).spawn(3)[2]))
     clock = _clock(args)
@@ -259,6 +292,8 @@ def _cmd_camera(args):
         return EXIT_USAGE
     t_frames = np.arange(1, int(t_end * args.frame_rate_hz) + 1) / args.frame_rate_hz
     boot = BootClock(autopilot.BOOT_US, args.fault)
+    if args.world == "random":
+        return _camera_world(args, host_port, server, boot)
     cam, mount, landmarks = config.load_calibration(), config.load_mount(), config.load_landmarks()
     rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(2)[1])
     if server is None:
@@ -292,6 +327,62 @@ def _cmd_camera(args):
     return EXIT_OK
 
 
+def _camera_world(args, host_port, server, boot):
+    """The camera of a randomised world (--world random): the world's true camera, mount,
+    ground, distractors, rolling shutter, effects and timing errors."""
+    import json
+
+    import numpy as np
+
+    from sitl import camera_stream, landing
+
+    world = landing.world_of(args.world, args.seed, args.profile)
+    motion, t_td = world.approach()
+    t_end = args.start_s + landing.segment_end(args.profile, args.start_s, args.duration_s, world=world)
+    t_cap, t_stamp = world.frame_times(args.frame_rate_hz, t_end, args.start_s)
+    # simulated time 0 is the segment's start
+    t_cap, t_stamp = t_cap - args.start_s, t_stamp - args.start_s
+    if server is None:
+        frames = camera_stream.world_detections(world, motion, t_cap, t_stamp, args.start_s, args.fault)
+        clock = _clock(args)
+        report = camera_stream.run(clock, frames, host_port, boot, args.latency_s, args.fault)
+    else:
+        clock = _clock(args)
+        try:
+            report = camera_stream.run_world_images(clock, world, motion, t_cap, t_stamp, args.start_s, server,
+                                                    boot, latency_s=args.latency_s,
+                                                    encoding=camera_stream.JPEG if args.encoding == "jpeg"
+                                                    else camera_stream.RAW, faults=args.fault)
+        finally:
+            server.close()
+        report.update(server.counts)
+        report["dropped"] = server.counts["dropped_no_reader"] + server.counts["dropped_busy"]
+        ms = report.pop("render_ms")
+        report["render_ms_median"] = float(np.median(ms)) if ms else None
+        report["render_ms_p95"] = float(np.percentile(ms, 95)) if ms else None
+    report["frames"] = int(t_cap.size)
+    report.update(late_s=clock.late_s, late_at_s=clock.late_at_s, late_count=clock.late_count)
+    if args.report:
+        with open(args.report, "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=1)
+    return EXIT_OK
+
+
+def _cmd_campaign(args):
+    from sitl import campaign
+
+    try:
+        out = campaign.run(args.runs, args.seed, world=args.world, profile=args.profile, workers=args.workers,
+                           json_out=args.json, stream=sys.stdout)
+    except ValueError as exc:
+        print(f"companion-sitl campaign: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        print(f"companion-sitl campaign: error: {args.json}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return EXIT_OK if out["wrong_positions"] == 0 else 1
+
+
 def _cmd_soak(args):
     from sitl import soak
 
@@ -304,7 +395,8 @@ def _cmd_reproduce(args):
 
     try:
         report = reproduce.run(args.scenario, args.runs, args.seed, args.out, profile=args.profile,
-                               ps_mode=args.ps, measurements=args.measurements, workers=args.workers)
+                               ps_mode=args.ps, measurements=args.measurements, workers=args.workers,
+                               world=args.world)
     except (CompanionError, ValueError) as exc:
         print(f"companion-sitl reproduce: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -111,15 +111,16 @@ def run(clock, frames, destination, boot, latency_s=0.05, faults=()):
 # -- images mode ------------------------------------------------------------------------------------
 
 
-def encode_frame(time_usec, image, encoding=JPEG, quality=90):
-    """Header + payload (bytes) of one BGR8 frame (H, W, 3) uint8."""
+def encode_frame(time_usec, image, encoding=JPEG, quality=90, chroma=444):
+    """Header + payload (bytes) of one BGR8 frame (H, W, 3) uint8; chroma: 444 or 420 (JPEG)."""
+    from sitl.camera_model import JPEG_CHROMA
+
     h, w = image.shape[:2]
     if encoding == JPEG:
-        # full-resolution colour (4:4:4): OpenCV's default 4:2:0 costs the centroids 0.4-1.1 px
-        # (docs/photogrammetry.md, the JPEG study), 4:4:4 0.09 px at quality 90
+        # full-resolution colour (4:4:4) by default: OpenCV's default 4:2:0 costs the centroids
+        # 0.4-1.1 px (docs/photogrammetry.md, the JPEG study), 4:4:4 0.09 px at quality 90
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality),
-                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
-                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
+                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_CHROMA[chroma]])
         if not ok:
             raise ValueError("image: JPEG encoding failed")
         payload = buf.tobytes()
@@ -282,6 +283,88 @@ def run_images(clock, t_frames, poses, renderer, landmark_map, server, boot, *, 
         w0 = time.perf_counter()
         image = renderer.render(r_cw_w, C_wc, image_patches(landmark_map, t, faults), effects, rng)
         data = encode_frame(boot.us(t), image, encoding, quality)
+        spent = time.perf_counter() - w0
+        render_s = spent if render_s is None else 0.7 * render_s + 0.3 * spent
+        out["render_ms"].append(round(spent * 1e3, 2))
+        out["rendered"] += 1
+        if clock.now() > due:
+            out["late_offers"] += 1
+        clock.wait_until(due)
+        server.offer(data)
+    return out
+
+
+# -- the randomised world (sitl.world) ----------------------------------------------------------------
+
+
+def world_patches(world, t, faults=()):
+    """The world's painted ground at simulated time t with the camera's faults: an occluded
+    landmark's disc is not painted, a spurious one is painted at the distractor's place."""
+    from sitl.camera_model import Patch
+
+    patches = list(world.distractors)
+    lmap = world.landmark_map()
+    for j, (name, lm) in enumerate(zip(LANDMARKS, world.landmarks, strict=True)):
+        if active(faults, "occlude", t, name):
+            continue
+        p = spurious_position_w(lmap, j) if active(faults, "spurious", t, name) else lm.position_w
+        patches.append(Patch((float(p[0]), float(p[1])), (float(lm.diameter_m),), tuple(lm.paint_bgr)))
+    return patches
+
+
+def world_detections(world, motion, t_cap, t_stamp, start_s=0.0, faults=(), sigma_px=0.3):
+    """Detections mode in a world: [(t_stamp_s, [uv or None] * 3)], each frame's centroids through
+    the true camera and mount at its true capture time (start_s + t_cap), stamped at t_stamp
+    (simulated s; the stamps carry the world's offset and jitter) and delivered in that order."""
+    cam, lmap = world.camera_true(), world.landmark_map()
+    rng = world.rng("noise")
+    out = []
+    for t, ts, (r_cw_w, C_wc) in zip(t_cap, t_stamp, world.camera_poses(motion, start_s + np.asarray(t_cap)),
+                                     strict=True):
+        positions = lmap.positions_w.copy()
+        for j, name in enumerate(LANDMARKS):
+            if active(faults, "spurious", t, name):
+                positions[j] = spurious_position_w(lmap, j)
+        uv = cam.project((positions - r_cw_w) @ C_wc) + rng.normal(0, sigma_px, (3, 2))
+        row = []
+        for j, lm in enumerate(lmap.landmarks):
+            if not (np.isfinite(uv[j]).all() and cam.in_image(uv[j:j + 1], 2.0).all()) or \
+                    active(faults, "occlude", t, LANDMARKS[j]):
+                row.append(None)
+                continue
+            if not active(faults, "spurious", t, LANDMARKS[j]):
+                uv[j] += centroid_bias_px(cam, r_cw_w, C_wc, lm)
+            row.append(uv[j].copy())
+        out.append((float(ts), row))
+    return out
+
+
+def run_world_images(clock, world, motion, t_cap, t_stamp, start_s, server, boot, *, latency_s=0.05,
+                     encoding=JPEG, faults=()):
+    """Images mode in a world: each frame rendered by the world (:meth:`sitl.world.World.render`:
+    true camera and mount, textured ground, distractors, rolling shutter, blur, noise, exposure)
+    at its true capture time start_s + t_cap, encoded at the world's JPEG quality and chroma,
+    stamped at t_stamp (the world's offset and jitter) and offered at capture + latency on the
+    simulated clock (t_cap, t_stamp simulated s). Returns the counts as :func:`run_images`."""
+    import dataclasses
+
+    renderer = world.renderer()
+    effects = dataclasses.replace(world.effects, jpeg_quality=None)  # the link encodes it once
+    rng = world.rng("noise")
+    out = {"rendered": 0, "skipped_slow": 0, "stopped": 0, "late_offers": 0, "render_ms": []}
+    render_s = None
+    for t, ts in zip(t_cap, t_stamp, strict=True):
+        if active(faults, "camera-stop", t):
+            out["stopped"] += 1
+            continue
+        due = t + latency_s
+        if render_s is not None and clock.now() + render_s * clock.speed > due:
+            out["skipped_slow"] += 1
+            continue
+        w0 = time.perf_counter()
+        image = world.render(renderer, motion, start_s + float(t), rng, world_patches(world, t, faults), effects)
+        data = encode_frame(boot.us(float(ts)), image, encoding, world.effects.jpeg_quality or 90,
+                            world.effects.jpeg_chroma)
         spent = time.perf_counter() - w0
         render_s = spent if render_s is None else 0.7 * render_s + 0.3 * spent
         out["render_ms"].append(round(spent * 1e3, 2))

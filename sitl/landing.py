@@ -13,6 +13,7 @@ otherwise; 2 for bad arguments.
 """
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -39,24 +40,41 @@ DEG_PER_H = math.radians(1.0) / 3600.0
 LATE_WARN_S = 0.05  # simulated s behind schedule worth a warning: 10 IMU samples at 200 Hz
 
 
-def flight(profile, scenario_name, seed, imu_rate_hz=200.0, start_s=0.0, duration_s=None):
+@functools.lru_cache(maxsize=2)
+def world_of(name, seed, profile):
+    """The :class:`sitl.world.World` of ``--world name --seed seed`` on profile (built once)."""
+    from sitl.world import make_world
+
+    return make_world(name, seed, profile)
+
+
+def flight(profile, scenario_name, seed, imu_rate_hz=200.0, start_s=0.0, duration_s=None, world="nominal"):
     """(motion, t_td, truth) of the segment [start_s, start_s + duration_s] of the approach (to
     touchdown without a duration); truth = (t, omega_m, f_m, lla, v, C), t in simulated seconds
-    from the segment's start, with the scenario's IMU errors drawn from seed."""
-    motion, t_td = landing_approach(np.array(TOUCHDOWN), PROFILES[profile])
+    from the segment's start, with the scenario's IMU errors drawn from seed; world "random":
+    the trajectory and the IMU (its errors, drawn from its own stream) of the world of seed,
+    the scenario unused."""
+    if world == "nominal":
+        motion, t_td = landing_approach(np.array(TOUCHDOWN), PROFILES[profile])
+        imu = scenarios.load_scenario(scenario_name).imu
+        rng = np.random.default_rng(seed)
+    else:
+        w = world_of(world, seed, profile)
+        motion, t_td = w.approach()
+        imu, rng = w.imu, w.rng("imu")
     end = start_s + segment_end(profile, start_s, duration_s)
-    sc = scenarios.load_scenario(scenario_name)
     t = np.arange(int(round((end - start_s) * imu_rate_hz)) + 1) / imu_rate_hz
     omega, f = motion.imu_rates(start_s + t)
-    rng = np.random.default_rng(seed)
-    omega_m, f_m = sc.imu.sample_rates(omega, f, 1.0 / imu_rate_hz, sc.imu.draw_biases(rng), rng)
+    omega_m, f_m = imu.sample_rates(omega, f, 1.0 / imu_rate_hz, imu.draw_biases(rng), rng)
     lla, v, _, C = motion.truth(start_s + t)
     return motion, t_td, (t, omega_m, f_m, lla, v, C)
 
 
-def segment_end(profile, start_s=0.0, duration_s=None):
-    """Simulated end time (s) of the segment: the frames run to it."""
-    _, t_td = landing_approach(np.array(TOUCHDOWN), PROFILES[profile])
+def segment_end(profile, start_s=0.0, duration_s=None, world=None):
+    """Simulated end time (s) of the segment: the frames run to it. world: a World (its
+    approach; the same touchdown time as the profile's)."""
+    _, t_td = (landing_approach(np.array(TOUCHDOWN), PROFILES[profile]) if world is None
+               else world.approach())
     if not 0.0 <= start_s < t_td - 1.0:
         raise ValueError(f"start_s must be in [0, {t_td - 1.0:.1f}] s for the {profile} approach, "
                          f"got {start_s}")
@@ -171,7 +189,7 @@ def start_daemon(cfg, env, timeout_s=20.0):
 
 def fly_children(folder, ports, *, vehicle, profile, scenario, seed, env, speed=1.0, imu="highres",
                  gnss_lost_s=5.0, camera="detections", frame_rate_hz=10.0, encoding="jpeg", faults=(),
-                 start_s=0.0, duration_s=None, ap_port=None, during=None):
+                 start_s=0.0, duration_s=None, ap_port=None, during=None, world="nominal"):
     """Fly one approach (or segment): the emulated autopilot (to ap_port, default the daemon's)
     and camera start, build their truth, and are released together on one simulated clock;
     during() is called every 0.1 s while they fly. Returns (autopilot exit code, camera exit code,
@@ -179,7 +197,7 @@ def fly_children(folder, ports, *, vehicle, profile, scenario, seed, env, speed=
     work = pathlib.Path(tempfile.mkdtemp(prefix="approach-", dir=folder))
     start_file = work / "start"
     common = ["--profile", profile, "--scenario", scenario, "--seed", str(seed), "--speed", str(speed),
-              "--start-file", str(start_file), "--start-s", repr(float(start_s))]
+              "--start-file", str(start_file), "--start-s", repr(float(start_s)), "--world", world]
     if duration_s is not None:
         common += ["--duration-s", repr(float(duration_s))]
     for f in faults:
@@ -210,23 +228,37 @@ def fly_children(folder, ports, *, vehicle, profile, scenario, seed, env, speed=
 
 def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, seed=1, imu="highres",
         gnss_lost_s=5.0, json_out=None, stream=sys.stdout, camera="detections", record_dir=None,
-        router=None, faults=(), start_s=0.0, duration_s=None, frame_rate_hz=10.0, encoding="jpeg"):
+        router=None, faults=(), start_s=0.0, duration_s=None, frame_rate_hz=10.0, encoding="jpeg",
+        world="nominal"):
     """Fly one loopback landing (or segment); returns (exit status, result dict). Prints the
     table to stream. faults: :class:`sitl.clock.Fault` or their text; gnss_lost_s and the
-    faults' times count from the segment's start."""
+    faults' times count from the segment's start. world: "nominal" (today's: the daemon told
+    the scenario's IMU) or "random" (:mod:`sitl.world` of seed: its trajectory, IMU, GNSS loss,
+    camera and layout; the daemon gets the shipped defaults but for what a user configures, the
+    scenario and gnss_lost_s unused)."""
     profile = profile or ("fixed-wing" if vehicle == "plane" else "paper")
     faults = [str(f) for f in faults]
     with tempfile.TemporaryDirectory(prefix="companion-sitl-") as folder:
         ports = Ports.free()
-        cfg = service_config(folder, ports.mav, ports.det, scenario,
-                             camera_source=f"sitl:127.0.0.1:{ports.cam}" if camera == "images" else None,
-                             record_dir=record_dir)
+        source = f"sitl:127.0.0.1:{ports.cam}" if camera == "images" else None
+        if world == "nominal":
+            cfg = service_config(folder, ports.mav, ports.det, scenario, camera_source=source,
+                                 record_dir=record_dir)
+        else:
+            w = world_of(world, seed, profile)
+            cfg = w.daemon_config(folder, f"udpin:127.0.0.1:{ports.mav}", camera_source=source,
+                                  detections=f"udpin:127.0.0.1:{ports.det}", record_dir=record_dir,
+                                  log_interval_s=5.0)
+            gnss_lost_s = max(w.gnss_lost_s - start_s, 0.0)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
         wall0 = time.time()
         daemon = start_daemon(cfg, env)
         result = {"vehicle": vehicle, "profile": profile, "scenario": scenario, "speed": speed,
                   "camera_mode": camera, "router": router, "faults": faults, "start_s": start_s,
-                  "duration_s": duration_s, "record_dir": str(record_dir) if record_dir else None}
+                  "duration_s": duration_s, "record_dir": str(record_dir) if record_dir else None,
+                  "world": world if world == "nominal" else world_of(world, seed, profile).summary()}
+        if world != "nominal":
+            result["scenario"] = f"{world_of(world, seed, profile).imu_name} (world {world}, seed {seed})"
         if daemon.proc.poll() is not None:  # it did not start: say why, fly nothing
             rc = daemon.stop()
             result.update(daemon_exit_code=rc, daemon_alive_at_end=False, vpe_count=0,
@@ -252,7 +284,8 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
         autopilot_rc, camera_rc, ap_result, cam_result = fly_children(
             folder, ports, vehicle=vehicle, profile=profile, scenario=scenario, seed=seed, env=env,
             speed=speed, imu=imu, gnss_lost_s=gnss_lost_s, camera=camera, frame_rate_hz=frame_rate_hz,
-            encoding=encoding, faults=faults, start_s=start_s, duration_s=duration_s, ap_port=ap_port)
+            encoding=encoding, faults=faults, start_s=start_s, duration_s=duration_s, ap_port=ap_port,
+            world=world)
         daemon_alive = daemon.proc.poll() is None
         daemon_rc = daemon.stop()
         router_rc = router_proc.stop(timeout=5.0) if router_proc is not None else None

@@ -238,9 +238,10 @@ class World:
         return [camera_pose_from_body(earth.ned_from_lla(lla[k], td), C_wn0 @ earth.C_en(lla[k, 0], lla[k, 1]) @ C[k],
                                       mount) for k in range(len(lla))]
 
-    def render(self, renderer, motion, t, rng, patches=None):
+    def render(self, renderer, motion, t, rng, patches=None, effects=None):
         """The frame exposed at approach time t (mid-readout): BGR (H, W, 3) uint8, the patches
-        (default :meth:`patches`) at the poses of their rows when the shutter rolls."""
+        (default :meth:`patches`) at the poses of their rows when the shutter rolls; effects:
+        instead of the world's (e.g. without JPEG when the link encodes)."""
         patches = self.patches() if patches is None else patches
         (r_cw_w, C_wc), = self.camera_poses(motion, [t])
         poses = None
@@ -249,7 +250,8 @@ class World:
             uv = renderer_project(renderer, (centres - r_cw_w) @ C_wc)
             row = np.where(np.isfinite(uv[:, 1]), np.clip(uv[:, 1], 0.0, self.height_px - 1.0), 0.5 * self.height_px)
             poses = self.camera_poses(motion, t + (row / (self.height_px - 1.0) - 0.5) * self.readout_s)
-        return renderer.render(r_cw_w, C_wc, patches, self.effects, rng, patch_poses=poses)
+        return renderer.render(r_cw_w, C_wc, patches, self.effects if effects is None else effects, rng,
+                               patch_poses=poses)
 
     def landmarks_in_view(self, motion, t, margin_px=2.0):
         """(n, 3) bool: whether each landmark's centre is in the true camera's image at times t."""
