@@ -17,13 +17,14 @@ state, no display).
 """
 
 import dataclasses
+import json
 import os
 
 import numpy as np
 
 from companion import ins
 from companion.errors import InputFileError, OutputFileError
-from companion.logs import readers
+from companion.logs import autopilot_vision, imu_figures, imu_stats, readers, verdict
 from companion.logs.report import GAP_FACTOR, Report
 from companion.logs.report import figure as _figure
 from companion.logs.report import fmt as _fmt
@@ -78,15 +79,24 @@ def default_start(log, origin=None):
 
 
 def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=None,
-                          max_gap=ins.DEFAULT_MAX_GAP):
-    """The autopilot-log report (see the module docstring). Returns a :class:`Report`."""
+                          max_gap=ins.DEFAULT_MAX_GAP, config=None, autopilot_log=None):
+    """The autopilot-log report (see the module docstring). config: the service config whose
+    ``imu:`` the measured IMU is judged against (default: the shipped companion.yaml). Returns a
+    :class:`Report`."""
+    if autopilot_log is not None:
+        raise InputFileError(path, "--autopilot-log goes with a session; this is an autopilot log")
     log = readers.read_log(path)
+    settings = verdict.imu_settings(config)
     try:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as exc:
         raise OutputFileError(f"{out_dir}: cannot create: {exc.strerror or exc}") from None
     timing = imu_timing(log.imu)
-    figures = [_save(_imu_figure(log, timing), out_dir, "imu.png")]
+    integrable = timing.rate_hz >= verdict.RATE_FAIL_HZ and timing.median_s <= max_gap
+    st = imu_statistics(log) if integrable else {}
+    figures = [_save(imu_figures.imu_figure(log, timing, st), out_dir, "imu.png")]
+    if st.get("gyro_allan") is not None:
+        figures.append(_save(imu_figures.allan_figure(log, st, settings), out_dir, "allan.png"))
     run, why_not = None, None
     t_start = default_start(log, origin) if start is None else start
     try:
@@ -97,15 +107,26 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
         figures.append(_save(_drift_figure(run), out_dir, "drift.png"))
     if log.modes or log.gps is not None:
         figures.append(_save(_modes_figure(log), out_dir, "modes.png"))
-    text = _markdown(log, timing, run, why_not, figures)
+    vision = autopilot_vision.summary(log)
+    if vision is not None and vision.get("received"):
+        figures.append(_save(autopilot_vision.figure(vision, os.path.basename(path),
+                                                     "t, s from the log's start"), out_dir, "vision.png"))
+    checks = verdict.imu_checks(log, timing, run, why_not, st, settings, max_gap) + verdict.vision_checks(vision)
+    text = "\n".join(_markdown(log, timing, integrable, run, why_not, figures, checks, st, settings,
+                                vision))
     report = os.path.join(out_dir, "report.md")
-    try:
-        with open(report, "w", encoding="utf-8") as f:
-            f.write(text)
-    except OSError as exc:
-        raise OutputFileError(f"{report}: cannot write: {exc.strerror or exc}") from None
-    lines = [f"{path}: {log.format}, IMU {log.imu.source} at {timing.rate_hz:.1f} Hz, "
-             f"{len(timing.gaps)} gaps"]
+    summary = _summary(log, timing, run, why_not, st, settings, vision, checks)
+    for target, content in ((report, text), (os.path.join(out_dir, "summary.json"),
+                                              json.dumps(summary, indent=1, allow_nan=False))):
+        try:
+            with open(target, "w", encoding="utf-8") as f:
+                f.write(content)
+        except OSError as exc:
+            raise OutputFileError(f"{target}: cannot write: {exc.strerror or exc}") from None
+    lines = [f"{path}: {log.format}, IMU {log.imu.source} at {timing.rate_hz:.1f} Hz"
+             + (f", {len(timing.gaps)} gaps" if integrable else " (too slow to integrate)"),
+             f"verdict: {verdict.overall(checks)} ("
+             + ", ".join(f"{c.name} {c.result}" for c in checks if c.result != verdict.PASS) + ")"]
     if run is not None:
         end = ins.drift_table(run.drift)[-1]
         lines.append(f"free-inertial from t = {run.init.t:.3f} s: after {end[0]:.1f} s "
@@ -113,29 +134,95 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
                      "deg")
     else:
         lines.append(f"no free-inertial run: {why_not}")
-    return Report(report, tuple(figures), log.truncated, tuple(lines))
+    return Report(report, tuple(figures), log.truncated, tuple(lines), verdict.overall(checks),
+                  None if integrable else f"the IMU at {timing.rate_hz:.2f} Hz cannot be integrated")
 
 
-def _imu_figure(log, timing):
+def imu_statistics(log):
+    """The IMU's characterisation (dict): still (t0, t1) s or None, rest, gyro_allan, accel_allan
+    (imu_stats.Allan) at rest; implied biases against the autopilot; vibration (t, (w, 3)) and
+    its maximum with its source; clipping count and source; gyro_bias_dph and accel_bias_mps2 as
+    (value, how measured)."""
     imu = log.imu
-    fig, (ax_dt, ax_norm) = _figure(2, f"{os.path.basename(log.path)}: IMU {imu.source}")
-    dt = np.diff(imu.t)
-    ax_dt.semilogy(imu.t[1:], np.where(dt > 0, dt, np.nan) * 1e3, ".", ms=2)
-    ax_dt.axhline(GAP_FACTOR * timing.median_s * 1e3, color="r", lw=0.8,
-                  label=f"gap: > {GAP_FACTOR:g} x median ({timing.rate_hz:.1f} Hz)")
-    ax_dt.set_ylabel("interval, ms")
-    ax_dt.legend(loc="upper right", fontsize=8)
-    # norms of rates: per-sample increments are divided by the interval
-    span = np.diff(imu.t, prepend=np.nan) if imu.increments else np.ones(len(imu.t))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.degrees(np.linalg.norm(imu.gyro_b, axis=1) / span)
-        f = np.linalg.norm(imu.accel_b, axis=1) / span
-    ax_norm.plot(imu.t, f, lw=0.5, label="|f_ib_b|, m/s^2")
-    ax_norm.plot(imu.t, w, lw=0.5, label="|omega_ib_b|, deg/s")
-    ax_norm.set_ylabel("norm")
-    ax_norm.set_xlabel("t, s from the log's start")
-    ax_norm.legend(loc="upper right", fontsize=8)
-    return fig
+    st = {"still": None, "rest": None, "gyro_allan": None, "accel_allan": None}
+    armed = [(m.t, log.modes[i + 1].t if i + 1 < len(log.modes) else float(imu.t[-1]))
+             for i, m in enumerate(log.modes) if m.armed]
+    segments = imu_stats.stationary_segments(imu, armed)
+    if segments and segments[0][1] - segments[0][0] >= imu_stats.MIN_STILL_S:
+        st["still"] = segments[0]
+        st["gyro_allan"], st["accel_allan"] = imu_stats.allan_of_segment(imu, segments[0])
+        st["rest"] = imu_stats.at_rest(imu, segments[0])
+    st["implied"] = imu_stats.implied_biases(imu, log.solution)
+    vt, vib = imu_stats.vibration(imu)
+    st["vibration"] = (vt, vib)
+    x = log.extra
+    logged = next(((k, ax) for k, ax in (("VIBE", ("VibeX", "VibeY", "VibeZ")),
+                                         ("VIBRATION", ("vibration_x", "vibration_y", "vibration_z")))
+                   if k in x and all(a in x[k] for a in ax)), None)
+    if logged is not None:
+        st["vibration_max"] = float(max(np.nanmax(x[logged[0]][a]) for a in logged[1]))
+        st["vibration_source"] = f"the autopilot's {logged[0]}, max"
+    elif len(vib):
+        st["vibration_max"] = float(np.nanmax(vib))
+        st["vibration_source"] = "spread of the sample-to-sample change in 1 s, max"
+    clip_fields = next(((k, ax) for k, ax in (("VIBE", ("Clip0", "Clip1", "Clip2")),
+                                              ("VIBRATION", ("clipping_0", "clipping_1", "clipping_2")),
+                                              ("vehicle_imu_status", ("accel_clipping[0]", "accel_clipping[1]",
+                                                                      "accel_clipping[2]")))
+                        if k in x and all(a in x[k] for a in ax)), None)
+    if clip_fields is not None:
+        k, ax = clip_fields
+        st["clipping"] = int(sum(np.nanmax(x[k][a]) - np.nanmin(x[k][a]) for a in ax))
+        st["clipping_source"] = f"the autopilot's {k} counters"
+    else:
+        flat = imu_stats.clipping(imu)
+        if flat is not None:
+            st["clipping"], st["clipping_source"] = int(flat.sum()), "flat tops at the extremes"
+    if st["rest"] is not None:
+        a, b = st["still"]
+        st["gyro_bias_dph"] = (float(np.max(np.abs(st["rest"]["gyro_mean"]))) / imu_stats.DEG_H,
+                               f"largest axis, mean at rest over {a:.0f}-{b:.0f} s")
+        st["accel_bias_mps2"] = (abs(st["rest"]["accel_norm_minus_g"]), "norm of f minus 9.80665, at rest")
+    elif st["implied"] is not None:
+        imp = st["implied"]
+        st["gyro_bias_dph"] = (float(np.max(np.abs(imp["gyro_b"]))) / imu_stats.DEG_H,
+                               f"largest axis, against the autopilot's attitude over {imp['windows']} "
+                               f"windows of {imu_stats.BIAS_WINDOW_S:g} s")
+        if imp["accel_n"] is not None:
+            st["accel_bias_mps2"] = (float(np.max(np.abs(imp["accel_n"]))),
+                                     "largest NED axis, against the autopilot's velocity and attitude")
+    return st
+
+
+def _summary(log, timing, run, why_not, st, settings, vision, checks):
+    """summary.json of an autopilot log: the verdict and the report's numbers (strict JSON)."""
+    from companion.logs.session_analysis import _plain
+
+    def allan(a):
+        return None if a is None else {"noise_density": a.noise_density, "bias_instability": a.bias_instability,
+                                       "segment_s": a.segment}
+
+    out = {**verdict.as_json(checks), "log": log.path, "format": log.format, "info": log.info,
+           "imu": {"source": log.imu.source, "samples": len(log.imu.t), "rate_hz": timing.rate_hz,
+                   "gaps": len(timing.gaps), "longest_gap_s": timing.gaps[0][1] if timing.gaps else 0.0,
+                   "backwards": timing.backwards, "stationary_s": st.get("still"),
+                   "gyro_allan_rad_s": allan(st.get("gyro_allan")),
+                   "accel_allan_m_s2": allan(st.get("accel_allan")),
+                   "gyro_bias_dph": st.get("gyro_bias_dph"), "accel_bias_mps2": st.get("accel_bias_mps2"),
+                   "vibration_max_m_s2": st.get("vibration_max"), "clipping": st.get("clipping")},
+           "imu_settings": settings, "messages": [list(m) for m in log.messages],
+           "modes": [[m.t, m.mode, m.armed] for m in log.modes],
+           "free_inertial": None if run is None else {
+               "start_s": run.init.t, "drift": [list(r) for r in ins.drift_table(run.drift)],
+               "columns": ["after_s", "horizontal_m", "height_m", "speed_m_s", "roll_deg", "pitch_deg",
+                           "yaw_deg"]},
+           "free_inertial_why_not": why_not,
+           "vision": None if vision is None else {k: v for k, v in vision.items()
+                                                  if not isinstance(v, np.ndarray) and k != "test_ratio"},
+           "truncated": None if log.truncated is None else dataclasses.asdict(log.truncated)}
+    if vision is not None and vision.get("test_ratio"):
+        out["vision"]["test_ratio"] = {k: v for k, v in vision["test_ratio"].items() if k not in ("t", "values")}
+    return _plain(out)
 
 
 def _drift_figure(run):
@@ -175,41 +262,60 @@ def _modes_figure(log):
     return fig
 
 
-def _markdown(log, timing, run, why_not, figures):
-    imu, sol = log.imu, log.solution
-    out = [f"# {os.path.basename(log.path)}", "",
-           f"- file: `{log.path}` ({os.path.getsize(log.path)} bytes), format {log.format}",
-           f"- IMU: {imu.source}, {'increments' if imu.increments else 'rates'}, body axes FRD, "
-           f"{len(imu.t)} samples over {imu.t[0]:.3f} to {imu.t[-1]:.3f} s "
-           "(t: seconds from the log's start)"]
+def _markdown(log, timing, integrable, run, why_not, figures, checks, st, settings, vision):
+    imu, sol, info = log.imu, log.solution, log.info
+    names = {os.path.basename(f) for f in figures}
+    reference = "the reference" if log.format == "ansfl" else "the autopilot's"
+    out = [f"# {os.path.basename(log.path)}", ""]
+    out += verdict.markdown(checks, "Can I land on this IMU? The docs' checks (docs/logs.md, \"How to "
+                            "judge an IMU\"), then the measured noise and biases against the filter's "
+                            f"`imu:` settings (`{settings['file']}`).")
+    sitl = {True: "yes (simulated sensors)", False: "no", None: "cannot tell"}[info.get("sitl")]
+    out += ["## The log", "",
+            f"- file: `{log.path}` ({os.path.getsize(log.path)} bytes), format {log.format}",
+            f"- hardware: {info.get('hardware') or 'not logged'}; firmware: {info.get('firmware') or 'not logged'}"
+            + (f"; vehicle: {info['vehicle']}" if info.get("vehicle") else "") + f"; SITL: {sitl}",
+            f"- IMU: {imu.source}, {'increments' if imu.increments else 'rates'}, body axes FRD, "
+            f"{len(imu.t)} samples over {imu.t[0]:.3f} to {imu.t[-1]:.3f} s "
+            "(t: seconds from the log's start)",
+            f"- reference solution: {info.get('reference', reference)}"]
     for name in ("position", "velocity", "attitude"):
         tr = getattr(sol, name)
-        out.append(f"- autopilot's {name}: " + ("not in the log" if tr is None else
+        out.append(f"- {reference} {name}: " + ("none (see the notes)" if tr is None else
                    f"{tr.source}, {len(tr.t)} samples over {tr.t[0]:.3f} to {tr.t[-1]:.3f} s"))
-    height = "ellipsoidal (WGS-84)" if sol.height == "ellipsoidal" else "above mean sea level"
-    out.append(f"- height: {height}")
+    if sol.position is not None:
+        height = "ellipsoidal (WGS-84)" if sol.height == "ellipsoidal" else "above mean sea level"
+        out.append(f"- height: {height}")
     if log.truncated is not None:
         tr = log.truncated
         out.append(f"- **truncated**: read up to byte {tr.offset} of {tr.size} ({tr.problem})")
     out += [f"- note: {n}" for n in log.notes]
-    out += ["", "## IMU rate and gaps", "",
-            f"Median interval {timing.median_s * 1e3:.3f} ms ({timing.rate_hz:.2f} Hz); "
-            f"{len(timing.gaps)} intervals longer than {GAP_FACTOR:g} medians; "
-            f"{timing.backwards} intervals with time not increasing.", ""]
-    if timing.gaps:
-        out += ["| at t, s | gap, s |", "|---:|---:|"]
-        out += [f"| {t:.3f} | {g:.3f} |" for t, g in timing.gaps[:10]]
-        if len(timing.gaps) > 10:
-            out.append(f"| ... | {len(timing.gaps) - 10} more |")
-        out.append("")
-    out += ["![IMU](imu.png)", "", "## Free-inertial drift against the autopilot's solution", ""]
+    out += ["", "## IMU rate and gaps", ""]
+    if not integrable:
+        out += [f"Median interval {timing.median_s:.3f} s ({timing.rate_hz:.2f} Hz): a telemetry-rate "
+                "stream, not an IMU the SINS can integrate; no gaps table, no characterisation.", ""]
+    else:
+        out += [f"Median interval {timing.median_s * 1e3:.3f} ms ({timing.rate_hz:.2f} Hz); "
+                f"{len(timing.gaps)} intervals longer than {GAP_FACTOR:g} medians; "
+                f"{timing.backwards} intervals with time not increasing.", ""]
+        if timing.gaps:
+            out += ["| at t, s | gap, s |", "|---:|---:|"]
+            out += [f"| {t:.3f} | {g:.3f} |" for t, g in timing.gaps[:10]]
+            if len(timing.gaps) > 10:
+                out.append(f"| ... | {len(timing.gaps) - 10} more |")
+            out.append("")
+    out += ["![IMU](imu.png)", ""] if "imu.png" in names else []
+    if integrable:
+        out += _characterisation(st, settings) + (["![Allan deviation](allan.png)", ""]
+                                                  if "allan.png" in names else [])
+    out += [f"## Free-inertial drift against {reference} solution", ""]
     if run is None:
         out += [f"Not computed: {why_not}.", ""]
     else:
         s = run.summary
         out += [f"Our SINS starts at t = {run.init.t:.3f} s from {run.init_from} and runs on "
                 f"the IMU alone ({s.rows_integrated} samples integrated, {s.rows_skipped} "
-                "skipped). Ours minus the autopilot's; height positive when ours is above:", "",
+                f"skipped). Ours minus {reference}; height positive when ours is above:", "",
                 "| after, s | horizontal, m | height, m | speed, m/s | roll, deg | pitch, deg "
                 "| yaw, deg |", "|---:|---:|---:|---:|---:|---:|---:|"]
         for row in ins.drift_table(run.drift):
@@ -221,9 +327,60 @@ def _markdown(log, timing, run, why_not, figures):
         out += [f"| {m.t:.3f} | {m.mode} | {'yes' if m.armed else 'no'} |" for m in log.modes]
     else:
         out.append("The log has no modes.")
-    if any(f.endswith("modes.png") for f in figures):
+    if "modes.png" in names:
         out += ["", "![modes](modes.png)"]
-    return "\n".join(out) + "\n"
+    out += ["", "## The autopilot's messages", ""]
+    if log.messages:
+        out += ["| t, s | severity | text |", "|---:|---|---|"]
+        out += [f"| {t:.3f} | {sev or ''} | {text.strip().replace('|', '/')} |" for t, sev, text in log.messages[:60]]
+        if len(log.messages) > 60:
+            out.append(f"| ... | | {len(log.messages) - 60} more (summary.json has them all) |")
+    else:
+        out.append("None in the log.")
+    out.append("")
+    if log.format in ("DataFlash", "ULog"):
+        out += autopilot_vision.markdown(vision, os.path.basename(log.path))
+        out += ["![vision](vision.png)", ""] if "vision.png" in names else []
+    return out
+
+
+def _characterisation(st, settings):
+    """The IMU characterisation section: at rest, Allan, implied biases, vibration, clipping."""
+    out = ["## The IMU characterised", ""]
+    dph = imu_stats.DEG_H
+    if st.get("still") is not None:
+        a, b = st["still"]
+        r, ga, aa = st["rest"], st["gyro_allan"], st["accel_allan"]
+        out += [f"Stationary from t = {a:.1f} to {b:.1f} s ({b - a:.0f} s). Per axis (x forward, y right, "
+                "z down), against the filter's `imu:` settings:", "",
+                "| | x | y | z | imu: setting |", "|---|---:|---:|---:|---|",
+                "| gyro mean at rest, deg/h | " + " | ".join(f"{v / dph:.1f}" for v in r["gyro_mean"])
+                + f" | gyro_bias_dph {settings['gyro_bias_dph']:g} (1 sigma; earth rate up to 15 deg/h included) |",
+                "| gyro noise density (Allan), deg/h/rtHz | " + " | ".join(f"{v / dph:.2f}" for v in ga.noise_density)
+                + f" | gyro_noise_dph_rthz {settings['gyro_noise_dph_rthz']:g} |",
+                "| gyro bias instability (Allan), deg/h | " + " | ".join(f"{v / dph:.2f}" for v in ga.bias_instability)
+                + (" | an upper bound: the segment ends before the deviation's minimum |" if ga.bound else " | |"),
+                "| accel mean at rest, m/s^2 | " + " | ".join(f"{v:.4f}" for v in r["accel_mean"])
+                + f" | norm {r['accel_norm']:.4f}: {r['accel_norm_minus_g']:+.4f} from 9.80665 |",
+                "| accel noise density (Allan), m/s^2/rtHz | " + " | ".join(f"{v:.2e}" for v in aa.noise_density)
+                + f" | accel_noise_mps2_rthz {settings['accel_noise_mps2_rthz']:g} |",
+                "| accel bias instability (Allan), m/s^2 | " + " | ".join(f"{v:.2e}" for v in aa.bias_instability)
+                + (" (upper bounds)" if aa.bound else "") + f" | accel_bias_mps2 {settings['accel_bias_mps2']:g} (1 sigma) |", ""]
+    else:
+        out += ["No stationary segment of 10 s or more (the rate's spread under 0.6 deg/s and |f|'s "
+                "under 0.05 m/s^2 in every second): no Allan deviation, no biases at rest.", ""]
+    imp = st.get("implied")
+    if imp is not None:
+        out += [f"Against the autopilot's own attitude (median of {imp['windows']} windows of "
+                f"{imu_stats.BIAS_WINDOW_S:g} s; its attitude error included): gyro bias "
+                + " / ".join(f"{v / dph:.1f}" for v in imp["gyro_b"]) + " deg/h (x / y / z)"
+                + ("" if imp["accel_n"] is None else "; accelerometer error in NED "
+                   + " / ".join(f"{v:.3f}" for v in imp["accel_n"]) + " m/s^2 (north / east / down)") + ".", ""]
+    if st.get("vibration_max") is not None:
+        out.append(f"Vibration: {st['vibration_max']:.2f} m/s^2 ({st['vibration_source']}).")
+    if st.get("clipping") is not None:
+        out.append(f"Clipping: {st['clipping']} ({st['clipping_source']}).")
+    return out + [""]
 
 
 # -- recorded sessions ----------------------------------------------------------------------------

@@ -39,13 +39,16 @@ CLIP_MIN = 3.0 * G0  # a flat top below this is not a sensor range (m/s^2)
 class Allan:
     """Overlapping Allan deviation of one sensor's three axes. tau (k,) s; adev (k, 3) (rad/s or
     m/s^2); noise_density (3,) rad/s/sqrt(Hz) or m/s^2/sqrt(Hz) (adev at tau = 1 s of the -1/2
-    line); bias_instability (3,) (min adev / 0.664); the segment (t0, t1) s it was read from."""
+    line); bias_instability (3,) (min adev / 0.664); the segment (t0, t1) s it was read from;
+    bound: True when an axis's minimum is at the longest tau (the segment is too short to reach
+    the flat bottom: bias_instability is then an upper bound)."""
 
     tau: np.ndarray
     adev: np.ndarray
     noise_density: np.ndarray
     bias_instability: np.ndarray
     segment: tuple
+    bound: bool = False
 
 
 def rates(imu):
@@ -67,8 +70,10 @@ def _windows(t, window_s):
     return [(int(a), int(b)) for a, b in zip(idx[:-1], idx[1:], strict=True) if b - a >= 3]
 
 
-def stationary_segments(imu):
-    """[(t0, t1)] s, longest first, where consecutive STILL_WINDOW_S windows are all still."""
+def stationary_segments(imu, armed=()):
+    """[(t0, t1)] s, longest first, where consecutive STILL_WINDOW_S windows are all still and
+    none is inside an armed span of armed [(t0, t1)] (a SITL vehicle's motors add no vibration,
+    and its first climb is smooth)."""
     if len(imu.t) < 10:
         return []
     w, f = rates(imu)
@@ -79,6 +84,7 @@ def stationary_segments(imu):
         ok = (np.nanmax(np.nanstd(ww, axis=0)) < STILL_GYRO_SD
               and np.linalg.norm(np.nanmean(ww, axis=0)) < STILL_GYRO_MEAN
               and np.nanstd(fn[i0:i1]) < STILL_ACCEL_SD)
+        ok = ok and not any(a <= imu.t[i1 - 1] and imu.t[i0] <= b for a, b in armed)
         still.append((ok, imu.t[i0], imu.t[i1 - 1]))
     runs, start = [], None
     for k, (ok, a, b) in enumerate(still):
@@ -122,7 +128,8 @@ def allan(x, tau0, segment=(math.nan, math.nan), per_decade=8):
         sel = np.abs(slope + 0.5) < 0.25
         sel = sel if sel.any() else np.arange(len(tau)) == 0
         nd[k] = float(np.median(adev[sel, k] * np.sqrt(tau[sel])))
-    return Allan(tau, adev, nd, np.nanmin(adev, axis=0) / 0.664, segment)
+    bound = bool(len(tau) > 1 and np.any(np.nanargmin(adev, axis=0) == len(tau) - 1))
+    return Allan(tau, adev, nd, np.nanmin(adev, axis=0) / 0.664, segment, bound)
 
 
 def allan_of_segment(imu, segment):
@@ -144,10 +151,13 @@ def at_rest(imu, segment, g=G0):
 
 
 def vibration(imu):
-    """(t (w,) s, spread (w, 3) m/s^2): per axis, the accelerometer's standard deviation about
-    its mean in each VIBRATION_WINDOW_S window."""
+    """(t (w,) s, spread (w, 3) m/s^2): per axis, in each VIBRATION_WINDOW_S window, the
+    standard deviation of the accelerometer's sample-to-sample change over sqrt 2 (of white
+    vibration, its standard deviation; the aircraft's own manoeuvres, slow against the IMU's
+    rate, do not count)."""
     _, f = rates(imu)
-    rows = [(imu.t[i0], *np.nanstd(f[i0:i1], axis=0)) for i0, i1 in _windows(imu.t, VIBRATION_WINDOW_S)]
+    df = np.diff(f, axis=0, prepend=f[:1]) / np.sqrt(2.0)
+    rows = [(imu.t[i0], *np.nanstd(df[i0 + 1:i1], axis=0)) for i0, i1 in _windows(imu.t, VIBRATION_WINDOW_S)]
     a = np.array(rows, dtype=float).reshape(-1, 4)
     return a[:, 0], a[:, 1:]
 

@@ -456,7 +456,8 @@ def read_dataflash(path, data):
             or (f"board type {ver['BT']}" if "BT" in ver else None),
             "vehicle": f"MAV_TYPE {reader.mav_type}" if getattr(reader, "mav_type", None) else None,
             "sitl": bool(rows["PARM"]) or any("SITL" in x for x in texts),
-            "reference": "the autopilot's EKF (POS, XKF1/NKF1, ATT)"}
+            "reference": "the autopilot's EKF (POS, XKF1/NKF1, ATT)",
+            "t0_boot_us": None if t0 == math.inf else t0}
     messages = tuple(((r["TimeUS"] - t0) * 1e-6, None, str(r.get("Message", ""))) for r in rows["MSG"])
     extra = {k: _columns(rows[k], times(k)) for k in DF_EXTRA if rows[k]}
     return AutopilotLog(path, "DataFlash", imu, Solution(pos, "msl", vel, att),
@@ -570,12 +571,20 @@ def read_ulog(path, data):
                      np.column_stack([np.radians(col("vehicle_global_position", "lat", "lon")),
                                       alt]),
                      f"vehicle_global_position lat/lon/{'alt_ellipsoid' if ellipsoidal else 'alt'}")
+    if pos is None:
+        notes.append("position: no vehicle_global_position (PX4 publishes it once its EKF has a "
+                     "global origin)")
     vel = None
     if "vehicle_local_position" in topics:
         tl = times("vehicle_local_position")
         ok = np.all(col("vehicle_local_position", "v_xy_valid", "v_z_valid") != 0, axis=1)
         vel = _track(tl[ok], col("vehicle_local_position", "vx", "vy", "vz")[ok],
                      "vehicle_local_position vx/vy/vz")
+        if vel is None:
+            notes.append(f"velocity: vehicle_local_position is logged ({len(tl)} records) but its "
+                         "velocity is never valid (v_xy_valid and v_z_valid)")
+    else:
+        notes.append("velocity: no vehicle_local_position")
     att = _track(times("vehicle_attitude"),
                  col("vehicle_attitude", "q[0]", "q[1]", "q[2]", "q[3]"), "vehicle_attitude q") \
         if "vehicle_attitude" in topics else None
@@ -596,7 +605,7 @@ def read_ulog(path, data):
                                                           if meta.get(k)) or None,
             "vehicle": None, "sitl": None if hardware is None else "SITL" in str(hardware).upper(),
             "reference": "the autopilot's EKF (vehicle_global_position, vehicle_local_position, "
-                         "vehicle_attitude)"}
+                         "vehicle_attitude)", "t0_boot_us": t0}
     messages = []
     for m in ulog.logged_messages:
         level = int(m.log_level) - ord("0") if isinstance(m.log_level, int) else None

@@ -16,12 +16,16 @@ GAP_FACTOR = 2.0  # an interval longer than this many median intervals is a gap
 @dataclasses.dataclass(frozen=True, slots=True)
 class Report:
     """What :func:`analyze` wrote: report.md's path, the figures' paths, the log's Truncation
-    (or None) and a few summary lines for the terminal."""
+    (or None) and a few summary lines for the terminal; verdict: ``pass``, ``attention`` or
+    ``fail``; failed: why the analysis could not do its main job (an IMU too slow to integrate),
+    or None."""
 
     path: str
     figures: tuple
     truncated: object
     lines: tuple
+    verdict: str = "pass"
+    failed: str | None = None
 
 
 def save(fig, out_dir, name):
