@@ -44,6 +44,7 @@ EXIT_OK = 0
 EXIT_REJECTED = 1
 EXIT_USAGE = 2
 EXIT_TRUNCATED = 3  # a log cut short (a crash): processed up to its last whole record
+EXIT_NOT_ANALYSED = 4  # analyze: the report is written, but its main job could not be done
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
 
 
@@ -107,7 +108,11 @@ def build_parser():
                     "session), replayed: phases, the solution and its sigma, NIS against chi2, "
                     "fixes by reason, IMU and TIMESYNC, what was sent against the autopilot's "
                     "estimate and, with a truth.csv beside it, against truth (wrong positions). "
-                    "Exit 3 when the log was cut short (read up to its last whole record).")
+                    "Every report starts with its verdict (pass / attention / fail, also in "
+                    "DIR/summary.json), which is printed on stdout. Exit 0: analysed (whatever the "
+                    "verdict); 2: bad input; 3: the log was cut short (read up to its last whole "
+                    "record); 4: the report is written, but the IMU could not be integrated "
+                    "(a telemetry-rate stream).")
     an.add_argument("path", metavar="LOG|SESSION")
     an.add_argument("--out", required=True, metavar="DIR", help="the report's folder (created)")
     an.add_argument("--start", type=finite_number, default=None, metavar="T_S",
@@ -119,6 +124,12 @@ def build_parser():
                     help="start the run there (a bench log has no global position)")
     an.add_argument("--max-gap", type=positive_number, default=DEFAULT_MAX_GAP, metavar="S",
                     help="longest IMU interval integrated, s (default: %(default)s)")
+    an.add_argument("--config", default=None, metavar="companion.yaml",
+                    help="judge an autopilot log's IMU against this config's imu: section (default: "
+                         "the shipped companion.yaml)")
+    an.add_argument("--autopilot-log", default=None, metavar="LOG",
+                    help="with a session: the autopilot's own log (.bin, .ulg) of the same flight, "
+                         "read for what it did with our vision, on the session's clock")
     an.set_defaults(handler=_cmd_analyze)
 
     pose = commands.add_parser(
@@ -245,11 +256,16 @@ def _cmd_analyze(args):
     from companion.logs import analyze
 
     report = analyze.analyze(args.path, args.out, start=args.start, duration=args.duration,
-                             origin=args.origin, max_gap=args.max_gap)
+                             origin=args.origin, max_gap=args.max_gap, config=args.config,
+                             autopilot_log=args.autopilot_log)
     for line in report.lines:
-        print(f"companion analyze: {line}", file=sys.stderr)
+        print(f"companion analyze: {line}")
     print(f"companion analyze: wrote {report.path}", file=sys.stderr)
-    return _truncation_status("analyze", args.path, report.truncated)
+    status = _truncation_status("analyze", args.path, report.truncated)
+    if report.failed is not None and status == EXIT_OK:
+        print(f"companion analyze: {args.path}: {report.failed}", file=sys.stderr)
+        return EXIT_NOT_ANALYSED
+    return status
 
 
 def _truncation_status(command, path, truncated):

@@ -23,11 +23,11 @@ import os
 import numpy as np
 
 from companion.errors import InputFileError, OutputFileError
-from companion.logs import readers, replay
+from companion.logs import autopilot_vision, readers, replay, verdict
 from companion.logs.report import GAP_FACTOR, Report
 from companion.logs.report import fmt as _fmt
 from companion.logs.report import save as _save
-from companion.logs.session_figures import (NIS_BAND, NIS_WINDOW, SAMPLE_S, fixes_figure,  # noqa: F401
+from companion.logs.session_figures import (NIS_BAND, NIS_WINDOW, SAMPLE_S, T_LABEL, fixes_figure,  # noqa: F401
                                             imu_session_figure, nav_figure, nis_figure, output_figure,
                                             sigma_figure, timeline_figure)
 from companion.logs.session_report import STAMP_OFF_S, session_markdown
@@ -406,9 +406,12 @@ def _open_session(path):
     return folder, header, records, events, replay.session_service(folder, header).settings, truncated
 
 
-def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, max_gap=None):
-    """The session report (see the module docstring). The autopilot-log options start and origin
-    do not apply (InputFileError when given); duration and max_gap are ignored. Returns a
+def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, max_gap=None, config=None,
+                    autopilot_log=None):
+    """The session report (see the module docstring). The autopilot-log options start, origin
+    and config do not apply (InputFileError when given: a session's filter settings are those it
+    recorded); duration and max_gap are ignored. autopilot_log: the autopilot's own log of the
+    same flight, read for what it did with our vision and put on the session's clock. Returns a
     :class:`Report`."""
     import json
     import pathlib
@@ -416,8 +419,10 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
 
     from companion import earth, mavlink_io
 
-    if start is not None or origin is not None:
-        raise InputFileError(path, "--start and --origin are for autopilot logs, not for a session")
+    if start is not None or origin is not None or config is not None:
+        raise InputFileError(path, "--start, --origin and --config are for autopilot logs, not for a "
+                                   "session (it analyses the config it recorded)")
+    ap_log = None if autopilot_log is None else readers.read_log(autopilot_log)
     folder, header, records, recorded_events, settings, truncated = _open_session(path)
     t0_ns = int(header["monotonic_ns"])
 
@@ -466,6 +471,9 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
                          out_dir, "imu.png"))
     if len(sent["t"]):
         figures.append(_save(output_figure(name, sent, vs_ap, vs_truth, limit), out_dir, "output.png"))
+    vision = _autopilot_side(ap_log, sampler.timesync, t0_ns)
+    if vision is not None and vision.get("received"):
+        figures.append(_save(autopilot_vision.figure(vision, name, T_LABEL, sent["t"]), out_dir, "vision.png"))
     stamp = np.abs(sent["stamp_error_s"])
     summary = {
         "session": str(folder), "span_s": replay.span_s(result), "calls": result.calls,
@@ -491,7 +499,21 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         "vs_truth": None if vs_truth is None else {k: v for k, v in vs_truth.items() if k not in ("e", "d2")},
         "wrong_position_d2": limit, "wrong_positions": wrong, "session_log": session_log,
         "status": status}
-    text = session_markdown(summary, settings, events, figures, nav_t, nav, sent)
+    checks = verdict.session_checks(summary) + verdict.vision_checks(vision)
+    summary = {**verdict.as_json(checks), **summary}
+    if ap_log is not None:
+        summary["autopilot_log"] = {"log": ap_log.path, "format": ap_log.format, "info": ap_log.info,
+                                    "vision": None if vision is None else {
+                                        k: v for k, v in vision.items() if not isinstance(v, np.ndarray | dict)}}
+    title, rest = session_markdown(summary, settings, events, figures, nav_t, nav, sent).split("\n", 1)
+    text = "\n".join([title, "", *verdict.markdown(checks, "Did this flight's vision work? What the session's "
+                                                   "own records say" + (", and what the autopilot's log says it "
+                                                                        "did with it." if ap_log is not None
+                                                                        else "."))]) + rest
+    if ap_log is not None:
+        text += "\n".join(autopilot_vision.markdown(vision, os.path.basename(ap_log.path), on_session=True)
+                          + (["![the autopilot's side](vision.png)", ""] if vision and vision.get("received")
+                             else []))
     for target, content in ((os.path.join(out_dir, "summary.json"),
                              json.dumps(_plain(summary), indent=1, allow_nan=False)),
                             (os.path.join(out_dir, "report.md"), text)):
@@ -507,7 +529,33 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
              f"{nis['chi2_median']:.2f})",
              f"sent: {len(sent['t'])} VISION_POSITION_ESTIMATE; wrong positions: "
              + ("n/a (no truth.csv)" if vs_truth is None else f"{len(wrong)} of {vs_truth['compared']}")]
-    return Report(os.path.join(out_dir, "report.md"), tuple(figures), truncated, tuple(lines))
+    lines.append(f"verdict: {verdict.overall(checks)} ("
+                 + ", ".join(f"{c.name} {c.result}" for c in checks if c.result != verdict.PASS) + ")")
+    return Report(os.path.join(out_dir, "report.md"), tuple(figures), truncated, tuple(lines),
+                  verdict.overall(checks), None if summary["vpe"]["count"] or summary["calls"] else "nothing replayed")
+
+
+def _autopilot_side(log, timesync, t0_ns):
+    """What the autopilot's log says it did with our vision, its times on the session's clock
+    (through the first converged TIMESYNC offset), or None."""
+    if log is None:
+        return None
+    v = autopilot_vision.summary(log)
+    if v is None:
+        return None
+    offset = next((row[2] for row in timesync if row[1]), None)
+    shift = autopilot_vision.to_session(np.zeros(1), log, offset, t0_ns)
+    if shift is None:
+        raise InputFileError(log.path, "its clock is not the autopilot's boot clock, or the session's "
+                                       "TIMESYNC never converged: it cannot be put on the session's clock")
+    out = dict(v)
+    for key in ("t", "fused_t", "innovation_t"):
+        if key in out:
+            out[key] = out[key] + shift[0]
+    if out.get("test_ratio"):
+        out["test_ratio"] = {**out["test_ratio"], "t": out["test_ratio"]["t"] + shift[0]}
+    out["events"] = [(t + shift[0], text) for t, text in out["events"]]
+    return out
 
 
 @contextlib.contextmanager

@@ -67,13 +67,14 @@ def session_markdown(s, settings, events, figures, nav_t, nav, sent):
                    "to the last whole record")
     f = settings.filter
     nis = s["nis"]
+    coast = "none" if settings.coast_limit_s is None else f"{settings.coast_limit_s:g} s"
     out += ["", "## Configuration", "",
             "| output frame | mode | messages | rate | measurements (NIS dof) | gate | min fixes | "
             "coast limit | sigma limit |", "|---|---|---|---:|---|---:|---:|---:|---:|",
             f"| {settings.output_frame} | {settings.output_mode} | {', '.join(settings.messages)} | "
             f"{settings.output_rate_hz:g} Hz | {f.fix_form.value} ({nis['dof']}) | "
             f"{nis['gate']:.2f} (P = {f.gate_probability:g}) | {settings.min_fixes} | "
-            f"{settings.coast_limit_s:g} s | {settings.pos_sd_limit_m:g} m |", "",
+            f"{coast} | {settings.pos_sd_limit_m:g} m |", "",
             "## Timeline", "", "t: seconds from the recording's start on companion's clock; IMU t: the "
             "autopilot's IMU clock, s (empty before alignment).", "",
             "| t, s | IMU t, s | what |", "|---:|---:|---|"]

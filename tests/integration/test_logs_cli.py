@@ -249,10 +249,11 @@ def test_analyze_without_a_run_or_modes(tmp_path, capsys):
     recs, _, _ = stationary_records(duration_s=0.0)
     write_dataflash(slow, recs + [df_record("IMU", 5_000_000 + k * 1_000_000, 0, 0, 0, 0, 0, 0,
                                             -9.8) for k in range(1, 5)])
-    assert companion_main.main(["analyze", str(slow), "--out", str(tmp_path / "slow")]) == 0
+    # the report is written; the IMU cannot be integrated: exit 4, the reason on stdout
+    assert companion_main.main(["analyze", str(slow), "--out", str(tmp_path / "slow")]) == 4
     text = (tmp_path / "slow" / "report.md").read_text()
     assert "Not computed: the IMU (IMU[0]) comes at 1.00 Hz" in text
-    assert "no free-inertial run" in capsys.readouterr().err
+    assert "no free-inertial run" in capsys.readouterr().out
 
 
 # -- our SINS against the real RTK ground truth -------------------------------------------------
@@ -310,9 +311,12 @@ def test_ansfl_free_inertial_drift_against_rtk_inside_the_consumer_mems_budget()
                                                    "and is not copied into the project)")
 def test_real_tlog_analyze_reports_the_slow_imu_and_the_six_flights(tmp_path):
     res = run("analyze", REAL_TLOG, "--out", tmp_path)
-    assert res.returncode == 0, res.stderr
+    # the report is written, but a 1.2 Hz IMU cannot be integrated: not exit 0 (issue 15)
+    assert res.returncode == 4, res.stderr
     text = (tmp_path / "report.md").read_text()
     assert "Not computed: the IMU (RAW_IMU) comes at 1.25 Hz" in text
+    assert "| IMU rate | **FAIL** | 1.2 Hz |" in text and "no gaps table" in text
+    assert "| 244.574 | critical | GPS Glitch |" in text  # the autopilot's STATUSTEXT
     # six AUTO flights, each armed (../shared/data/real-logs/README.md)
     assert text.count("| AUTO | yes |") == 6
     assert (tmp_path / "modes.png").exists() and not (tmp_path / "drift.png").exists()
