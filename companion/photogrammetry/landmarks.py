@@ -291,12 +291,15 @@ class Detection:
 class DetectionResult:
     """reason (Reason.ACCEPTED when all three are found); detections: name -> Detection for the
     landmarks found; per_landmark: name -> Reason for each landmark (ACCEPTED if found);
-    windowed: True if only the prediction's windows were searched."""
+    windowed: True if only the prediction's windows were searched; refused: name -> {rule:
+    count} of the blobs of that landmark's colour its rules refused (:data:`REFUSALS`; blobs
+    refused as ``too_large`` in a full-frame search are counted under the first landmark)."""
 
     reason: Reason
     detections: dict
     per_landmark: dict
     windowed: bool = False
+    refused: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -330,9 +333,25 @@ class DetectorConfig:
     extra_sd_px: float = 0.0
     hue_margin: int = 8
     max_candidates: int = 6
+    max_measured: int = 24
+    flood_frac: float = 0.02
+    flood_quantile: float = 0.97
+    max_blob_frac: float = 0.4
+    max_ring_noise: float = 0.2
+    fill_range: tuple = (0.45, 1.6)
+    max_layout_candidates: int = 10
+    max_layouts: int = 200
+    layout_area_tol: float = 2.0
+    layout_major_tol: float = 1.5
+    layout_angle_deg: float = 12.0
+    layout_min_height_m: float = 0.5
+    layout_slack: float = 2.0
+    layout_size_ratio: float = 4.0
+    layout_ambiguity: float = 6.0
 
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
+_EYE3 = np.eye(3)
 _KERNEL_GATE = np.ones((3, 7), np.uint8)
 _REASON_ORDER = (Reason.OUT_OF_FRAME, Reason.TOO_SMALL, Reason.LANDMARK_AMBIGUOUS,
                  Reason.LANDMARK_MISSING)
@@ -384,25 +403,49 @@ def _in_range(hsv, color):
 
 @dataclasses.dataclass(slots=True)
 class _Candidate:
+    """A blob that passed :func:`_measure`'s rules: uv (2,) px and sigma (2,) px in the frame;
+    area (full-pixel equivalents); axes (2,) px; border; mom (m00, m01, m11) px^2, the weighted
+    second moments less a pixel's own extent; fill: area over the moment ellipse's area (1 for
+    a uniform ellipse); cnr: contrast over the surround's noise (coverage units)."""
+
     uv: np.ndarray
     sigma: np.ndarray
     area: float
     axes: np.ndarray
     border: bool
+    mom: tuple = (0.0, 0.0, 0.0)
+    fill: float = 1.0
+    cnr: float = math.inf
+
+
+# the rules that refuse a blob (DetectionResult.refused counts them per landmark)
+REFUSALS = ("degenerate", "surround", "contrast", "textured_surround", "shape", "too_large")
 
 
 def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config, only=False):
-    """Weighted centroid and moments of one component. box: (x, y, w, h) in the array's pixels;
-    origin: (x0, y0) of the array in the frame; full_shape: (H, W) of the frame; only: the
-    component is the array's only one and classes holds one colour (0 or 1).
+    """Weighted centroid and moments of one component, or the name of the rule that refuses it
+    (one of :data:`REFUSALS`). box: (x, y, w, h) in the array's pixels; origin: (x0, y0) of the
+    array in the frame; full_shape: (H, W) of the frame; only: the component is the array's
+    only one and classes holds one colour (0 or 1).
 
     Weights are the covered fraction of each pixel, estimated by projecting its colour minus
     the local background onto (paint - background), which is exact for a linear mix
     ``(1 - a) ground + a paint``; a chroma or saturation weight is not (blue paint on a
     brownish ground first *loses* chroma as it covers a pixel). The paint colour is the median
-    of the component's own pixels, the background a plane fitted to the window's outer ring.
+    of the component's own pixels, the background a plane fitted to the window's outer ring
+    (its pixels not of this colour class: ground texture of other colours is ground here).
     Written for few numpy calls (this runs for every candidate of every frame): the window is
     flattened, the plane is one design matrix, the moments are OpenCV's.
+
+    Rules (what makes a painted disc, and what a blob must have to be measured at all):
+    ``degenerate`` - a window under 3 x 3, fewer than 3 ring pixels to fit the plane to, or
+    weights with no positive mass or non-finite moments (a line, one pixel, a saturated or
+    constant frame); ``surround`` - under half of the ring is ground (the blob is part of a
+    larger region of its colour); ``contrast`` - paint within ~5 DN of the ground;
+    ``textured_surround`` - the ring's own scatter along (paint - ground) above
+    ``max_ring_noise`` of the contrast (a blob of texture against texture, not paint against
+    ground); ``shape`` - the coverage fills its moment ellipse by less than ``fill_range[0]``
+    or more than ``fill_range[1]`` (a ragged texture blob, a ring, an L).
     """
     x, y, w, h = box
     pad = 4
@@ -410,68 +453,98 @@ def _measure(bgr, classes, labels, label, bit, box, origin, full_shape, config, 
     x1, y1 = min(x + w + pad, bgr.shape[1]), min(y + h + pad, bgr.shape[0])
     lab = labels[y0:y1, x0:x1]
     nh, nw = lab.shape
+    if nh < 3 or nw < 3:
+        return "degenerate"
     sub = bgr[y0:y1, x0:x1].reshape(-1, 3).astype(np.float64)
     is_bg = lab == 0
     cls = classes[y0:y1, x0:x1]
     if only:
         own = cls.view(bool)  # one colour (0/1 classes), one component: every class pixel is its
         mine = None
+        same = own
     else:
         mine = lab == label
-        own = mine & (np.bitwise_and(cls, bit) != 0)
+        same = np.bitwise_and(cls, bit) != 0
+        own = mine & same
     B, ring_idx, ring_fit = _window_tables(nh, nw)
-    free = is_bg.ravel()[ring_idx]
+    free = ~same.ravel()[ring_idx]
     # background: a plane per channel fitted to the ring (the ground under a wide blob changes
     # colour along it; a single median would bias the centroid by the trend)
     if free.all():  # the usual case: the whole ring is ground, the fit is a fixed matrix
         ri = ring_idx
         coef = ring_fit @ sub[ring_idx]
     else:
-        ri = ring_idx[free]  # the free pixels of the window's outer ring
-        if ri.size == 0:
-            return None
+        ri = ring_idx[free]  # the ring's pixels that are not of this colour
+        if 2 * ri.size < ring_idx.size:
+            return "surround"
+        if ri.size < 3:
+            return "degenerate"
         A, ring_bgr = B[ri], sub[ri]
         solved, coef = cv2.solve(A.T @ A, A.T @ ring_bgr, flags=cv2.DECOMP_LU)
-        if not solved:  # the ring's free pixels on one line: least squares (minimum norm)
+        if not solved:  # the free pixels on one line: least squares (minimum norm), 3+ rows
             coef = cv2.solve(A, ring_bgr, flags=cv2.DECOMP_SVD)[1]
     resid = sub - B @ coef
+    own_flat = own.ravel()
+    if not own_flat.any():
+        return "degenerate"
     # paint - background: the median of the component's own pixels above the plane
-    dirn = _median0(resid[own.ravel()])
+    dirn = _median0(resid[own_flat])
     # project on the chromatic part of (paint - bg) only: ground texture and exposure gradients
     # are mostly changes of brightness, along (1, 1, 1), and would bias the centroid
     proj = dirn - float(dirn.sum()) / 3.0
     nn = float(dirn @ proj)
-    if nn < 25.0:  # paint colour within ~5 DN of the ground's: no contrast to measure
-        return None
+    if not nn >= 25.0:  # paint colour within ~5 DN of the ground's: no contrast to measure
+        return "contrast"
     cov = resid @ (proj / nn)
+    # the median own pixel of a thin disc is an edge pixel, partly covered: its colour is short
+    # of the paint's, and every weight (the area, not the centroid) would be too large by that
+    # factor; the 90th percentile of the own pixels' coverage is nearer the paint
+    own_cov = np.sort(cov[own_flat])
+    top = float(own_cov[min(int(0.9 * own_cov.size), own_cov.size - 1)])
+    if top > 1.0:
+        cov /= top
+        nn *= top * top
+    # noise of the coverage estimate from the background ring (MAD), at least 1 DN
+    ring_cov = cov[ri]
+    scatter = 1.4826 * _median1(np.abs(ring_cov - _median1(ring_cov)))
+    if scatter > config.max_ring_noise:
+        return "textured_surround"
+    noise = max(scatter, 1.0 / math.sqrt(nn))
     gate = cv2.dilate(own.view(np.uint8), _KERNEL_GATE)
     if mine is not None:  # keep other components' pixels out (with one, every pixel is its or free)
         gate &= (is_bg | mine).view(np.uint8)
     wgt = cov.reshape(nh, nw) * gate
     m = cv2.moments(wgt)
     W = m["m00"]
-    if W <= 0.0:
-        return None
+    if not W > 0.0:
+        return "degenerate"
     u, v = m["m10"] / W, m["m01"] / W
     m00, m01, m11 = m["mu20"] / W, m["mu11"] / W, m["mu02"] / W
+    if not math.isfinite(u + v + m00 + m01 + m11):
+        return "degenerate"
     # eigenvalues of the 2 x 2 moment matrix; a pixel's own extent adds 1/12 px^2 to each axis
     half_tr, dif = 0.5 * (m00 + m11), math.hypot(0.5 * (m00 - m11), m01)
-    axes = np.array([4.0 * math.sqrt(max(half_tr + dif - 1.0 / 12.0, 0.0)),
-                     4.0 * math.sqrt(max(half_tr - dif - 1.0 / 12.0, 0.0))])
-    # noise of the coverage estimate from the background ring (MAD), at least 1 DN
-    ring_cov = cov[ri]
-    noise = max(1.4826 * _median1(np.abs(ring_cov - _median1(ring_cov))), 1.0 / math.sqrt(nn))
+    lam0, lam1 = max(half_tr + dif - 1.0 / 12.0, 0.0), max(half_tr - dif - 1.0 / 12.0, 0.0)
+    axes = np.array([4.0 * math.sqrt(lam0), 4.0 * math.sqrt(lam1)])
+    # a uniform ellipse of full axes a, b covers pi a b / 4; the blur of the optics and the
+    # rim's partial pixels spread the moments of a thin one (a lower fill), hence a wide range
+    ell = 0.25 * math.pi * float(axes[0]) * max(float(axes[1]), 1.0)
+    fill = W / ell if ell > 0.0 else math.inf
+    if W >= config.min_area_px and axes[1] >= config.min_minor_px and not (
+            config.fill_range[0] <= fill <= config.fill_range[1]):
+        return "shape"
     # var of a weighted mean with independent weight noise: noise^2 sum_gate(dx^2) / W^2
     g = cv2.moments(gate)  # gate is 0/1
     sdu2 = g["m20"] - 2.0 * u * g["m10"] + u * u * g["m00"]
     sdv2 = g["m02"] - 2.0 * v * g["m01"] + v * v * g["m00"]
     var_px = config.sigma_floor_px ** 2 + config.extra_sd_px ** 2
-    sigma = np.array([math.sqrt(noise * noise * sdu2 / (W * W) + var_px),
-                      math.sqrt(noise * noise * sdv2 / (W * W) + var_px)])
+    sigma = np.array([math.sqrt(max(noise * noise * sdu2 / (W * W), 0.0) + var_px),
+                      math.sqrt(max(noise * noise * sdv2 / (W * W), 0.0) + var_px)])
     ox0, oy0 = origin
     H, Wf = full_shape
     border = (ox0 + x0 <= 0 or oy0 + y0 <= 0 or ox0 + x1 >= Wf or oy0 + y1 >= H)
-    return _Candidate(np.array([u + x0 + ox0, v + y0 + oy0]), sigma, W, axes, border)
+    return _Candidate(np.array([u + x0 + ox0, v + y0 + oy0]), sigma, W, axes, border,
+                      (m00 - 1.0 / 12.0, m01, m11 - 1.0 / 12.0), fill, 1.0 / max(scatter, 1e-3))
 
 
 @functools.lru_cache(maxsize=256)
@@ -495,20 +568,29 @@ def _window_tables(nh, nw):
     return B, border, ring_fit
 
 
-def _components(bgr, classes, colors, origin, full_shape, config):
-    """Candidates per colour index and the count of sub-threshold blobs per colour.
+def _components(bgr, classes, colors, origin, full_shape, config, sat=None):
+    """Candidates per colour index, the count of sub-threshold blobs per colour, and the
+    refusals per colour (rule name -> count).
 
     Only the bounding box of the classified pixels (plus the dilation and the measurement's
-    padding) is labelled: the classes are sparse, and labelling costs per pixel."""
+    padding) is labelled: the classes are sparse, and labelling costs per pixel. On a textured
+    ground they are not (grass of the green box, soil of the red one): then the components are
+    screened before they are measured, from their statistics alone - a box wider than
+    ``max_blob_frac`` of the frame's or holding more than ``max_blob_frac`` ** 2 of its pixels
+    is ``too_large`` - and at most ``max_measured`` per colour are measured, the ones whose
+    class pixels fill their bounding box best first (a disc's image fills it; a ragged patch of
+    texture does not), then the largest."""
     out = [[] for _ in colors]
     tiny = [0] * len(colors)
+    refused = [{} for _ in colors]
     bx, by, bw, bh = cv2.boundingRect(classes)
     if bw == 0:
-        return out, tiny
+        return out, tiny, refused
     m = 1 + 4  # the 3 x 3 dilation and _measure's pad
     x0, y0 = max(bx - m, 0), max(by - m, 0)
     x1, y1 = min(bx + bw + m, classes.shape[1]), min(by + bh + m, classes.shape[0])
     bgr, classes = bgr[y0:y1, x0:x1], classes[y0:y1, x0:x1]
+    sat = None if sat is None else sat[y0:y1, x0:x1]
     origin = (origin[0] + x0, origin[1] + y0)
     # a 1-px sliver of a far disc breaks into pieces along its length: bridge 1-px gaps by
     # labelling the dilated mask, and measure each group on its own (undilated) pixels
@@ -517,10 +599,32 @@ def _components(bgr, classes, colors, origin, full_shape, config):
     ltype = cv2.CV_16U if grown.size < 65535 else cv2.CV_32S
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8, ltype=ltype)
     if n <= 1:
-        return out, tiny
-    # biggest first; the rest can only add ambiguity, which max_candidates caps
-    order = [1] if n == 2 else (
-        np.argsort(-stats[1:, cv2.CC_STAT_AREA])[: 4 * config.max_candidates * len(colors)] + 1)
+        return out, tiny, refused
+    H, W = full_shape
+    if n == 2:
+        order = [1]
+    else:
+        st = stats[1:]
+        sw, sh, sa = st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT], st[:, cv2.CC_STAT_AREA]
+        big = ((sw > config.max_blob_frac * W) | (sh > config.max_blob_frac * H)
+               | (sa > config.max_blob_frac ** 2 * H * W))
+        if big.any():
+            # too large to be a disc of the frame, whatever its colour (counted for the first)
+            refused[0]["too_large"] = int(np.count_nonzero(big))
+        # screening order: paint has more chroma than texture that happens to fall in its
+        # colour box (and more than its own partly covered rim): the components' mean
+        # chroma, weighted by itself, over their classified pixels
+        if sat is not None and n - 1 > config.max_measured:
+            lab = labels[classes != 0]
+            sv = sat[classes != 0].astype(np.float64)
+            key = np.bincount(lab, sv * sv, minlength=n)[1:] / np.maximum(
+                np.bincount(lab, sv, minlength=n)[1:], 1.0)
+        else:
+            key = sa.astype(np.float64)
+        key = np.where(big | (sa < 3), -1.0, key)
+        ranked = np.argsort(-key, kind="stable")
+        order = (ranked[key[ranked] >= 0.0] + 1)[: config.max_measured * len(colors)].tolist()
+    taken = [0] * len(colors)
     for label in order:
         x, y, w, h, a = (int(s) for s in stats[label])
         if len(colors) == 1:
@@ -529,15 +633,44 @@ def _components(bgr, classes, colors, origin, full_shape, config):
             sub_cls = classes[y:y + h, x:x + w][labels[y:y + h, x:x + w] == label]
             counts = [int(np.count_nonzero(sub_cls & (1 << k))) for k in range(len(colors))]
             idx = int(np.argmax(counts))
+        if taken[idx] >= config.max_measured:
+            continue
+        taken[idx] += 1
         cand = _measure(bgr, classes, labels, label, 1 << idx, (x, y, w, h), origin,
                         full_shape, config, only=n == 2 and len(colors) == 1)
-        if cand is None:
+        if isinstance(cand, str):
+            refused[idx][cand] = refused[idx].get(cand, 0) + 1
             continue
         if cand.area < config.min_area_px or cand.axes[1] < config.min_minor_px:
             tiny[idx] += 1
             continue
         out[idx].append(cand)
-    return out, tiny
+    return out, tiny, refused
+
+
+def _hsv_chroma(bgr):
+    """(HSV (H, W, 3), chroma (H, W)) uint8 of a BGR array; chroma = max - min of B, G, R."""
+    b, g, r = cv2.split(bgr)
+    return (cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV),
+            cv2.subtract(cv2.max(cv2.max(b, g), r), cv2.min(cv2.min(b, g), r)))
+
+
+def _flood_limited(hsv, sat, color, config, allow_px=0.0):
+    """One colour's classes (H, W) uint8 0/1 for a full frame; sat (H, W) uint8: the chroma
+    (max - min of B, G, R). When more than ``flood_frac`` of the frame falls in the colour's
+    box, the box holds texture (grass in the green one, soil in the red one) and a disc on it
+    would join it into one ragged region: then only the pixels of more chroma than the
+    ``flood_quantile`` of the box's own pixels are kept. Paint is the most colourful thing of
+    its hue in a scene (chroma, not saturation: a dark pixel of grass is as saturated as paint); the disc's partly covered rim, left out here,
+    is still weighed by :func:`_measure` (its gate is the dilated component). allow_px: pixels
+    the landmark itself may cover (a tracking window's predicted blob, 3 x its area)."""
+    mask = _in_range(hsv, color)
+    n = cv2.countNonZero(mask)
+    if n > config.flood_frac * mask.size + allow_px:
+        hist = cv2.calcHist([sat], [0], mask, [256], [0, 256]).ravel()
+        s_min = int(np.searchsorted(np.cumsum(hist), config.flood_quantile * n))
+        mask = cv2.bitwise_and(mask, cv2.inRange(sat, s_min, 255))
+    return cv2.bitwise_and(mask, 1)
 
 
 def _classes(bgr, colors):
@@ -550,9 +683,10 @@ def _classes(bgr, colors):
     return classes
 
 
-def _choose_predicted(cands, k, prediction, config):
-    """Candidates of landmark k inside its window and of the expected area (within area_ratio,
-    widened by the prediction's own area span); nearest wins."""
+def _gated_predicted(cands, k, prediction, config):
+    """Landmark k's candidates inside its window and of the expected area (within area_ratio,
+    widened by the prediction's own area span), as (window distance, candidate), nearest
+    first."""
     (u0, v0), (hu, hv) = prediction.uv_px[k].tolist(), prediction.half_px[k].tolist()
     span = 1.0 if prediction.area_span is None else float(prediction.area_span[k])
     lo, hi = config.area_ratio[0] / span, config.area_ratio[1] * span
@@ -563,21 +697,176 @@ def _choose_predicted(cands, k, prediction, config):
         du, dv = abs(u - u0) / hu, abs(v - v0) / hv
         if du <= 1.0 and dv <= 1.0 and lo <= c.area / area <= hi:
             good.append((math.hypot(du, dv), c))
+    good.sort(key=lambda g: g[0])
+    return good
+
+
+def _choose_predicted(good, config):
+    """The nearest of :func:`_gated_predicted`'s candidates unless a second one is as near."""
     if not good:
         return None, Reason.LANDMARK_MISSING
-    good.sort(key=lambda g: g[0])
     if len(good) > 1 and good[1][0] < config.ambiguity_ratio * good[0][0] + 0.1:
         return None, Reason.LANDMARK_AMBIGUOUS
     return good[0][1], Reason.ACCEPTED
 
 
-def _choose_unpredicted(cands, landmark_map, config):
-    """One candidate per colour whose apparent size per metre of diameter agrees best."""
+# -- the layout: which three blobs are the surveyed triangle -----------------------------------------
+
+def layout_score(cands3, camera, landmark_map, config=None):
+    """How well three blobs (R, G, B candidates: anything with ``uv`` (2,) px, ``area`` px,
+    ``axes`` (2,) px and ``mom`` (m00, m01, m11) px^2) are the landmarks under some camera pose:
+    (score, r_cw_w (3,) m, C_wc (3, 3)) of the best P3P pose, or None if no pose explains them.
+
+    For each P3P pose of the three centroids (OpenCV's, undistorted) that has every landmark
+    in front of the camera and the camera above their plane, each disc's image ellipse is
+    predicted (:func:`disc_ellipse_tuples`, scaled by the focal length) and compared with the
+    blob's: the area (``ln`` of the ratio within ``ln layout_area_tol``; the weighted area is
+    blur-invariant), the major axis (within ``ln layout_major_tol``) and, where both are
+    elongated (axis ratio > 2), the major axis's direction (within ``layout_angle_deg`` plus
+    what two pixels at its end allow). A pose that passes every disc scores the sum of the
+    squared normalised differences (the tolerances as 3 sigma). A wrong correspondence (a car
+    for a disc, a disc of another size, a blob of texture) finds a pose for the centroids - P3P
+    nearly always does - but not one that gives the blobs their sizes and shapes.
+    """
+    config = DetectorConfig() if config is None else config
+    uv = np.array([c.uv for c in cands3], dtype=float)
+    xy = camera.normalised_from_px(uv)
+    try:
+        n, rvecs, tvecs = cv2.solveP3P(
+            np.ascontiguousarray(landmark_map.positions_w, dtype=np.float64).reshape(3, 1, 3),
+            np.ascontiguousarray(xy, dtype=np.float64).reshape(3, 1, 2), _EYE3, None,
+            flags=cv2.SOLVEPNP_P3P)
+    except cv2.error:
+        return None
+    P = landmark_map.positions_w.tolist()
+    D = landmark_map.diameters_m.tolist()
+    un, ue, ud = landmark_map.up_w.tolist()
+    an, ae, ad = P[0]
+    f = camera.f_px
+    f2 = f * f
+    s_area, s_major = math.log(config.layout_area_tol) / 3.0, math.log(config.layout_major_tol) / 3.0
+    best = None
+    for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
+        R = cv2.Rodrigues(rvec)[0]  # C_cw
+        r_c = -(R.T @ tvec.reshape(3))
+        if not np.isfinite(r_c).all():
+            continue
+        rn, re, rd = r_c.tolist()
+        if not un * (rn - an) + ue * (re - ae) + ud * (rd - ad) > config.layout_min_height_m:
+            continue
+        C_wc = R.T
+        ell = disc_ellipse_tuples(r_c.tolist(), C_wc.tolist(), P, D)
+        if any(e is None for e in ell):
+            continue  # a landmark behind the camera or not imaged as an ellipse
+        score = 0.0
+        for c, (_, (p00, p01, p11), _) in zip(cands3, ell, strict=True):
+            p00, p01, p11 = p00 * f2, p01 * f2, p11 * f2
+            det = p00 * p11 - p01 * p01
+            if not det > 0.0:
+                score = math.inf
+                break
+            area_p = 4.0 * math.pi * math.sqrt(det)
+            ht, df = 0.5 * (p00 + p11), math.hypot(0.5 * (p00 - p11), p01)
+            major_p, minor_p = 4.0 * math.sqrt(ht + df), 4.0 * math.sqrt(max(ht - df, 0.0))
+            e_a = math.log(max(c.area, 1e-9) / area_p) / s_area
+            e_m = math.log(max(float(c.axes[0]), 1e-9) / major_p) / s_major
+            if abs(e_a) > 3.0 or abs(e_m) > 3.0:
+                score = math.inf
+                break
+            score += e_a * e_a + e_m * e_m
+            m00, m01, m11 = c.mom
+            if major_p > 2.0 * minor_p and c.axes[0] > 2.0 * c.axes[1]:
+                d_ang = 0.5 * (math.atan2(2.0 * m01, m00 - m11) - math.atan2(2.0 * p01, p00 - p11))
+                d_ang = abs((d_ang + 0.5 * math.pi) % math.pi - 0.5 * math.pi)
+                tol = math.radians(config.layout_angle_deg) + math.atan(4.0 / float(c.axes[0]))
+                e_t = 3.0 * d_ang / tol
+                if e_t > 3.0:
+                    score = math.inf
+                    break
+                score += e_t * e_t
+        if score < math.inf and (best is None or score < best[0]):
+            best = (score, r_c, C_wc)
+    return best
+
+
+def _pair_ok(ca, cb, L_ab, D_a, D_b, config):
+    """Whether two blobs can be two landmarks L_ab m apart (diameters D_a, D_b m): their pixel
+    distance is at most the baseline in units of the nearer disc's size (its major axis per
+    metre of diameter, ~ f / depth) times ``layout_slack``, and their sizes per metre of
+    diameter differ by at most ``layout_size_ratio``."""
+    sa, sb = float(ca.axes[0]) / D_a, float(cb.axes[0]) / D_b
+    if not (sa > 0.0 and sb > 0.0) or max(sa, sb) > config.layout_size_ratio * min(sa, sb):
+        return False
+    (ua, va), (ub, vb) = ca.uv.tolist(), cb.uv.tolist()
+    return math.hypot(ua - ub, va - vb) <= config.layout_slack * L_ab * max(sa, sb) + 4.0
+
+
+def _choose_layout(pools, camera, landmark_map, config):
+    """One candidate per landmark by the layout (:func:`layout_score`). pools: three lists of
+    candidates (the ones a colour's rules and, with a prediction, its window kept).
+
+    Returns (picks, reasons): the best-scoring triple unless another triple that differs in a
+    landmark also explains the blobs with a score within ``layout_ambiguity`` of the best (that
+    landmark is then ``landmark_ambiguous``); no triple explains them: ``landmark_ambiguous``
+    for every landmark that had a choice, ``landmark_missing`` for one that had a single
+    candidate (it cannot be told from the others' failure; a frame of texture blobs alone ends
+    here)."""
+    P = landmark_map.positions_w
+    D = landmark_map.diameters_m.tolist()
+    L = [[float(np.linalg.norm(P[a] - P[b])) for b in range(3)] for a in range(3)]
+    # the clearest blobs first: paint against ground has a far higher contrast to the
+    # surround's scatter than texture against texture
+    pools = [sorted(p, key=lambda c: -c.cnr)[: config.max_layout_candidates] for p in pools]
+    ok01 = {(i, j) for i, a in enumerate(pools[0]) for j, b in enumerate(pools[1])
+            if _pair_ok(a, b, L[0][1], D[0], D[1], config)}
+    ok02 = {(i, j) for i, a in enumerate(pools[0]) for j, b in enumerate(pools[2])
+            if _pair_ok(a, b, L[0][2], D[0], D[2], config)}
+    ok12 = {(i, j) for i, a in enumerate(pools[1]) for j, b in enumerate(pools[2])
+            if _pair_ok(a, b, L[1][2], D[1], D[2], config)}
+    scored = []
+    for i, j in sorted(ok01):
+        for k in range(len(pools[2])):
+            if (i, k) in ok02 and (j, k) in ok12:
+                s = layout_score((pools[0][i], pools[1][j], pools[2][k]), camera, landmark_map, config)
+                if s is not None:
+                    scored.append((s[0], (i, j, k)))
+                if len(scored) >= config.max_layouts:
+                    break
+    picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
+    if not scored:
+        for k in range(3):
+            reasons[k] = Reason.LANDMARK_AMBIGUOUS if len(pools[k]) > 1 else Reason.LANDMARK_MISSING
+        return picks, reasons
+    scored.sort(key=lambda s: s[0])
+    best_s, best = scored[0]
+    for k in range(3):
+        rival = any(combo[k] != best[k] and s <= best_s + config.layout_ambiguity
+                    for s, combo in scored[1:])
+        if rival:
+            reasons[k] = Reason.LANDMARK_AMBIGUOUS
+        else:
+            picks[k] = pools[k][best[k]]
+    return picks, reasons
+
+
+def _choose_unpredicted(cands, camera, landmark_map, config):
+    """One candidate per colour without a prediction: by the layout when all three colours
+    have candidates; otherwise (a landmark missing: no P3P) by the apparent size per metre of
+    diameter of the others, which must agree, unless the runner-up is within
+    ``ambiguity_ratio``."""
+    if all(cands):
+        return _choose_layout(cands, camera, landmark_map, config)
     picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
     if any(len(c) > config.max_candidates for c in cands):
         for k, c in enumerate(cands):
             if len(c) > config.max_candidates:
                 reasons[k] = Reason.LANDMARK_AMBIGUOUS
+            elif not c:
+                reasons[k] = Reason.LANDMARK_MISSING
+            else:
+                picks[k] = c[0] if len(c) == 1 else None
+                if len(c) > 1:
+                    reasons[k] = Reason.LANDMARK_AMBIGUOUS
         return picks, reasons
     pools = [c if c else [None] for c in cands]
     diam = [lm.diameter_m for lm in landmark_map.landmarks]
@@ -642,32 +931,48 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
         windowed = bool((wins <= config.window_max_frac * H * W).all())
     cands = [[] for _ in range(3)]
     tiny = [0] * 3
+    refused = [{} for _ in range(3)]
     if windowed:
         for k in range(3):
             # a window that reaches into the frame is searched even when its centre is outside:
             # an uncertain prior (a drifting height near the ground) can put it there
             (u, v), (hu, hv) = prediction.uv_px[k].tolist(), prediction.half_px[k].tolist()
-            if not (math.isfinite(u) and math.isfinite(v)):
+            if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(hu)
+                    and math.isfinite(hv)):
                 continue  # the disc does not image (behind the camera)
             x0, x1 = max(int(u - hu), 0), min(int(u + hu) + 2, W)
             y0, y1 = max(int(v - hv), 0), min(int(v + hv) + 2, H)
             if x1 - x0 < 3 or y1 - y0 < 3:
                 continue
             crop = image[y0:y1, x0:x1]
-            c, t = _components(crop, _classes(crop, [colors[k]]), [colors[k]], (x0, y0),
-                               full_shape, config)
-            cands[k], tiny[k] = c[0], t[0]
+            hsv, chroma = _hsv_chroma(crop)
+            allow = 3.0 * float(prediction.area_px[k]) if math.isfinite(prediction.area_px[k]) else 0.0
+            c, t, r = _components(crop, _flood_limited(hsv, chroma, colors[k], config, allow),
+                                  [colors[k]], (x0, y0), full_shape, config, chroma)
+            cands[k], tiny[k], refused[k] = c[0], t[0], r[0]
     else:
-        cands, tiny = _components(image, _classes(image, colors), colors, (0, 0), full_shape,
-                                  config)
+        # one labelling per colour (on its own classes' box): on a textured ground one colour's
+        # texture would otherwise crowd the others' blobs out of the measured ones
+        hsv, sat = _hsv_chroma(image)
+        for k in range(3):
+            c, t, r = _components(image, _flood_limited(hsv, sat, colors[k], config), [colors[k]],
+                                  (0, 0), full_shape, config, sat)
+            cands[k], tiny[k], refused[k] = c[0], t[0], r[0]
 
     picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
     if prediction is not None:
+        gated = [[] for _ in range(3)]
         for k in range(3):
             if not np.isfinite(prediction.uv_px[k]).all():
                 reasons[k] = Reason.OUT_OF_FRAME  # behind the camera
                 continue
-            picks[k], reasons[k] = _choose_predicted(cands[k], k, prediction, config)
+            gated[k] = _gated_predicted(cands[k], k, prediction, config)
+            picks[k], reasons[k] = _choose_predicted(gated[k], config)
+        if Reason.LANDMARK_AMBIGUOUS in reasons and all(gated):
+            # two look-alikes in a window: the layout decides among the gated ones
+            picks, reasons = _choose_layout([[c for _, c in g] for g in gated], camera,
+                                            landmark_map, config)
+        for k in range(3):
             if picks[k] is not None or reasons[k] is not Reason.LANDMARK_MISSING:
                 continue
             if not prediction.in_frame[k]:
@@ -676,9 +981,9 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
                     1.0 if prediction.area_span is None else prediction.area_span[k]) < config.min_area_px:
                 reasons[k] = Reason.TOO_SMALL
     else:
-        picks, reasons = _choose_unpredicted(cands, landmark_map, config)
+        picks, reasons = _choose_unpredicted(cands, camera, landmark_map, config)
         for k in range(3):
-            if reasons[k] is Reason.LANDMARK_MISSING and tiny[k]:
+            if reasons[k] is Reason.LANDMARK_MISSING and tiny[k] and not cands[k]:
                 reasons[k] = Reason.TOO_SMALL
     for k in range(3):
         if picks[k] is not None and picks[k].border:
@@ -692,4 +997,5 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
         if r in reasons:
             reason = r
             break
-    return DetectionResult(reason, detections, per, windowed)
+    return DetectionResult(reason, detections, per, windowed,
+                           {names[k]: refused[k] for k in range(3) if refused[k]})

@@ -98,13 +98,20 @@ def test_landmark_missing_and_the_json_side(renderer):
 
 
 def test_landmark_ambiguous(renderer):
-    """A second red disc of the same size: nothing tells them apart without a prior; with a
-    prior, the one at the predicted place wins."""
+    """A second red disc of the same size, 60 m beside the first: with all three colours seen,
+    the layout tells them apart (the triangle through the twin fits no camera pose that gives
+    the three blobs their sizes and shapes); with B not in view there is no layout, and nothing
+    tells the two apart without a prior; with a prior, the one at the predicted place wins."""
     r_b, C_wb = body(500.0)
     twin = Patch((100.0, -90.0), (15.0,), PATCHES[0].bgr)
     img = frame(renderer, r_b, C_wb, PATCHES + [twin])
     res = detect(img, CAM, MAP)
-    assert res.reason is Reason.LANDMARK_AMBIGUOUS and res.per_landmark["R"] is res.reason
+    assert res.reason is Reason.ACCEPTED, res.per_landmark
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    true_uv = CAM.project((MAP.positions_w[:1] - r_c) @ C_wc)[0]
+    assert np.linalg.norm(res.detections["R"].uv_px - true_uv) < 3.0
+    res = detect(frame(renderer, r_b, C_wb, PATCHES[:2] + [twin]), CAM, MAP)
+    assert res.per_landmark["R"] is Reason.LANDMARK_AMBIGUOUS
     prior = pose.Prior(r_b, C_wb, sigma_pos=5.0, sigma_att=math.radians(0.3))
     assert pose.process_frame(0.0, img, CAM, MOUNT, MAP, prior).reason is Reason.ACCEPTED
 
