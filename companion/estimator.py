@@ -42,6 +42,7 @@ import math
 import numpy as np
 
 from companion import earth, eskf, frames, vision
+from companion.consistency import FixMonitor, MonitorConfig
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, Strapdown, VerticalMode
 
@@ -62,7 +63,8 @@ class FilterConfig:
     gap_rate_sd (rad/s), gap_accel_sd (m/s^2): the vehicle's unknown rotation rate and
     acceleration over an IMU gap (one sigma; see the module docstring). aided_h_sd (m),
     aided_vd_sd (m/s): the vertical errors while an external height holds the SINS's vertical
-    channel (the strapdown's aided loop; see the module docstring).
+    channel (the strapdown's aided loop; see the module docstring). monitor: the fixes'
+    consistency monitor and the bounds of its scale on R (:mod:`companion.consistency`).
     """
 
     imu_noise: eskf.ImuNoise
@@ -79,6 +81,7 @@ class FilterConfig:
     gap_accel_sd: float = 3.0
     aided_h_sd: float = 2.0
     aided_vd_sd: float = 0.5
+    monitor: MonitorConfig = MonitorConfig()
 
     def __post_init__(self):
         for name in ("pos_sd", "vel_sd", "level_sd", "heading_sd", "covariance_interval"):
@@ -125,6 +128,8 @@ class Estimator:
         self._last_means = None
         self._H = vision.H_matrix(config.fix_form)
         self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
+        self.monitor = FixMonitor(config.monitor, self._H.shape[0])
+        self._last_R = None  # the latest fix's R (unscaled), for a reset to the fixes
         # the delayed-fusion horizon: a record of the state after every sample (see _record)
         self._horizon = config.fusion_horizon
         self._history = collections.deque()
@@ -177,7 +182,13 @@ class Estimator:
         form = self.config.fix_form
         z = vision.residual(nav, fix, form)
         R = vision.R_matrix(fix, form, frames.rpy_from_q(nav.q_nb))
-        dx, P, result = eskf.correct(self.P, z, self._H, R, self._gate, fix.t)
+        self._last_R = R
+        dx, P, result = eskf.correct(self.P, z, self._H, R * self.monitor.r_scale, self._gate, fix.t)
+        if result.accepted and not self.monitor.sequence_passes(result.nis):
+            result = eskf.CorrectionResult(fix.t, False, result.nis, result.dof, Reason.GATED)
+        if result.reason is not Reason.NUMERICAL_FAULT:
+            z_post = z - self._H @ dx if result.accepted else z
+            self.monitor.on_fix(fix.t, z, z_post, R, result.nis, result.accepted)
         if result.accepted:
             if not (_all(np.isfinite(P), axis=None) and _all(P.diagonal() > 0.0)):
                 self._numerical_fault(fix.t)
@@ -193,6 +204,45 @@ class Estimator:
         elif result.reason is Reason.NUMERICAL_FAULT:
             self._numerical_fault(fix.t)
         return self._count(result)
+
+    def reset_to_fixes(self, t_fix):
+        """Re-initialise position, velocity and attitude from the monitor's run of consistent
+        refused fixes (as PX4's EKF2 resets to external vision), in place: the SINS moves by the
+        run's line at the current time (its value: position and attitude; its slope: the
+        velocity error of the SINS, which coasted through the run); P's navigation blocks become
+        the latest fix's (scaled) covariance and the line's velocity uncertainty, its bias blocks
+        their prior, uncorrelated; the delayed-fusion history restarts here (an older fix is
+        stale). t_fix: the latest fix's capture time s. Returns the correction (9,) applied
+        (position m, velocity m/s, attitude rad; SINS minus the fixes) or None without a run.
+        """
+        fit = self.monitor.line(self.sins.t)
+        R = self._last_R
+        if fit is None or R is None:
+            return None
+        value, slope = fit
+        p = len(value) - 3  # position rows of the form (the paper's has no height)
+        dr = np.zeros(3)
+        dr[:p] = value[:p]
+        dv = np.zeros(3)
+        dv[:p] = slope[:p]
+        d = np.concatenate((dr, dv, value[p:]))
+        self.sins.correct_inplace(dr, dv, value[p:], (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        P = self.config.P0()
+        Rs = R * self.monitor.r_scale
+        rows = [*range(p), 6, 7, 8]
+        P[np.ix_(rows, rows)] = Rs
+        run = self.monitor.run
+        span = run[-1][0] - run[0][0]
+        # the slope of a line through n points over span s with the position sigma at each
+        vel_sd = math.sqrt(max(Rs[:p, :p].diagonal().max() * 12.0 / (len(run) * span * span), 0.01))
+        P[eskf.VEL, eskf.VEL] = np.eye(3) * vel_sd * vel_sd
+        self._set_P(P)
+        self.monitor.forget_run()
+        self._last_fix_t = t_fix
+        self._history.clear()
+        if self._horizon > 0.0:
+            self._record(None, None)
+        return d
 
     def _fuse_late(self, fix):
         """Go back to the record of the last sample at the fix, fuse, replay the samples after it."""

@@ -68,7 +68,7 @@ import operator
 
 import numpy as np
 
-from companion import earth, eskf, frames, local_frame, mavlink_io
+from companion import earth, eskf, frames, local_frame, mavlink_io, vision
 from companion.estimator import Estimator
 from companion.phases import AUTOPILOT_PX4, AutopilotState, Phase, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
@@ -98,6 +98,7 @@ TIMESYNC_ASKED = 8  # our latest requests a reply may answer (1.6 s of them at 5
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
+COAST_SAY_S = 1.0  # the output goes on this long after the last accepted fix: said as coasting
 HIGHRES_ABS_PRESSURE = 0x200  # HIGHRES_IMU.fields_updated bit 9: abs_pressure is filled
 # looked up at every IMU sample: an enum member's attribute lookup costs ~70 ns
 _ACCEPTED, _IMU_GAP, _IDLE = Reason.ACCEPTED, Reason.IMU_GAP, Phase.IDLE
@@ -165,7 +166,12 @@ class ServiceSettings:
     detection_sigma_px: centroid one-sigma; pos_sd_limit_m: largest position sigma we send;
     pos_sd_floor_m: added (in quadrature) to the sent position sigma for unmodelled errors;
     min_fixes: accepted fixes before the first output; max_rejected_streak (of fixes the filter or
-    P3P's prior check refused: DISAGREEING); coast_limit_s;
+    P3P's prior check refused: DISAGREEING); coast_limit_s: the longest coast after the last
+    accepted fix (None: as long as the position sigma stays within pos_sd_limit_m);
+    capture_time_sd: a frame's capture-time uncertainty, s (one sigma; its effect at the vehicle's
+    speed and body rate is added to each fix's covariance); reset_after_s, reset_fixes: the
+    filter is reset to the camera after refusing fixes for reset_after_s while the last
+    reset_fixes of them agreed among themselves;
     realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
     baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel; output_mode: "fused" or
     "camera"; decision_height_m: below it (above the touchdown point), a stop of the output is
@@ -191,7 +197,10 @@ class ServiceSettings:
     pos_sd_floor_m: float = 0.2
     min_fixes: int = 5
     max_rejected_streak: int = 5
-    coast_limit_s: float = 5.0
+    coast_limit_s: float | None = None
+    capture_time_sd: float = 0.005
+    reset_after_s: float = 5.0
+    reset_fixes: int = 10
     realign_s: float = 1.0
     system_id: int | None = None
     shadow: bool = False
@@ -291,6 +300,9 @@ class Session:
         self._go_around_sent = False
         self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
         self._output_late = False  # the last output instant was a backlog's (said once)
+        self._coasting = False  # the output is on with no accepted fix for COAST_SAY_S (said once)
+        self._omega_ib_b = (0.0, 0.0, 0.0)  # the latest IMU sample's body rate, rad/s
+        self._takeover_said = False  # the biases' sigmas said at the first accepted fix of an alignment
         self.events = []  # JSON-ready records of what happened, for the recording
 
     # -- inputs ------------------------------------------------------------------------------
@@ -433,14 +445,68 @@ class Session:
         if ps.reason is not Reason.ACCEPTED:
             return self._fix_outcome(t, ps.reason, None)
         fix = ps.to_pose_fix(self.settings.touchdown_lla)
+        if s.capture_time_sd > 0.0:
+            sol = est.sins.solution
+            fix = dataclasses.replace(fix, cov=fix.cov + vision.capture_time_cov(
+                sol[3:6], self._omega_ib_b, frames.rpy_from_q(sol[6:]), s.capture_time_sd))
         result = est.on_pose_fix(fix)
+        out = []
         if result.accepted:
             self._last_fix_t = t
+            self._coasting = False
             self._rereference_baro()
-        out = self._fix_outcome(t, result.reason, result.nis)
+            out += self._say_takeover()
+        out += self._fix_outcome(t, result.reason, result.nis)
+        if result.reason is Reason.GATED:
+            out += self._reset_to_camera(t)
         if result.accepted and self.settings.output_mode == "camera":
             out += self._send_camera_fix(fix, now_ns)
         return out
+
+    def _say_takeover(self):
+        """At the first accepted fix of an alignment: how well the filter knows the IMU's biases
+        as the camera takes over (STATUSTEXT and an event)."""
+        if self._takeover_said:
+            return []
+        self._takeover_said = True
+        gyro_dph, accel = self._bias_sd()
+        self._event("takeover", gyro_bias_sd_dph=gyro_dph, accel_bias_sd_mps2=accel)
+        return self.statustext(f"companion: camera takes over: bias sigma gyro {max(gyro_dph):.0f} deg/h, "
+                               f"accel {max(accel):.3f} m/s2")
+
+    def _bias_sd(self):
+        """The filter's one-sigma gyro (deg/h) and accelerometer (m/s^2) biases, per body axis."""
+        var = self.estimator.P.diagonal()
+        return ([math.degrees(math.sqrt(v)) * 3600.0 for v in var[eskf.GYRO_BIAS].tolist()],
+                [math.sqrt(v) for v in var[eskf.ACCEL_BIAS].tolist()])
+
+    def _reset_to_camera(self, t):
+        """After a refused fix at capture time t s: when fixes have been refused for
+        reset_after_s while the last reset_fixes of them agree among themselves (the monitor's
+        run), the filter is re-initialised from them (Estimator.reset_to_fixes): the reset
+        counter goes up, STATUSTEXT says it, and the output waits for min_fixes accepted fixes
+        again. A few spurious fixes do not agree with their neighbours and make no run."""
+        est, s = self.estimator, self.settings
+        since = self._last_fix_t if self._last_fix_t is not None else self._last_align_t
+        run = est.monitor.consistent_run + 1
+        if run < s.reset_fixes or t - since < s.reset_after_s:
+            return []
+        d = est.reset_to_fixes(t)
+        if d is None:
+            return []
+        self._accepted = 0
+        self._rejected_streak = 0
+        self._last_fix_t = t
+        if self._sent_vision:
+            self.reset_counter = (self.reset_counter + 1) % 256
+        moved_m = math.sqrt(float(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
+        self._count("camera_resets")
+        self._event("camera_reset", t_s=t, fixes=run, refused_s=t - since, moved_m=moved_m,
+                    reset_counter=self.reset_counter)
+        text = (f"companion: filter reset to the camera: {run} agreeing fixes refused for "
+                f"{t - since:.1f} s, moved {moved_m:.1f} m")
+        log.warning(text)
+        return self.statustext(text)
 
     # -- periodic ---------------------------------------------------------------------------
 
@@ -511,6 +577,7 @@ class Session:
             self._count("output_late")
             return out
         self._output_late = False
+        out += self._say_coasting()
         solution = est.sins.solution  # (lat, lon, h, v_n, v_e, v_d, q0, q1, q2, q3)
         origin = self._output_origin()
         r_n = self._output_point(*solution[:3], origin)
@@ -525,6 +592,19 @@ class Session:
             return out
         return out + [self._encode(name, usec, solution, rpy, r_n, cov21, cov9, origin)
                       for name in self.settings.messages]
+
+    def _say_coasting(self):
+        """Once per episode: the output goes on COAST_SAY_S after the last accepted fix (the
+        landmarks out of view), on the SINS with the biases the filter learnt and a growing sigma."""
+        est = self.estimator
+        if self._coasting or est.sins.t - self._last_fix_t <= COAST_SAY_S:
+            return []
+        self._coasting = True
+        pos_sd = math.sqrt(largest_eigenvalue_sym3(est.P[0:3, 0:3].tolist()))
+        self._count("output_coasting")
+        self._event("output", state="coasting", pos_sd_m=pos_sd)
+        return self.statustext(f"companion: vision output coasting: no fix for {COAST_SAY_S:.0f} s, "
+                               f"position sigma {pos_sd:.1f} m")
 
     def _encode(self, name, usec, solution, rpy, r_n, cov21, cov9, origin):
         """One output message of the fused solution (Strapdown.solution; rpy: its roll, pitch,
@@ -628,7 +708,8 @@ class Session:
             return "not_converged"
         if self._rejected_streak >= self.settings.max_rejected_streak:
             return "rejected_streak"
-        if self._last_fix_t is None or est.sins.t - self._last_fix_t > self.settings.coast_limit_s:
+        limit = self.settings.coast_limit_s
+        if self._last_fix_t is None or (limit is not None and est.sins.t - self._last_fix_t > limit):
             return "coast_limit"
         if largest_eigenvalue_sym3(est.P[0:3, 0:3].tolist()) > self.settings.pos_sd_limit_m**2:
             return "covariance_limit"
@@ -685,6 +766,7 @@ class Session:
                      "refused": c.get("baro_non_finite", 0) + c.get("baro_out_of_range", 0),
                      "offset_m": self._baro_offset_m,
                      "pressure_altitude_m": None if self._baro is None else self._baro[1]},
+            "filter": self._filter_status(),
             "attitude_vs_autopilot_deg": self.attitude_difference_deg(),
             "reset_counter": self.reset_counter,
             "resets": c.get("resets", 0),
@@ -692,6 +774,25 @@ class Session:
             "bad_data": c.get("bad_data", 0),
             "counters": dict(sorted(c.items())),
         }
+
+    def _filter_status(self):
+        """The filter's health: its scale on the fixes' covariance (the adaptation), the windows'
+        NIS and fix-to-fix scatter per row, the run of agreeing refused fixes, resets to the
+        camera, and the biases it estimates with their sigmas; None before alignment."""
+        est = self.estimator
+        if est is None:
+            return None
+        m = est.monitor
+
+        def finite(x):
+            return None if math.isnan(x) else x
+
+        gyro_sd, accel_sd = self._bias_sd()
+        return {"r_scale": m.r_scale, "nis_mean": finite(m.nis_mean), "scatter_median": finite(m.scatter_median),
+                "consistent_run": m.consistent_run, "camera_resets": self.counters.get("camera_resets", 0),
+                "gyro_bias_dph": [math.degrees(b) * 3600.0 for b in est.sins.gyro_bias_b],
+                "gyro_bias_sd_dph": gyro_sd,
+                "accel_bias_mps2": list(est.sins.accel_bias_b), "accel_bias_sd_mps2": accel_sd}
 
     def attitude_difference_deg(self):
         """Our attitude against the autopilot's last ATTITUDE_QUATERNION: {"roll_pitch": tilt
@@ -907,6 +1008,7 @@ class Session:
             est = self.estimator
         if est is not None:
             self._update_baro_aid(t)
+            self._omega_ib_b = sample.omega_ib_b
             reason = est.on_imu(t, *sample.omega_ib_b, *sample.f_ib_b)
             if reason is not _ACCEPTED:
                 self._count(f"imu_{reason.value}")
@@ -1036,6 +1138,8 @@ class Session:
         self._align_source = source
         self._align_fix = None
         self._go_around_sent = False
+        self._coasting = False
+        self._takeover_said = False
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S

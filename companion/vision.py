@@ -113,3 +113,21 @@ def R_matrix(fix, form, rpy):
     R = T @ fix.cov @ T.T
     rows = _ROWS[form]
     return R if rows is None else R[rows]
+
+
+def capture_time_cov(v_eb_n, omega_nb_b, rpy, time_sd):
+    """The covariance (6, 6) of a fix's (north, east, down m, roll, pitch, yaw rad) that an
+    uncertain capture time adds: a frame taken dt later than its stamp shows the pose of then,
+    ``(v_eb_n, rpy rates) dt`` away, all six together (rank one). v_eb_n (3,) m/s; omega_nb_b
+    (3,) rad/s, the body's rate about its axes; rpy (3,) rad; time_sd s (exposure, trigger and
+    clock jitter, one sigma). At 9 deg/s and 5 ms that is 0.045 deg, as much as a fix's attitude
+    sigma at 300 m; at 10 m/s, 5 cm.
+    """
+    p, q, r = omega_nb_b
+    roll, pitch = rpy[0], rpy[1]
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = max(math.cos(pitch), 1e-6)
+    qr = q * sr + r * cr
+    rates = (p + qr * math.sin(pitch) / cp, q * cr - r * sr, qr / cp)
+    d = np.array([*v_eb_n, *rates]) * time_sd
+    return np.outer(d, d)

@@ -43,12 +43,18 @@ class Camera:
         OpenCV distortion coefficients (n in 4, 5, 8; zeros for none).
     width_px, height_px : int
         Image size the calibration is valid for.
+    focal_sd : float
+        One-sigma relative error of the focal length (fx and fy together, a scale), e.g. 0.005.
+    principal_point_sd_px : float
+        One-sigma error of cx and cy (each, independent), px.
     """
 
     K: np.ndarray
     dist: np.ndarray
     width_px: int
     height_px: int
+    focal_sd: float = 0.0
+    principal_point_sd_px: float = 0.0
 
     @classmethod
     def from_fov(cls, width_px, height_px, hfov_deg, dist=(0.0, 0.0, 0.0, 0.0, 0.0)):
@@ -111,10 +117,13 @@ class Mount:
         Camera orientation relative to the body (see the module docstring), deg.
     r_cb_b : ndarray (3,)
         Camera optical centre relative to the IMU, body axes, m.
+    sd : float
+        One-sigma error of the camera's alignment to the body about each axis, rad.
     """
 
     rpy_deg: tuple = (0.0, 0.0, 0.0)
     r_cb_b: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    sd: float = 0.0
     # built once (the per-frame pose chain asks for them a dozen times); read-only
     _C_bc: np.ndarray = dataclasses.field(init=False, repr=False)
     _r_cb_c: np.ndarray = dataclasses.field(init=False, repr=False)

@@ -565,11 +565,32 @@ class Candidates:
         if self._covariance is CovarianceMode.TABLE1:
             cov = table1_cov(rng)
         else:
-            J_sd = (_body_state_jacobian(C_wb, mount) @ dpose) * self.sigma_px.reshape(-1)
-            cov = J_sd @ J_sd.T
+            J_body = _body_state_jacobian(C_wb, mount)
+            cov = _pixel_cov(J_body @ dpose, self.uv_px, self.sigma_px, camera)
+            if mount.sd > 0.0:
+                J_att = J_body[:, 3:]
+                cov += (mount.sd * mount.sd) * (J_att @ J_att.T)
         cov = 0.5 * (cov + cov.T)
         used = dict(zip(landmark_map.names, self.uv_px, strict=True))
         return PsFix(self.t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, len(self.poses), used)
+
+
+def _pixel_cov(J, uv_px, sigma_px, camera):
+    """The fix's covariance (6, 6) through J = d state / d uv (6, 6) from the centroids' own sigmas
+    (3, 2) px, independent, and the calibration's: a focal-length scale error (camera.focal_sd,
+    relative) moves every centroid away from the principal point by (uv - c) times it, a
+    principal-point error (principal_point_sd_px) moves them all alike — errors common to the
+    three centroids, so correlated across them."""
+    J_sd = J * np.asarray(sigma_px, dtype=float).reshape(-1)
+    cov = J_sd @ J_sd.T
+    if camera.focal_sd > 0.0 or camera.principal_point_sd_px > 0.0:
+        G = np.zeros((6, 3))
+        G[:, 0] = (np.asarray(uv_px, dtype=float) - (camera.K[0, 2], camera.K[1, 2])).reshape(-1) * camera.focal_sd
+        G[0::2, 1] = camera.principal_point_sd_px
+        G[1::2, 2] = camera.principal_point_sd_px
+        J_c = J @ G
+        cov += J_c @ J_c.T
+    return cov
 
 
 def candidates(t, uv_px, sigma_px, camera, mount, landmark_map, covariance=CovarianceMode.PIXEL,

@@ -36,7 +36,7 @@ from tests.scripted import (
 LOCAL_NS = 5_000_000_000  # our monotonic clock at t = 0
 SEED = 20261213
 STALE_S = 0.1  # an output whose state is older than this (3 output periods) when it goes out is stale
-COAST_LIMIT_S = 5.0  # ServiceSettings.coast_limit_s (default)
+COAST_LIMIT_S = 5.0  # output.coast_limit_s where a row sets one (the default is none: the covariance bounds the coast)
 _SETTINGS = []
 
 
@@ -226,8 +226,9 @@ def fixes(flown, reason, t0=-math.inf, t1=math.inf):
 
 
 def test_camera_stops_the_filter_coasts_then_the_output_stops_and_resumes():
-    # Given the detections stopping at 10 s and coming back at 16 s
-    flown = fly(Session(settings()), with_detections(events(22.0), lambda t, p: None if 10 <= t < 16 else p))
+    # Given the detections stopping at 10 s and coming back at 16 s, and a coast limit configured
+    flown = fly(Session(settings(coast_limit_s=COAST_LIMIT_S)),
+                with_detections(events(22.0), lambda t, p: None if 10 <= t < 16 else p))
     assert_safe(flown)
     # the filter coasts on the SINS for coast_limit_s after the last fix, then the output stops
     # and says why; nothing in between; it starts again with the camera
@@ -249,7 +250,7 @@ def test_late_frames_within_the_fusion_horizon_are_fused_at_their_time():
 
 def test_frames_later_than_the_horizon_are_stale_and_the_output_stops():
     # Given 0.8 s more latency from 10 to 16 s: beyond the 0.5 s horizon, nothing can be fused
-    flown = fly(Session(settings()), retimed(events(), later_camera(0.8, 10.0, 16.0)))
+    flown = fly(Session(settings(coast_limit_s=COAST_LIMIT_S)), retimed(events(), later_camera(0.8, 10.0, 16.0)))
     assert_safe(flown)
     assert len(fixes(flown, "stale")) >= 58 and not fixes(flown, "accepted", 10.0, 15.9)
     assert flown.said("companion: vision output stopped")  # said, whatever the reason's name
@@ -362,16 +363,32 @@ def test_frames_without_a_fix_coast_like_no_frames(which):
 
 
 @functools.cache
-def lost_near_touchdown():
+def lost_near_touchdown(coast_limit_s=None):
     """The last 30 s of the approach (62 to 92 s; 25 m to 2 m above the touchdown point, the
     GNSS lost at 66 s, SCALED_PRESSURE at 10 Hz), the camera losing every landmark at 82 s, 13 m
     above the touchdown point (flown once for the tests that read it)."""
     evs = [e for e in events(92.0, gnss_lost_s=66.0, baro_hz=10) if e[0] >= 62.0]
-    return fly(Session(settings()), with_detections(evs, lambda t, p: None if t >= 82.0 else p))
+    return fly(Session(settings(coast_limit_s=coast_limit_s)),
+               with_detections(evs, lambda t, p: None if t >= 82.0 else p))
+
+
+def test_all_landmarks_lost_near_touchdown_the_output_coasts_to_touchdown_and_says_so():
+    # the default: no time limit on the coast; the SINS (baro-aided, the biases the filter learnt)
+    # goes on to touchdown with its growing covariance, said once as coasting
+    flown = lost_near_touchdown()
+    assert_safe(flown)
+    assert not flown.said("companion: vision output stopped")
+    (said,) = flown.said("companion: vision output coasting")
+    assert 82.0 + 0.9 < said < 82.0 + 1.3  # COAST_SAY_S after the last fix (+ its latency)
+    assert flown.sent_between(82.0, 92.0) > 0.95 * 30 * 10.0  # 30 Hz to the end
+    sd = [math.sqrt(m.covariance[0]) for t, m in flown.vpe if t > 82.0]
+    assert sd[-1] > sd[0]  # the sent sigma grows over the coast
+    assert flown.session.counters["output_coasting"] == 1
 
 
 def test_all_landmarks_lost_near_touchdown_the_filter_coasts_then_stops_and_says_so():
-    flown = lost_near_touchdown()
+    # with a coast limit configured, the output stops there
+    flown = lost_near_touchdown(COAST_LIMIT_S)
     assert_safe(flown)  # the coast included: the last seconds before touchdown are the ones that matter
     (stop,) = flown.said("companion: vision output stopped: coast_limit")
     assert 82.0 + COAST_LIMIT_S - 0.2 < stop < 82.0 + COAST_LIMIT_S + 0.1
@@ -383,7 +400,7 @@ def test_all_landmarks_lost_near_touchdown_the_filter_coasts_then_stops_and_says
 
 def test_the_stop_below_decision_height_is_said_in_full():
     # longer than a STATUSTEXT's 50 characters: sent in MAVLink 2 chunks (id, chunk_seq)
-    flown = lost_near_touchdown()
+    flown = lost_near_touchdown(COAST_LIMIT_S)
     (text,) = [text for _, text in flown.texts if text.startswith("companion: vision output stopped")]
     assert "below decision height" in text and "without vision" in text, text
 

@@ -100,9 +100,9 @@ def test_the_output_follows_the_imu_clock_and_the_same_calls_give_the_same_bytes
 
 
 def test_the_output_stopping_is_said_with_its_reason():
-    # the landmarks leave the view at 25 s: the filter coasts for coast_limit_s (5 s), then the
-    # output stops and a STATUSTEXT says why; nothing goes out after that
-    session = Session(settings())
+    # the landmarks leave the view at 25 s: the filter coasts for coast_limit_s (5 s, configured),
+    # then the output stops and a STATUSTEXT says why; nothing goes out after that
+    session = Session(settings(coast_limit_s=5.0))
     texts = []
     sent, _ = fly(session, np.random.default_rng(5), duration_s=35.0,
                   camera=lambda t, uv: uv if t < 25.0 else None,
@@ -115,7 +115,7 @@ def test_the_output_stopping_is_said_with_its_reason():
     last_fix_usec = LOCAL_NS // 1000 + 25_000_000
     assert sent[-1].usec < last_fix_usec + 5_100_000  # the coast limit, plus one IMU-clock instant
     events = [e for e in session.events if e["event"] == "output"]
-    assert [e["state"] for e in events] == ["started", "stopped"] and events[1]["why"] == "coast_limit"
+    assert [e["state"] for e in events] == ["started", "coasting", "stopped"] and events[2]["why"] == "coast_limit"
 
 
 def test_a_missing_landmark_is_counted_and_not_fused(rng):
@@ -337,7 +337,7 @@ def test_highres_imu_pressure_is_the_barometer_without_scaled_pressure(monkeypat
 def test_go_around_is_asked_once_when_vision_stops_below_decision_height():
     # the camera ends at 25 s (above 1000 m the whole approach is "below" this decision height):
     # the stop after the coast limit asks for MAV_CMD_DO_GO_AROUND once, and says so
-    session = Session(settings(go_around=True, decision_height_m=1000.0))
+    session = Session(settings(go_around=True, decision_height_m=1000.0, coast_limit_s=5.0))
     outputs = []
     fly(session, np.random.default_rng(5), duration_s=35.0, camera=lambda t, uv: uv if t < 25.0 else None,
         record=outputs)
