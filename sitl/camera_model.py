@@ -388,34 +388,38 @@ class Renderer:
             np.copyto(planes[c][j0:j1], ch, where=valid)
 
     @staticmethod
-    def _waves(dn, de, foot2, foot_min, r_cw_w, waves):
+    def _waves(dn, de, foot2, foot_range, r_cw_w, waves):
         """Sum of band-limited sinusoids amp sin(k (c n + s e) + phase) over ground points
-        (dn, de relative to the camera), each faded by exp(-(k foot)^2 / 8); float32 like dn."""
+        (dn, de relative to the camera), each faded by exp(-(k foot)^2 / 8) (left out where it
+        is above 0.999 over the whole band); float32 like dn. foot_range: (min, max) footprint."""
         out = np.zeros_like(dn)
         for lam_w, ang, amp, phase in waves:
             k = 2.0 * math.pi / lam_w
-            if foot_min * k >= _CUT_K_FOOT:
+            if foot_range[0] * k >= _CUT_K_FOOT:
                 continue
             ca, sa = math.cos(math.radians(ang)), math.sin(math.radians(ang))
             phase0 = math.fmod(k * (ca * float(r_cw_w[0]) + sa * float(r_cw_w[1])) + phase, 2.0 * math.pi)
             wave = np.sin(cv2.addWeighted(dn, k * ca, de, k * sa, phase0))
-            wave *= np.exp(foot2 * np.float32(-0.125 * k * k))
-            out += np.float32(amp) * wave
+            if 0.125 * (k * foot_range[1]) ** 2 > 1e-3:
+                wave *= np.exp(foot2 * np.float32(-0.125 * k * k))
+            if amp != 1.0:
+                wave *= np.float32(amp)
+            out += wave
         return out
 
     def _textured(self, dn, de, foot, foot2, r_cw_w):
         """The textured ground's colour (three float32 planes, before haze) at ground points
         dn, de (m, relative to the camera) with sample footprint foot (m)."""
         g = self.ground
-        foot_min = float(foot.min())
+        foot_range = (float(foot.min()), float(foot.max()))
         shade = [np.zeros_like(foot) for _ in range(3)]
         for lam_w, ang, amp, wgt in g.texture:
-            wave = self._waves(dn, de, foot2, foot_min, r_cw_w, ((lam_w, ang, 1.0, 0.0),))
+            wave = self._waves(dn, de, foot2, foot_range, r_cw_w, ((lam_w, ang, 1.0, 0.0),))
             for c in range(3):
-                shade[c] += np.float32(amp * wgt[c]) * wave
+                cv2.scaleAdd(wave, float(amp * wgt[c]), shade[c], dst=shade[c])
         base = [np.full_like(foot, np.float32(g.base_bgr[c])) for c in range(3)]
         if g.soil_bgr is not None and g.mix_waves:
-            field = self._waves(dn, de, foot2, foot_min, r_cw_w, g.mix_waves)
+            field = self._waves(dn, de, foot2, foot_range, r_cw_w, g.mix_waves)
             a = np.tanh(field * np.float32(1.0 / g.mix_softness)) * np.float32(0.5) + np.float32(0.5)
             for c in range(3):
                 base[c] += a * np.float32(g.soil_bgr[c] - g.base_bgr[c])

@@ -27,19 +27,22 @@ Per run (``per_run`` in the JSON) and overall:
 * ``availability``: the fraction of 0.1 s slots, from the first accepted fix to 5 s before
   touchdown, in which a VPE arrived within the last ``AVAILABLE_GAP_S``;
 * ``pos_err_rms_m``, ``pos_err_last_m`` (the last VPE), ``wrong_positions`` (the emulator's
-  count), ``resets`` (the Session's), ``adaptation`` (the Session's status() entries whose key
-  says ``adapt``; null when it has none);
+  count), ``adaptation`` (the Session's status() entries whose key
+  says ``adapt``; null when it has none), ``resets`` (the reset_counter the Session ends with:
+  every reset bumps it, whatever its cause; ``reset_kinds`` the counters by cause);
 * ``stopped``: the output stopped for good (no VPE after ``t_last_vpe_s``, or none at all) while
   a landmark was in the true camera's view more than ``STOP_GRACE_S`` after the last VPE and
   before touchdown.
 
 Runs go to a process pool (``--workers``, default 2); run i flies world seed S + i, so one run
-is reproduced with ``companion-sitl landing --world random --seed S+i`` (as processes) or
-``campaign --runs 1 --seed S+i``.
+is flown again with ``campaign --runs 1 --seed S+i`` (the same numbers), or as processes with
+``companion-sitl landing --world random --seed S+i --profile P --camera images`` (P the run's
+profile: the same world, IMU and frames, on the wall clock).
 """
 
 import concurrent.futures
 import json
+import logging
 import math
 import pathlib
 import statistics
@@ -215,7 +218,10 @@ def fly(world_name, seed, profile=None, *, frame_rate_hz=FRAME_RATE_HZ):
             "pos_err_touchdown_m": report["pos_err_touchdown_m"],
             "att_err_rms_deg": report["att_err_rms_deg"],
             "wrong_positions": report["wrong_positions"], "vpe_usec_off": report["vpe_usec_off"],
-            "resets": int(status.get("resets", 0)), "reset_counter": int(status.get("reset_counter", 0)),
+            # every reset the Session makes (an autopilot reboot, a clock jump, a reset to the
+            # camera) bumps the reset_counter it sends; it starts at 0 here
+            "resets": int(session.reset_counter),
+            "reset_kinds": {k: v for k, v in sorted(session.counters.items()) if k.endswith("resets")},
             "adaptation": _adaptation(status), "stopped": stopped, "never_started": t_last is None,
             "fixes": fixes, "frames": int(t_cap.size), "frames_with_landmark_in_view": int(in_view.any(1).sum()),
             "frame_errors": state["frame_errors"], "frame_error_text": state.get("frame_error_text"),
@@ -235,6 +241,9 @@ def _pct(xs, q):
 
 
 def _fly_args(args):
+    """A worker's run: the Session's log (warnings of every refused fix and stop) is not printed;
+    its STATUSTEXT and counters are in the result."""
+    logging.getLogger("companion").setLevel(logging.ERROR)
     return fly(*args)
 
 
