@@ -187,6 +187,8 @@ def build_parser():
     p.add_argument("--increments", action="store_true",
                    help="write increments (dtheta rad, dv m/s) instead of rates")
     p.set_defaults(handler=_cmd_ideal_imu)
+    from sitl import px4  # companion-sitl px4 SESSION: its arguments and handler are sitl/px4.py's
+    px4.add_arguments(commands.add_parser("px4", help="a recorded session's vision through PX4's EKF2"))
     return parser
 
 
