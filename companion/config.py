@@ -36,6 +36,7 @@ import json
 import math
 import os
 import re
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -61,8 +62,56 @@ def type_name(value):
     return "null" if value is None else type(value).__name__
 
 
+# The physical range of every number of the service config, by its dotted key: (lowest, highest,
+# unit). number() checks every key it reads against this table, so a new key is bounded by adding
+# one line here (or reading it with _bounded). A number outside is refused at check-config, named
+# with its range, instead of raising at every IMU sample (1e200 m of position sigma limit, a 1e-9 s
+# log interval); test_config checks that every numeric key of _SERVICE_SECTIONS has one.
+RANGES = {
+    "mavlink.imu_rate_hz": (10.0, 2000.0, "Hz"),
+    "camera.latency_s": (0.0, 2.0, "s"),
+    "camera.detection_sigma_px": (0.01, 100.0, "px"),
+    "camera.focal_sd": (0.0, 0.2, ""),
+    "camera.principal_point_sd_px": (0.0, 100.0, "px"),
+    "camera.time_sd_ms": (0.0, 1000.0, "ms"),
+    "touchdown.lat_deg": (-89.999, 89.999, "deg"),
+    "touchdown.lon_deg": (-180.0, 180.0, "deg"),
+    "touchdown.h_m": (-1000.0, 10000.0, "m (ellipsoidal)"),
+    "imu.gyro_noise_dph_rthz": (1e-4, 1e4, "deg/h/rtHz"),
+    "imu.gyro_bias_dph": (1e-3, 1e5, "deg/h"),
+    "imu.accel_noise_mps2_rthz": (1e-7, 1.0, "m/s^2/rtHz"),
+    "imu.accel_bias_mps2": (1e-6, 10.0, "m/s^2"),
+    "filter.fusion_horizon_s": (0.0, 5.0, "s"),
+    "filter.gate_probability": (0.5, 1.0 - 1e-12, ""),
+    "filter.r_scale_max": (1.0, 1e4, ""),
+    "filter.reset_after_s": (0.1, 600.0, "s"),
+    "filter.reset_fixes": (3, 1000, ""),
+    "output.rate_hz": (0.5, 200.0, "Hz"),
+    "output.pos_sd_limit_m": (0.01, 10000.0, "m"),
+    "output.pos_sd_floor_m": (0.0, 100.0, "m"),
+    "output.min_fixes": (1, 10000, ""),
+    "output.max_rejected_streak": (1, 10000, ""),
+    "output.coast_limit_s": (0.01, 3600.0, "s"),
+    "output.decision_height_m": (0.0, 10000.0, "m"),
+    "service.log_interval_s": (0.5, 86400.0, "s"),
+    "recording.max_part_mb": (0.01, 1e6, "MB"),
+    "recording.max_total_mb": (0.01, 1e8, "MB"),
+    "recording.frames_every": (0, 100000, ""),
+}
+
+
+def check_range(x, path, key, ranges=RANGES):
+    """x if key has no range in ranges or x is within it; else ConfigError naming the range."""
+    bounds = ranges.get(key)
+    if bounds is not None and not bounds[0] <= x <= bounds[1]:
+        lo, hi, unit = bounds
+        raise ConfigError(path, key, f"must be within {lo:g}-{hi:g}{' ' + unit if unit else ''}, got {x!r}")
+    return x
+
+
 def number(value, path, key):
-    """A finite float from a YAML scalar, or ConfigError naming the key."""
+    """A finite float from a YAML scalar, within the key's RANGES if it has one, or ConfigError
+    naming the key."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         hint = ""
         if isinstance(value, str):
@@ -80,7 +129,7 @@ def number(value, path, key):
         x = math.inf
     if not math.isfinite(x):
         raise ConfigError(path, key, f"must be finite, got {value!r}")
-    return x
+    return check_range(x, path, key)
 
 
 def vector(value, path, key, names):
@@ -129,14 +178,63 @@ def _duplicates(node, path, prefix=""):
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
-def read_yaml(path):
-    """Load a YAML settings file: a mapping, no duplicate keys; else ConfigError."""
+MAX_YAML_BYTES = 1 << 20  # a settings file is a few kB; a bigger one is not ours (or a mistake)
+
+
+def read_regular_file(path, max_bytes):
+    """The bytes of path, which must be a regular file of at most max_bytes; else ConfigError.
+    A FIFO (which would block check-config until a writer comes), a device (``/dev/zero``: a read
+    without end), a folder are refused before anything is read from them."""
     try:
-        with open(path, encoding="utf-8-sig") as f:
-            text = f.read()
-    except (OSError, UnicodeDecodeError) as exc:
-        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise ConfigError(path, None, f"cannot read: {why}") from None
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise ConfigError(path, None, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a folder" if stat.S_ISDIR(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "a socket")
+            raise ConfigError(path, None, f"is {kind}, not a regular file")
+        if st.st_size > max_bytes:
+            raise ConfigError(path, None, f"too large: {st.st_size} bytes, more than the {max_bytes} a file "
+                                          "of this kind may be")
+        with os.fdopen(fd, "rb", closefd=True) as f:
+            fd = None
+            raw = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise ConfigError(path, None, f"cannot read: {exc.strerror or exc}") from None
+    finally:
+        if fd is not None:
+            os.close(fd)
+    if len(raw) > max_bytes:  # it grew while we read
+        raise ConfigError(path, None, f"too large: more than the {max_bytes} bytes a file of this kind may be")
+    return raw
+
+
+def refuse_aliases(text, path):
+    """ConfigError at the first YAML anchor or alias of text: no settings file needs them, and
+    each alias re-walked by a check multiplies its work (a 547-byte file of 9 levels of 9
+    aliases took 42 s; 12 levels about 8 h). One pass over the parser's events, linear in the
+    text."""
+    try:
+        for event in yaml.parse(text, Loader=_YAML_LOADER):
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                mark = event.start_mark
+                raise ConfigError(path, None, f"YAML anchors and aliases (&name, *name) are not accepted "
+                                              f"(line {mark.line + 1}, column {mark.column + 1})")
+    except yaml.YAMLError:
+        return  # the loader reports it, with its position
+
+
+def read_yaml(path):
+    """Load a YAML settings file: a regular file of at most MAX_YAML_BYTES, UTF-8, a mapping,
+    no anchors or aliases, no duplicate keys; else ConfigError."""
+    raw = read_regular_file(path, MAX_YAML_BYTES)
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, None, f"cannot read: {exc}") from None
+    refuse_aliases(text, path)
     try:
         node = yaml.compose(text, Loader=_YAML_LOADER)
         data = yaml.load(text, Loader=_YAML_LOADER)  # a safe loader: plain data only
@@ -296,14 +394,7 @@ _CHILD = ("import json, sys\n"
 
 def _precheck_calibration(path):
     """The file's bytes, once they pass the checks OpenCV's parser is not trusted with."""
-    try:
-        size = os.path.getsize(path)
-        with open(path, "rb") as f:
-            raw = f.read(_MAX_CALIBRATION_BYTES + 1)
-    except OSError as exc:
-        raise ConfigError(path, None, f"cannot read: {exc.strerror or exc}") from None
-    if size > _MAX_CALIBRATION_BYTES:
-        raise ConfigError(path, None, f"too large for a calibration file ({size} bytes)")
+    raw = read_regular_file(path, _MAX_CALIBRATION_BYTES)  # not a FIFO or a device; size capped
     if b"\x00" in raw:
         raise ConfigError(path, None, "binary data (NUL bytes); expected an OpenCV YAML, "
                                       "XML or JSON calibration file")
@@ -656,6 +747,9 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
         output_mode=_choice(out, "mode", path, "fused", "output", ("fused", "camera")),
         decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"),
         messages=tuple(messages), signing_key=signing_key, go_around=go_around, set_origin=set_origin)
+    if settings.output_rate_hz > settings.imu_rate_hz:  # an output instant is an IMU sample
+        raise ConfigError(path, "output.rate_hz", f"must not exceed mavlink.imu_rate_hz "
+                                                  f"({settings.imu_rate_hz:g} Hz), got {settings.output_rate_hz:g}")
     detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
     if detections.kind != "udpin":
         raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")

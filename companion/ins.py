@@ -45,7 +45,7 @@ import numpy as np
 import yaml
 
 from companion import earth, frames
-from companion.config import number, type_name, vector
+from companion.config import check_range, number, read_regular_file, refuse_aliases, type_name, vector
 from companion.errors import ConfigError, InputFileError, OutputFileError
 from companion.reasons import Reason
 from companion.strapdown import COMPILED_FROM_SAMPLES, ImuLimits, NavState, Strapdown, VerticalMode
@@ -56,6 +56,16 @@ NAV_COLUMNS = ("t_s", "lat_deg", "lon_deg", "h_m", "vn_mps", "ve_mps", "vd_mps",
                "roll_deg", "pitch_deg", "yaw_deg")
 NAV_HEADER = ",".join(NAV_COLUMNS)
 INIT_KEYS = ("lat_deg", "lon_deg", "h_m", "v_ned_mps", "rpy_deg", "t_s")
+# INIT.yaml's physical ranges (config.check_range): a start beyond them integrates to NaN
+INIT_RANGES = {
+    "lon_deg": (-180.0, 180.0, "deg"),
+    "h_m": (-12000.0, 100000.0, "m (ellipsoidal)"),
+    "v_ned_mps[0]": (-3000.0, 3000.0, "m/s"), "v_ned_mps[1]": (-3000.0, 3000.0, "m/s"),
+    "v_ned_mps[2]": (-3000.0, 3000.0, "m/s"),
+    "rpy_deg[0]": (-180.0, 180.0, "deg"), "rpy_deg[1]": (-90.0, 90.0, "deg"), "rpy_deg[2]": (-360.0, 360.0, "deg"),
+    "t_s": (-1e9, 1e9, "s"),
+}
+MAX_INIT_BYTES = 65536
 _DEFAULT_LIMITS = ImuLimits()
 DEFAULT_MAX_GAP = _DEFAULT_LIMITS.max_gap
 
@@ -124,6 +134,7 @@ def parse_init(text, path, *, increments):
         Invalid YAML, not a mapping, an unknown, missing, duplicated, mistyped, non-finite or
         out-of-range key; the message names the file and the key.
     """
+    refuse_aliases(text, path)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -156,16 +167,22 @@ def parse_init(text, path, *, increments):
     v_eb_n = vector(data["v_ned_mps"], path, "v_ned_mps", ("vn", "ve", "vd"))
     rpy_deg = vector(data["rpy_deg"], path, "rpy_deg", ("roll", "pitch", "yaw"))
     t = number(data["t_s"], path, "t_s") if "t_s" in data else None
+    values = {"lon_deg": lon_deg, "h_m": h, "t_s": t,
+              **{f"v_ned_mps[{i}]": v for i, v in enumerate(v_eb_n)},
+              **{f"rpy_deg[{i}]": a for i, a in enumerate(rpy_deg)}}
+    for key, value in values.items():
+        if value is not None:
+            check_range(value, path, key, INIT_RANGES)
     return InsInit(math.radians(lat_deg), math.radians(lon_deg), h, v_eb_n,
                    tuple(math.radians(a) for a in rpy_deg), t)
 
 
 def read_init(path, *, increments):
     """Read and parse an INIT.yaml file (see :func:`parse_init`); unreadable -> ConfigError."""
+    raw = read_regular_file(path, MAX_INIT_BYTES)  # not a FIFO or a device; size capped
     try:
-        with open(path, encoding="utf-8-sig") as f:
-            text = f.read()
-    except (OSError, UnicodeDecodeError) as exc:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
         raise ConfigError(path, None, f"cannot read: {_os_reason(exc)}") from None
     return parse_init(text, path, increments=increments)
 

@@ -121,8 +121,12 @@ def load_signing_key(path):
         all-zero secret (which SETUP_SIGNING uses to turn signing off).
     """
     try:
-        with open(path, "rb") as f:
+        # O_NONBLOCK: a FIFO must not block start-up until a writer comes (it is refused below)
+        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
             mode = os.fstat(f.fileno()).st_mode
+            if not stat.S_ISREG(mode):
+                raise ConfigError(path, None, "signing key file is not a regular file (a FIFO, a device "
+                                              "or a folder)")
             raw = f.read(_KEY_FILE_MAX_BYTES + 1)
     except OSError as exc:
         raise ConfigError(path, None, f"signing key file cannot be read: {exc.strerror or exc}") from None

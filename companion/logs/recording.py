@@ -44,6 +44,7 @@ import time
 import yaml
 
 from companion import config
+from companion.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +113,7 @@ def session_config(service, folder):
     copy: bytes OpenCV parsed when the service started)."""
     cfg_dir = pathlib.Path(folder) / "config"
     cfg_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-    data = yaml.safe_load(service.path.read_text()) or {}
+    data = config.read_yaml(service.path)  # capped, no aliases: as load_service read it
     camera = data.get("camera") or {}
     defaults = {"calibration": config.DEFAULT_CALIBRATION, "landmarks": config.DEFAULT_LANDMARKS}
     for key, default in defaults.items():
@@ -133,8 +134,15 @@ def session_config(service, folder):
     data["service"] = {**(data.get("service") or {}), "state_dir": "state", "status_socket": "status.sock"}
     path = cfg_dir / "companion.yaml"
     with private_open(path, "w") as f:
-        f.write(yaml.safe_dump(data, sort_keys=False))
+        f.write(yaml.dump(data, Dumper=_PlainDumper, sort_keys=False))
     return path, calibration_sha256
+
+
+class _PlainDumper(yaml.SafeDumper):
+    """safe_dump without anchors: read_yaml refuses them (a value used twice is written twice)."""
+
+    def ignore_aliases(self, data):
+        return True
 
 
 class Recorder:
@@ -167,7 +175,7 @@ class Recorder:
                 folder = self.root / f"{stamp:%Y%m%dT%H%M%SZ}-r{reset_counter:03d}-{n}"
             folder.mkdir(mode=0o700)
             config_path, calibration_sha256 = session_config(service, folder)
-        except (OSError, yaml.YAMLError) as exc:
+        except (OSError, yaml.YAMLError, ConfigError) as exc:
             self._fail(f"cannot start the recording in {self.root}: {exc}")
             return
         self.folder = folder

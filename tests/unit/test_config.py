@@ -260,3 +260,131 @@ def test_service_serial_baud_must_be_a_standard_speed(tmp_path):
         config.load_service(write(tmp_path, "c.yaml", SERVICE.replace("udpin:127.0.0.1:14550",
                                                                       "/dev/ttyAMA0,123456")))
     assert exc.value.key == "mavlink.connection" and "123456 baud" in str(exc.value)
+
+
+@pytest.fixture
+def fast_calibration(monkeypatch):
+    """The calibration parsed in this process (the child process costs ~0.3 s a load)."""
+    load = config.load_calibration
+    monkeypatch.setattr(config, "load_calibration", lambda path, **kw: load(path, isolated=False))
+
+
+def _service_with(tmp_path, section, key, value):
+    import yaml
+
+    data = yaml.safe_load(SERVICE)
+    data.setdefault(section, {})[key] = value
+    if section == "recording" and key != "dir":
+        data["recording"]["dir"] = "rec"
+    return write(tmp_path, "c.yaml", yaml.safe_dump(data))
+
+
+@pytest.mark.parametrize("section, key", [(s, k) for s, keys in config._SERVICE_SECTIONS.items() for k in keys])
+@pytest.mark.parametrize("value", [1e300, -1e300])
+def test_every_key_of_the_service_config_refuses_an_absurd_number_by_name(tmp_path, fast_calibration, section,
+                                                                         key, value):
+    # issue 14 item 8: output.pos_sd_limit_m 1e200, imu.gyro_noise_dph_rthz 1e308, touchdown.h_m
+    # -1e7 passed check-config, then raised at every IMU sample
+    with pytest.raises(ConfigError) as exc:
+        config.load_service(_service_with(tmp_path, section, key, value))
+    assert exc.value.key.startswith(f"{section}.{key}"), (exc.value.key, str(exc.value))
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("mavlink", "imu_rate_hz", 1e-300), ("output", "rate_hz", 1e-300), ("service", "log_interval_s", 1e-9),
+    ("output", "coast_limit_s", 1e-300), ("output", "pos_sd_limit_m", 1e-300), ("touchdown", "h_m", -1e7),
+    ("imu", "accel_noise_mps2_rthz", 1e-300), ("output", "rate_hz", 400.0),
+])
+def test_tiny_and_out_of_range_numbers_are_refused_with_their_range(tmp_path, fast_calibration, section, key,
+                                                                    value):
+    with pytest.raises(ConfigError) as exc:
+        config.load_service(_service_with(tmp_path, section, key, value))
+    assert exc.value.key == f"{section}.{key}" and "within" in str(exc.value), str(exc.value)
+
+
+def test_the_output_rate_may_not_exceed_the_imu_rate(tmp_path, fast_calibration):
+    path = write(tmp_path, "c.yaml", SERVICE.replace("mavlink: {", "mavlink: {imu_rate_hz: 50, ")
+                 + "output: {rate_hz: 100}\n")
+    with pytest.raises(ConfigError, match="mavlink.imu_rate_hz") as exc:
+        config.load_service(path)
+    assert exc.value.key == "output.rate_hz"
+
+
+def test_every_numeric_key_has_a_range():
+    # the keys read by number() through _positive / _non_negative / _whole: each in RANGES (keys
+    # read with _bounded name their range where they are read)
+    import inspect
+
+    source = inspect.getsource(config.load_service)
+    for section, keys in config._SERVICE_SECTIONS.items():
+        for key in keys:
+            if any(f'{h}({section[:3]}, "{key}"' in source or f'{h}({section}, "{key}"' in source
+                   for h in ("_positive", "_non_negative", "_whole")):
+                assert f"{section}.{key}" in config.RANGES, f"{section}.{key}"
+
+
+# -- issue 14 items 7, 16: every file we read is a bounded regular file, YAML without aliases -----
+
+ALIAS_BOMB = "a0: &a0 [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"a{k}: &a{k} [{', '.join([f'*a{k - 1}'] * 9)}]\n" for k in range(1, 12))
+
+
+@pytest.mark.parametrize("name", ["config", "landmarks", "mount", "prior", "init"])
+def test_a_yaml_alias_bomb_is_refused_at_once(tmp_path, name):
+    # 12 levels of 9 aliases: ~8 h in the duplicate-key walk before (issue 14 item 7)
+    import time
+
+    from companion import ins
+
+    path = write(tmp_path, "bomb.yaml", ALIAS_BOMB)
+    load = {"config": config.load_service, "landmarks": config.load_landmarks, "mount": config.load_mount,
+            "prior": config.load_prior, "init": lambda p: ins.read_init(p, increments=False)}[name]
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match="aliases"):
+        load(path)
+    assert time.perf_counter() - t0 < 5.0  # (a few ms; a loaded machine is slower)
+
+
+def test_one_anchor_is_refused_naming_its_line(tmp_path):
+    with pytest.raises(ConfigError, match=r"line 3, column 6"):
+        config.load_service(write(tmp_path, "c.yaml", SERVICE + "imu: &i {gyro_noise_dph_rthz: 10.0}\n"))
+
+
+@pytest.mark.parametrize("name", ["config", "landmarks", "init", "calibration", "signing_key"])
+def test_a_fifo_or_a_device_is_refused_not_waited_on(tmp_path, name):
+    # issue 14 item 16: a FIFO hung check-config for ever; /dev/zero as the config: MemoryError
+    import os
+
+    from companion import ins, mavlink_io
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    load = {"config": config.load_service, "landmarks": config.load_landmarks,
+            "init": lambda p: ins.read_init(p, increments=False),
+            "calibration": lambda p: config.load_calibration(p, isolated=False),
+            "signing_key": mavlink_io.load_signing_key}[name]
+    for path in (fifo, "/dev/zero"):
+        with pytest.raises(ConfigError, match="regular file"):
+            load(path)
+
+
+def test_a_settings_file_over_its_size_cap_is_refused(tmp_path):
+    path = write(tmp_path, "c.yaml", SERVICE + "#" * (config.MAX_YAML_BYTES + 1))
+    with pytest.raises(ConfigError, match="too large"):
+        config.load_service(path)
+
+
+@pytest.mark.parametrize("line, key", [
+    ("h_m: 1.0e+308", "h_m"), ("h_m: -1.0e+7", "h_m"), ("v_ned_mps: [1.0e+300, 0, 0]", "v_ned_mps[0]"),
+    ("lon_deg: 1000.0", "lon_deg"), ("rpy_deg: [0, 100.0, 0]", "rpy_deg[1]"),
+])
+def test_init_yaml_numbers_have_physical_ranges(line, key):
+    # issue 14 item 8: h_m 1e308 or v_ned_mps [1e300, 0, 0] gave a NaN NAV.csv with exit 0
+    from companion import ins
+
+    good = {"lat_deg": "lat_deg: 55.0", "lon_deg": "lon_deg: 37.0", "h_m": "h_m: 150.0",
+            "v_ned_mps": "v_ned_mps: [0, 0, 0]", "rpy_deg": "rpy_deg: [0, 0, 0]"}
+    good[line.split(":")[0]] = line
+    with pytest.raises(ConfigError) as exc:
+        ins.parse_init("\n".join(good.values()), "INIT.yaml", increments=False)
+    assert exc.value.key == key and "within" in str(exc.value)
