@@ -692,6 +692,8 @@ def _gated_predicted(cands, k, prediction, config):
     lo, hi = config.area_ratio[0] / span, config.area_ratio[1] * span
     area = max(float(prediction.area_px[k]), 1e-9)
     good = []
+    if not (hu > 0.0 and hv > 0.0):  # no window (NaN or degenerate): nothing can be inside it
+        return good
     for c in cands:
         u, v = c.uv.tolist()
         du, dv = abs(u - u0) / hu, abs(v - v0) / hv

@@ -2,6 +2,7 @@
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -183,3 +184,104 @@ def test_an_uncertain_prior_height_widens_the_area_gate(renderer):
     fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP, fair)
     assert fix.reason is Reason.ACCEPTED
     assert np.abs(fix.r_bw_w - r_b).max() < 0.5  # the prior only opens the gate
+
+
+# -- textured ground, look-alikes, degenerate blobs (issue 19, item 1) ----------------------------
+
+def test_degenerate_blobs_are_refused_not_raised():
+    """One row, one column, a 1-px diagonal, a saturated blob, a blob inside a ring of its own
+    colour (its window's ring has no ground: the case that made cv2.solve raise "can not solve
+    under-determined linear systems"), a flat frame of paint: each is refused by a rule or
+    reported, never an exception."""
+    H, W = CAM.height_px, CAM.width_px
+    red = (30, 30, 200)
+    cases = []
+    img = np.full((H, W, 3), 100, np.uint8)
+    img[300, 200:260] = red
+    img[100:160, 700] = red
+    cv2.line(img, (900, 500), (960, 560), red, 1)
+    cases.append(img)
+    img = np.full((H, W, 3), 100, np.uint8)
+    cv2.circle(img, (640, 360), 12, (0, 0, 255), -1)  # saturated
+    cv2.rectangle(img, (400, 200), (460, 230), red, -1)
+    cv2.rectangle(img, (396, 196), (464, 234), red, 1)   # its own colour, 3 px around it
+    img[0, :] = red
+    img[:, 0] = red
+    cases.append(img)
+    cases.append(np.full((H, W, 3), red, np.uint8))
+    for img in cases:
+        for pred in (None, pose.predict(pose.Prior(*body(500.0)), CAM, MOUNT, MAP)):
+            res = detect(img, CAM, MAP, pred)
+            assert isinstance(res.reason, Reason) and res.reason is not Reason.ACCEPTED
+    res = detect(cases[1], CAM, MAP)
+    assert sum(res.refused.get("R", {}).values()) >= 1, res.refused
+
+
+def test_fuzz_never_raises(rng):
+    """A seeded sample of tests/fuzz_detect.py's cases (the module runs the long campaign)."""
+    from tests import fuzz_detect
+
+    for i in range(60):
+        img, pred = fuzz_detect.case(rng, CAM)
+        bad = fuzz_detect.check_case(img, pred, CAM, MAP)
+        assert bad is None, (i, bad)
+
+
+@pytest.fixture(scope="module")
+def textured_frames():
+    """Textured frames (tests/textured.py: grass in the green box, soil near the red one, a
+    runway, eight look-alikes, a same-size red twin in half) along the approach, with their
+    true centroids and body poses."""
+    from tests import textured
+
+    ren = textured.renderer_for(CAM)
+    rng = np.random.default_rng(19)
+    out = []
+    for i, x_m in enumerate((1100.0, 800.0, 500.0, 300.0, 150.0)):
+        r_b, rpy = textured.approach_pose(x_m, rng)
+        C_wb = frames.C_nb_from_euler(*rpy)
+        r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+        extra = textured.distractors(rng, MAP, 8, same_size_twin=i % 2 == 1)
+        img = textured.textured_frame(ren, r_c, C_wc, PATCHES + extra, rng)
+        out.append((img, r_b, C_wb, CAM.project((MAP.positions_w - r_c) @ C_wc)))
+    return out
+
+
+def _right(res, true_uv, tol_px=4.0):
+    return all(np.linalg.norm(res.detections[n].uv_px - true_uv[k]) < tol_px
+               for k, n in enumerate(MAP.names) if n in res.detections)
+
+
+def test_textured_acquisition_finds_the_true_triple(textured_frames):
+    """Without a prior: the true discs, never a look-alike (a refusal is allowed, a wrong pick
+    is not); at least 4 of the 5 frames give a fix."""
+    fixed = 0
+    for img, r_b, C_wb, true_uv in textured_frames:
+        fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP)
+        assert _right(fix.detection, true_uv), (fix.detection.per_landmark, true_uv)
+        if fix.reason is Reason.ACCEPTED:
+            fixed += 1
+            assert np.abs(fix.r_bw_w - r_b).max() < 0.02 * np.linalg.norm(r_b) + 1.0
+    assert fixed >= 4
+
+
+def test_textured_tracking(textured_frames):
+    """With the prior of the service's tracking (3 m / 0.3 deg off, sigma 5 m / 0.5 deg): the
+    windows give the fix, from the true discs."""
+    fixed = 0
+    for img, r_b, C_wb, true_uv in textured_frames:
+        prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
+            np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5))
+        fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP, prior)
+        assert fix.detection.windowed and _right(fix.detection, true_uv)
+        fixed += fix.reason is Reason.ACCEPTED
+    assert fixed >= 4
+
+
+def test_a_lookalike_in_place_of_a_landmark_is_not_taken(renderer):
+    """R painted over by ground (absent) and a red car and a small red disc nearby: no triple
+    explains the blobs, so no fix - never a confident wrong one."""
+    r_b, C_wb = body(400.0)
+    extra = [red_car((105.0, -35.0), yaw_deg=80.0), Patch((90.0, -60.0), (6.0,), PATCHES[0].bgr)]
+    res = detect(frame(renderer, r_b, C_wb, PATCHES[1:] + extra), CAM, MAP)
+    assert res.reason is not Reason.ACCEPTED and "R" not in res.detections, res.per_landmark
