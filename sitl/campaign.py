@@ -27,8 +27,9 @@ Per run (``per_run`` in the JSON) and overall:
 * ``availability``: the fraction of 0.1 s slots, from the first accepted fix to 5 s before
   touchdown, in which a VPE arrived within the last ``AVAILABLE_GAP_S``;
 * ``pos_err_rms_m``, ``pos_err_last_m`` (the last VPE), ``wrong_positions`` (the emulator's
-  count), ``adaptation`` (the Session's status() entries whose key
-  says ``adapt``; null when it has none), ``resets`` (the reset_counter the Session ends with:
+  count), ``adaptation`` (the largest and last values, sampled
+  once a second, of the Session's status() entries that are adaptation factors, e.g.
+  ``filter.r_scale``; null when it exposes none), ``resets`` (the reset_counter the Session ends with:
   every reset bumps it, whatever its cause; ``reset_kinds`` the counters by cause);
 * ``stopped``: the output stopped for good (no VPE after ``t_last_vpe_s``, or none at all) while
   a landmark was in the true camera's view more than ``STOP_GRACE_S`` after the last VPE and
@@ -73,8 +74,9 @@ class _Link:
     queues the Session's answer), ``recv`` gives the emulator what the Session sent;
     ``wait_until`` moves the simulated clock, delivering camera frames and ticks due by then."""
 
-    def __init__(self, session, frames):
+    def __init__(self, session, frames, on_tick=None):
         self.session = session
+        self.on_tick = on_tick
         self.t = 0.0
         self.frames = frames  # callable(t) -> delivers the frames due by t
         self.inbox = []
@@ -95,6 +97,8 @@ class _Link:
             self.t = max(self.t, self.next_tick)
             self.inbox += self.session.tick_second(self.now_ns(self.next_tick))
             self.next_tick += 1.0
+            if self.on_tick is not None:
+                self.on_tick()
         self.frames(t)
         self.t = max(self.t, t)
         if poll is not None:
@@ -118,21 +122,41 @@ def _truth(world, motion, t_td, rng):
     return t, omega_m, f_m, lla, v, C
 
 
+ADAPTATION_KEYS = ("adapt", "r_scale", "q_scale", "inflation")  # status() keys that are factors
+
+
 def _adaptation(status):
-    """{key: value} of the Session's status entries whose key says 'adapt' (None: no such entry)."""
+    """{dotted key: number} of the Session's status entries that are adaptation factors (their
+    key says so: ADAPTATION_KEYS); {} when it exposes none."""
     found = {}
 
     def walk(node, prefix):
         if isinstance(node, dict):
             for k, v in node.items():
                 key = f"{prefix}.{k}" if prefix else str(k)
-                if "adapt" in str(k).lower():
-                    found[key] = v
+                if any(word in str(k).lower() for word in ADAPTATION_KEYS) and isinstance(v, (int, float)) \
+                        and not isinstance(v, bool):
+                    found[key] = float(v)
                 else:
                     walk(v, key)
 
     walk(status, "")
-    return found or None
+    return found
+
+
+class _AdaptationLog:
+    """The adaptation factors seen once a second: their largest and last values."""
+
+    def __init__(self):
+        self.max, self.last = {}, {}
+
+    def sample(self, status):
+        for k, v in _adaptation(status).items():
+            self.max[k] = max(self.max.get(k, v), v)
+            self.last[k] = v
+
+    def result(self):
+        return {"max": self.max, "last": self.last} if self.max else None
 
 
 def availability(arrivals, t_from, t_to):
@@ -196,10 +220,11 @@ def fly(world_name, seed, profile=None, *, frame_rate_hz=FRAME_RATE_HZ):
             if state["first_fix_t"] is None and session.counters.get("fix_accepted", 0) > before:
                 state["first_fix_t"] = float(t_cap[k])
 
-    link = _Link(session, frames)
+    adaptation = _AdaptationLog()
+    link = _Link(session, frames, on_tick=lambda: adaptation.sample(session.status()))
     emulator.fly(link, link, ("127.0.0.1", 0), linger_s=1.0)
     report = emulator.report(motion)
-    status = session.status()
+    adaptation.sample(session.status())
     series = report["vpe_series"]
     arrivals = np.array(series["t_s"], dtype=float)
     t_from = state["first_fix_t"]
@@ -222,7 +247,7 @@ def fly(world_name, seed, profile=None, *, frame_rate_hz=FRAME_RATE_HZ):
             # camera) bumps the reset_counter it sends; it starts at 0 here
             "resets": int(session.reset_counter),
             "reset_kinds": {k: v for k, v in sorted(session.counters.items()) if k.endswith("resets")},
-            "adaptation": _adaptation(status), "stopped": stopped, "never_started": t_last is None,
+            "adaptation": adaptation.result(), "stopped": stopped, "never_started": t_last is None,
             "fixes": fixes, "frames": int(t_cap.size), "frames_with_landmark_in_view": int(in_view.any(1).sum()),
             "frame_errors": state["frame_errors"], "frame_error_text": state.get("frame_error_text"),
             "frames_over_budget": state["over_budget"],
@@ -291,10 +316,19 @@ def summarise(per_run):
             "stopped_runs": sum(r["stopped"] for r in per_run),
             "never_started_runs": sum(r["never_started"] for r in per_run),
             "resets": sum(r["resets"] for r in per_run),
-            "adaptation_reported": any(r["adaptation"] is not None for r in per_run),
+            "adaptation_max": _adaptation_max(per_run),
             "frame_errors": sum(r["frame_errors"] for r in per_run),
             "detect_ms_p95_max": max(values("detect_ms_p95"), default=None),
             "run_wall_s_median": med("wall_s")}
+
+
+def _adaptation_max(per_run):
+    """{key: the largest value over the runs} of the adaptation factors (None: none exposed)."""
+    out = {}
+    for r in per_run:
+        for k, v in ((r["adaptation"] or {}).get("max") or {}).items():
+            out[k] = max(out.get(k, v), v)
+    return out or None
 
 
 def _f(x, fmt):
@@ -324,7 +358,9 @@ def print_table(out, stream):
               f"  wrong positions                {out['wrong_positions']} (in {out['runs_with_wrong_positions']} runs)",
               f"  stopped for good in view       {out['stopped_runs']} runs ({out['never_started_runs']} never started)",
               f"  resets                         {out['resets']}",
-              f"  adaptation factors             {'reported' if out['adaptation_reported'] else 'none (not exposed)'}",
+              f"  adaptation factors, largest    "
+              + (", ".join(f"{k} {v:.2f}" for k, v in out["adaptation_max"].items()) if out["adaptation_max"]
+                 else "none (the Session exposes none)"),
               f"  detector exceptions            {out['frame_errors']}",
               f"  detector p95, worst run        {_f(out['detect_ms_p95_max'], '.1f')} ms"]
     print("\n".join(lines), file=stream)

@@ -89,24 +89,35 @@ PAPER = (
 
 
 def run(scenario, runs, seed, out_dir, *, profile="paper", ps_mode="table", measurements=5,
-        workers=2, progress=True):
+        workers=2, progress=True, world="nominal"):
     """Run the reproduction and write report.json, the figures and compare.md into out_dir.
 
     ps_mode: "table" (the paper's Table 1 statistics) or "image" (frames rendered at the true
     pose through the product's detector and P3P, :func:`sitl.ps_model.image_fix`; ~10 ms a
-    frame: 1000 frames a run on the paper's profile). Returns the report (a dict); an unknown
-    ps_mode is ValueError.
+    frame: 1000 frames a run on the paper's profile). world: "nominal", or "random" (with
+    ps_mode "image" only): each run flies the approach of its own :mod:`sitl.world` (heading,
+    wind, attitude oscillation) and its frames are that world's (:func:`fly_world`), the IMU
+    staying the scenario's. Returns the report (a dict); an unknown ps_mode or world is
+    ValueError.
     """
     if ps_mode not in PS_MODES:
         raise ValueError(f"--ps {ps_mode}: expected one of {', '.join(PS_MODES)}")
+    if world not in ("nominal", "random"):
+        raise ValueError(f"--world {world}: expected nominal or random")
+    if world == "random" and ps_mode != "image":
+        raise ValueError("--world random renders frames: it needs --ps image")
     sc = scenarios.load_scenario(scenario)
     form = FixForm.XY_ATT if measurements == 5 else FixForm.XYZ_ATT
     experiment = Experiment(sc.imu, scenarios.filter_config(sc, form), profile=profile,
                             imu_rate_hz=sc.imu_rate_hz, ps_mode=ps_mode)
     start = time.perf_counter()
-    records = run_monte_carlo(experiment, runs, seed, workers=workers, progress=progress)
+    if world == "nominal":
+        records = run_monte_carlo(experiment, runs, seed, workers=workers, progress=progress)
+    else:
+        records = run_world_monte_carlo(experiment, runs, seed, workers=workers)
     report = build_report(records, sc.name, profile, runs, seed, sc.imu_rate_hz,
                           experiment.ps_rate_hz, ps_mode, measurements)
+    report["world"] = world
     report["wall_s"] = time.perf_counter() - start
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -114,6 +125,106 @@ def run(scenario, runs, seed, out_dir, *, profile="paper", ps_mode="table", meas
     write_figures(records, report, out)
     (out / "compare.md").write_text(compare_markdown(report, records), encoding="utf-8")
     return report
+
+
+# -- --world random: each run in its own world ----------------------------------------------------
+
+WORLD_LATENCY_S = 0.05  # a frame is fused this long after its capture (the delayed-fusion horizon)
+
+
+def world_seed(seed_sequence):
+    """The sitl.world seed (an int) of one run's SeedSequence."""
+    return int(seed_sequence.generate_state(1)[0])
+
+
+def fly_world(experiment, seed_sequence):
+    """One approach in the world of this run (:func:`sitl.world.draw_world` of
+    :func:`world_seed`, on the experiment's profile): its trajectory, its frames (true camera
+    and mount, textured ground, distractors, rolling shutter, effects) captured WORLD_LATENCY_S
+    before the IMU sample that fuses them and stamped with the world's offset and jitter, the
+    product's detector and P3P with the nominal calibration and mount and the surveyed layout;
+    the IMU errors are the experiment's scenario's. A RunRecord like
+    :func:`sitl.montecarlo.fly`'s (the same error, sigma and NEES conventions)."""
+    from companion import earth, frames
+    from companion.estimator import Estimator
+    from companion.photogrammetry.landmarks import detect
+    from companion.photogrammetry.pose import Prior, predict, solve
+    from companion.reasons import Reason
+    from companion.strapdown import NavState
+    from sitl.montecarlo import NEES_BLOCKS, RunRecord
+    from sitl.world import draw_world
+
+    e = experiment
+    world = draw_world(world_seed(seed_sequence), e.profile)
+    rng = np.random.default_rng(seed_sequence)
+    motion, t_td = world.approach()
+    t = np.arange(int(round(t_td * e.imu_rate_hz)) + 1) / e.imu_rate_hz
+    omega, f = motion.imu_rates(t)
+    lla, v, _, C = motion.truth(t)
+    td = np.array(e.touchdown_lla)
+    ranges = np.linalg.norm(earth.ecef_from_lla(lla) - earth.ecef_from_lla(td), axis=1)
+    biases = e.imu.draw_biases(rng)
+    omega_m, f_m = e.imu.sample_rates(omega, f, 1.0 / e.imu_rate_hz, biases, rng)
+    estimator = Estimator(NavState(t[0], *lla[0], v[0], frames.q_from_C(C[0])), e.config)
+    dx0 = rng.normal(0.0, np.sqrt(np.diag(e.config.P0())[:9]))
+    estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
+    fix_every = int(round(e.imu_rate_hz / e.ps_rate_hz))
+    camera, mount, lmap = world.camera_nominal(), world.mount_nominal(), world.landmark_map()
+    renderer, patches, noise = world.renderer(), world.patches(), world.rng("noise")
+    jitter = world.rng("jitter")
+    C_wn0 = earth.C_en(td[0], td[1]).T
+    true_bias = np.concatenate(biases)
+    times, omega_l, f_l = t.tolist(), omega_m.tolist(), f_m.tolist()
+    rows, outcomes = [], []
+    for k in range(len(times)):
+        estimator.on_imu(times[k], *omega_l[k], *f_l[k])
+        if k == 0 or k % fix_every or times[k] < WORLD_LATENCY_S:
+            continue
+        t_cap = times[k] - WORLD_LATENCY_S
+        t_stamp = t_cap + world.time_offset_s + float(np.clip(jitter.normal(), -3.0, 3.0)) * world.jitter_sd_s
+        image = world.render(renderer, motion, t_cap, noise, patches)
+        nav, P = estimator.nav(), estimator.P
+        sd = np.sqrt(np.diag(P))
+        prior = Prior(earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), td),
+                      C_wn0 @ earth.C_en(nav.lat, nav.lon) @ nav.C_nb, sigma_pos=float(max(sd[0:3].max(), 1.0)),
+                      sigma_att=float(max(sd[6:9].max(), math.radians(0.5))))
+        det = detect(image, camera, lmap, predict(prior, camera, mount, lmap))
+        reason = det.reason
+        if reason is Reason.ACCEPTED:
+            uv = np.array([det.detections[n].uv_px for n in lmap.names])
+            sigma = np.maximum(np.array([det.detections[n].sigma_px for n in lmap.names]), 0.5)
+            ps = solve(t_stamp, uv, sigma, camera, mount, lmap, prior)
+            reason = ps.reason
+        if reason is Reason.ACCEPTED:
+            result = estimator.on_pose_fix(ps.to_pose_fix(td))
+        else:
+            result = eskf.CorrectionResult(t_stamp, False, math.nan, 0, reason)
+        s = estimator.sins
+        truth = NavState(times[k], *lla[k], v[k], frames.q_from_C(C[k]))
+        err = np.concatenate([eskf.nav_error(estimator.nav(), truth),
+                              true_bias - np.concatenate([s.gyro_bias_b, s.accel_bias_b])])
+        P = estimator.P
+        nees = [float(err[b] @ np.linalg.solve(P[b, b], err[b])) for b in NEES_BLOCKS]
+        rows.append((times[k], ranges[k], err, np.sqrt(np.diag(P)), nees))
+        outcomes.append(result)
+    return RunRecord(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                     np.array([r[2] for r in rows]), np.array([r[3] for r in rows]),
+                     np.array([r[4] for r in rows]), np.array([o.nis for o in outcomes]),
+                     np.array([o.accepted for o in outcomes]),
+                     tuple(o.reason.value for o in outcomes))
+
+
+def run_world_monte_carlo(experiment, runs, seed, *, workers=2):
+    """``runs`` approaches, each in its own world (:func:`fly_world`), from one seed: RunRecords
+    in run-index order (the same on one worker or two). The runs' approaches differ in length
+    only with the profile, which they share, so their records align."""
+    import concurrent.futures
+
+    seeds = np.random.SeedSequence(seed).spawn(runs)
+    if workers <= 1:
+        return [fly_world(experiment, s) for s in seeds]
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(fly_world, [experiment] * runs, seeds))
 
 
 def _report_errors(records):
