@@ -109,14 +109,26 @@ def _ulog(x):
     return out
 
 
-def to_session(t_log, log, timesync_offset_ns, t0_ns):
+def to_session(t_log, log, timesync, t0_ns):
     """Log times t (n,) s -> s from a session's start on companion's clock, through the log's
-    own boot clock (``info['t0_boot_us']``) and the session's TIMESYNC offset (autopilot minus
-    companion, ns); None when the log's clock is not the autopilot's boot clock."""
+    own boot clock (``info['t0_boot_us']``) and the session's TIMESYNC: timesync is its rows
+    (companion ns, converged, offset ns = autopilot minus companion, ...) at each change; the
+    autopilot's boot time of each converged row against its companion time is interpolated
+    (extrapolated with the first and last offsets), so a drifting offset is followed. None when
+    the log's clock is not the autopilot's boot clock or TIMESYNC never converged."""
     boot0 = log.info.get("t0_boot_us")
-    if boot0 is None or timesync_offset_ns is None:
+    rows = [(float(r[0]), float(r[0]) + float(r[2])) for r in timesync if r[1]]
+    if boot0 is None or not rows:
         return None
-    return (np.asarray(t_log, dtype=float) * 1e9 + boot0 * 1e3 - timesync_offset_ns - t0_ns) * 1e-9
+    comp = np.array([c for c, _ in rows])
+    boot = np.array([b for _, b in rows])
+    keep = np.concatenate([[True], np.diff(boot) > 0])
+    comp, boot = comp[keep], boot[keep]
+    b = np.asarray(t_log, dtype=float) * 1e9 + boot0 * 1e3
+    c = np.interp(b, boot, comp)
+    c = np.where(b < boot[0], b - (boot[0] - comp[0]), c)
+    c = np.where(b > boot[-1], b - (boot[-1] - comp[-1]), c)
+    return (c - t0_ns) * 1e-9
 
 
 def markdown(v, log_name, on_session=False):

@@ -537,24 +537,28 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
 
 def _autopilot_side(log, timesync, t0_ns):
     """What the autopilot's log says it did with our vision, its times on the session's clock
-    (through the first converged TIMESYNC offset), or None."""
+    (through TIMESYNC: :func:`autopilot_vision.to_session`), or None."""
     if log is None:
         return None
     v = autopilot_vision.summary(log)
     if v is None:
         return None
-    offset = next((row[2] for row in timesync if row[1]), None)
-    shift = autopilot_vision.to_session(np.zeros(1), log, offset, t0_ns)
-    if shift is None:
+    if autopilot_vision.to_session(np.zeros(1), log, timesync, t0_ns) is None:
         raise InputFileError(log.path, "its clock is not the autopilot's boot clock, or the session's "
                                        "TIMESYNC never converged: it cannot be put on the session's clock")
+
+    def shift(t):
+        return autopilot_vision.to_session(t, log, timesync, t0_ns)
+
     out = dict(v)
     for key in ("t", "fused_t", "innovation_t"):
         if key in out:
-            out[key] = out[key] + shift[0]
+            out[key] = shift(out[key])
     if out.get("test_ratio"):
-        out["test_ratio"] = {**out["test_ratio"], "t": out["test_ratio"]["t"] + shift[0]}
-    out["events"] = [(t + shift[0], text) for t, text in out["events"]]
+        out["test_ratio"] = {**out["test_ratio"], "t": shift(out["test_ratio"]["t"])}
+    out["events"] = [(float(shift([t])[0]), text) for t, text in out["events"]]
+    if len(out.get("t", ())):
+        out["t_first"], out["t_last"] = float(out["t"][0]), float(out["t"][-1])
     return out
 
 

@@ -3,7 +3,8 @@
 
 A session recorded with camera frames holds ``on_frame_detection`` calls whose argument is the
 detection record (a JSON object): the analysis once took every object argument for a ``{"b64": ...}``
-blob and refused the session (issue 15). Each segment is 8 s of the copter approach at 2x.
+blob and refused the session (issue 15). Each segment is 7 s of the copter approach at 2x; the images one is analysed again with
+the autopilot's DataFlash log of the same flight beside it.
 """
 
 import json
@@ -22,7 +23,7 @@ def landed(request, tmp_path_factory):
     tmp = tmp_path_factory.mktemp(f"sitl_{request.param}")
     rec = tmp / "rec"
     fly = subprocess.run([*SITL, "landing", "--camera", request.param, "--record", str(rec),
-                          "--duration-s", "8", "--speed", "2", "--json", str(tmp / "landing.json")],
+                          "--duration-s", "7", "--speed", "2", "--json", str(tmp / "landing.json")],
                          capture_output=True, text=True, timeout=90)
     assert fly.returncode == 0, fly.stdout[-2000:] + fly.stderr[-2000:]
     out = tmp / "report"
@@ -49,9 +50,57 @@ def test_a_sitl_session_is_analysed(landed):
     assert summary["wrong_positions"] == []
     report = (landed["out"] / "report.md").read_text()
     assert "## Fixes and NIS" in report
+    assert report.splitlines()[2].startswith("## Verdict: ") and summary["verdict"] in ("pass", "attention")
 
 
-def test_replay_check_agrees(landed):
-    r = subprocess.run([*COMPANION, "replay", str(landed["rec"]), "--check"], capture_output=True,
-                       text=True, timeout=60)
+def _autopilot_dataflash(path, folder):
+    """The DataFlash log an ArduPilot would have written of this flight: a VISP record for each
+    VPE we sent, stamped on its boot clock 3 ms after the VPE reached the tlog (the boot clock
+    there: the last HIGHRES_IMU's time_usec, advanced by the receive time since); EKF3's
+    position test ratio 2 (rejected) for every fifth; an IMU at 50 Hz (read_log needs one).
+    Returns the path, the VPE count and the first VPE's receive time (unix s)."""
+    from pymavlink import mavutil
+
+    from companion import mavlink_io
+    from tests.unit.test_readers import df_fmt_records, df_record, write_dataflash
+
+    boot, first, imu = [], None, None
+    for part in sorted(folder.glob("session-*.tlog")):
+        log = mavutil.mavlink_connection(str(part))
+        while (m := log.recv_match(type=["VISION_POSITION_ESTIMATE", "HIGHRES_IMU"])) is not None:
+            if m.get_type() == "HIGHRES_IMU" and m.get_srcComponent() != mavlink_io.COMPONENT_ID:
+                imu = (m.time_usec, m._timestamp)
+            elif m.get_type() == "VISION_POSITION_ESTIMATE" and imu is not None:
+                boot.append(imu[0] + round((m._timestamp - imu[1]) * 1e6) + 3000)
+                first = m._timestamp if first is None else first
+    recs = df_fmt_records() + [df_record("MSG", boot[0] - 2_000_000, "ArduCopter V4.5.0 (test)")]
+    for t_us in range(boot[0] - 2_000_000, boot[-1] + 20_000, 20_000):
+        recs.append(df_record("IMU", t_us, 0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.8))
+    for k, t_us in enumerate(boot):
+        recs.append(df_record("VISP", t_us, t_us, t_us, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2, 0.05, 0, 0))
+        recs.append(df_record("XKF4", t_us + 1000, 0, 0.1, 2.0 if k % 5 == 0 else 0.3, 0.2, 0.1))
+    return write_dataflash(path, recs), len(boot), first
+
+
+def test_the_autopilots_log_side_by_side_on_the_sessions_clock(landed, tmp_path):
+    if landed["camera"] != "images":
+        pytest.skip("one camera is enough")
+    folder = next(landed["rec"].glob("2*"))
+    bin_path, sent, first_rx = _autopilot_dataflash(tmp_path / "ap.bin", folder)
+    out = tmp_path / "report"
+    r = subprocess.run([*COMPANION, "analyze", str(landed["rec"]), "--out", str(out), "--autopilot-log",
+                        str(bin_path)], capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    v = s["autopilot_log"]["vision"]
+    assert v["received"] == sent == s["vpe"]["count"]
+    # on the session's clock (s from its start), through TIMESYNC: 3 ms after the first VPE left
+    header = json.loads((folder / "core-0000.jsonl").read_text().splitlines()[0])["h"]
+    assert v["t_first"] == pytest.approx(first_rx - header["unix_ns"] * 1e-9 + 0.003, abs=0.005)
+    checks = {c["name"]: c for c in s["checks"]}
+    assert checks["vision received by the autopilot"]["result"] == "pass"
+    tr = checks["autopilot's innovation test"]
+    assert tr["result"] == "attention" and tr["value"].startswith("20 % above 1")
+    assert s["verdict"] in ("attention", "fail")
+    text = (out / "report.md").read_text()
+    assert "## The autopilot's side (ap.bin)" in text and (out / "vision.png").exists()

@@ -43,6 +43,12 @@ DF_FORMATS = {
     "GPS": (27, "QBBIHB", "TimeUS,I,Status,GMS,GWk,NSats"),  # DFReader reads GMS/GWk
     "NKF1": (28, "Qcccfff", "TimeUS,Roll,Pitch,Yaw,VN,VE,VD"),  # EKF2, no core field
     "ATTX": (29, "Qcc", "TimeUS,DesRoll,Roll"),  # a layout without Pitch/Yaw, named ATT below
+    # the autopilot's side of our vision (cut down): VISION_POSITION_ESTIMATE received, EKF3's
+    # position test ratio and innovations, the source-set events
+    "VISP": (30, "QQQffffffffBB", "TimeUS,RTimeUS,CTimeUS,PX,PY,PZ,Roll,Pitch,Yaw,PErr,AErr,Rst,Ign"),
+    "XKF4": (31, "QBffff", "TimeUS,C,SV,SP,SH,SM"),
+    "XKF3": (32, "QBfff", "TimeUS,C,IPN,IPE,IPD"),
+    "EV": (33, "QB", "TimeUS,Id"),
 }
 _DF_STRUCT = {"Q": "Q", "B": "B", "f": "f", "c": "h", "C": "H", "L": "i", "M": "b", "I": "I", "H": "H",
               "Z": "64s"}
@@ -573,3 +579,30 @@ def test_track_and_solution_interpolate():
     # normalised linear interpolation of quaternions 0.2 rad apart: yaw 0.1 to 1e-4 rad
     assert nav.rpy[2] == pytest.approx(0.1, abs=1e-4)
     assert pos.covers(2.0) and not pos.covers(2.01) and not pos.covers(-0.01)
+
+
+def test_dataflash_vision_records_and_the_source_set_events(tmp_path):
+    """VISP, XKF4, XKF3 and EV are kept for the autopilot's side of our vision; a MSG naming the
+    firmware and the board is the header."""
+    from companion.logs import autopilot_vision
+
+    recs, _, _ = stationary_records(duration_s=4.0)
+    recs.append(df_record("MSG", 5_000_000, "CubeOrange 0041002B 3030510E 37383339"))
+    for k in range(30):  # 10 Hz from 6 s: every fifth rejected by EKF3 (test ratio 2)
+        t_us = 6_000_000 + k * 100_000
+        recs.append(df_record("VISP", t_us, t_us - 20_000, t_us - 30_000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0,
+                              0.2, 0.05, 0, 0))
+        recs.append(df_record("XKF4", t_us + 5_000, 0, 0.1, 2.0 if k % 5 == 0 else 0.3, 0.2, 0.1))
+        recs.append(df_record("XKF3", t_us + 5_000, 0, 0.3, 0.4, 0.1))
+    recs.append(df_record("EV", 6_500_000, 86))  # source set secondary
+    log = readers.read_log(write_dataflash(tmp_path / "vision.bin", recs))
+    assert log.info["firmware"] == "ArduCopter V4.5.0 (test)" and log.info["hardware"] == "CubeOrange"
+    assert log.info["sitl"] is False and log.info["t0_boot_us"] == 5_000_000
+    v = autopilot_vision.summary(log)
+    assert v["received"] == 30 and v["source"] == "VISP"
+    assert v["rate_hz"] == pytest.approx(10.0)
+    assert v["t"][0] == pytest.approx(1.0)  # s from the log's start (its first TimeUS, 5 s)
+    assert v["test_ratio"]["above_1"] == pytest.approx(6 / 29, abs=0.04)
+    assert v["innovation"] == pytest.approx(np.full(len(v["innovation"]), 0.5))
+    assert v["events"] == [(pytest.approx(1.5), "source set secondary")]
+    assert v["fused_fraction"] == 1.0
