@@ -317,11 +317,13 @@ def load_landmarks(path=DEFAULT_LANDMARKS):
 
 # -- camera mount ---------------------------------------------------------------------------------
 
-MOUNT_KEYS = ("rpy_deg", "r_cb_b_m")
+MOUNT_KEYS = ("rpy_deg", "r_cb_b_m", "sd_deg")
+MOUNT_SD_DEG = 0.2  # the camera's alignment to the IMU, one sigma per axis, when not given
 
 
 def parse_mount(data, path, prefix=""):
-    """Mount from a mapping with ``rpy_deg`` and ``r_cb_b_m`` (both optional, default zeros)."""
+    """Mount from a mapping with ``rpy_deg`` and ``r_cb_b_m`` (both optional, default zeros) and
+    ``sd_deg``, the alignment's one sigma per axis (default MOUNT_SD_DEG)."""
     _mapping(data, path, prefix or None, MOUNT_KEYS)
     rpy = vector(data.get("rpy_deg", [0.0, 0.0, 0.0]), path, _join(prefix, "rpy_deg"),
                   ("roll", "pitch", "yaw"))
@@ -330,7 +332,10 @@ def parse_mount(data, path, prefix=""):
         if abs(a) > 90.0:
             raise ConfigError(path, _join(prefix, f"rpy_deg[{i}]"),
                               f"must be within +-90 deg, got {a!r}")
-    return Mount(rpy, np.array(r))
+    sd_deg = number(data.get("sd_deg", MOUNT_SD_DEG), path, _join(prefix, "sd_deg"))
+    if not 0.0 <= sd_deg <= 10.0:
+        raise ConfigError(path, _join(prefix, "sd_deg"), f"must be within 0-10 deg, got {sd_deg!r}")
+    return Mount(rpy, np.array(r), math.radians(sd_deg))
 
 
 def load_mount(path=DEFAULT_MOUNT):
@@ -551,10 +556,11 @@ DEFAULT_SERVICE = DATA_DIR / "companion.yaml"
 _SERVICE_SECTIONS = {
     "mavlink": ("connection", "system_id", "imu_message", "imu_rate_hz", "signing_key"),
     "camera": ("detections", "source", "latency_s", "calibration", "landmarks", "mount",
-               "detection_sigma_px"),
+               "detection_sigma_px", "focal_sd", "principal_point_sd_px", "time_sd_ms"),
     "touchdown": ("lat_deg", "lon_deg", "h_m"),
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
-    "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding"),
+    "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding", "r_scale_max",
+               "reset_after_s", "reset_fixes"),
     "output": ("rate_hz", "mode", "messages", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m",
                "min_fixes", "max_rejected_streak", "coast_limit_s", "decision_height_m", "go_around",
                "set_origin", "local_frame"),
@@ -562,6 +568,12 @@ _SERVICE_SECTIONS = {
     "recording": ("dir", "max_part_mb", "max_total_mb", "frames_every"),
 }
 DEFAULT_STATUS_SOCKET = "/run/companion/status.sock"
+# the fix noise budget's defaults (docs/photogrammetry.md "Noise budget"): what a real camera adds
+# to a centroid beyond its own pixel noise, and a calibration that is good but not perfect
+DETECTION_SIGMA_PX = 1.0
+FOCAL_SD = 0.01
+PRINCIPAL_POINT_SD_PX = 3.0
+TIME_SD_MS = 10.0
 _UNIX_PATH_MAX = 107  # sun_path is 108 bytes on Linux, with its terminating NUL
 
 
@@ -659,6 +671,7 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
     key). Every referenced file is loaded too, so a bad one stops start-up naming it.
     parsed_sha256: passed to :func:`load_calibration` (replay: the digest of the copy the
     recording made of a calibration the live service had parsed)."""
+    from companion.consistency import MonitorConfig
     from companion.eskf import ImuNoise
     from companion.estimator import FilterConfig
     from companion.session import ServiceSettings
@@ -684,16 +697,18 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
     touchdown = (math.radians(lat), math.radians(number(td["lon_deg"], path, "touchdown.lon_deg")),
                  number(td["h_m"], path, "touchdown.h_m"))
     deg_h = math.radians(1.0) / 3600.0
-    noise = ImuNoise(_positive(imu, "gyro_noise_dph_rthz", path, 10.0, "imu") * deg_h,
-                     _positive(imu, "accel_noise_mps2_rthz", path, 7e-4, "imu"),
-                     _positive(imu, "gyro_bias_dph", path, 10.0, "imu") * deg_h,
-                     _positive(imu, "accel_bias_mps2", path, 0.05, "imu"))
+    noise = ImuNoise(_positive(imu, "gyro_noise_dph_rthz", path, 30.0, "imu") * deg_h,
+                     _positive(imu, "accel_noise_mps2_rthz", path, 2e-3, "imu"),
+                     _positive(imu, "gyro_bias_dph", path, 720.0, "imu") * deg_h,
+                     _positive(imu, "accel_bias_mps2", path, 0.1, "imu"))
     measurements = _choice(flt, "measurements", path, 6, "filter", (5, 6))
     horizon = number(flt.get("fusion_horizon_s", 0.5), path, "filter.fusion_horizon_s")
     gate = number(flt.get("gate_probability", 0.999), path, "filter.gate_probability")
+    r_scale_max = number(flt.get("r_scale_max", 16.0), path, "filter.r_scale_max")
     try:
         filter_config = FilterConfig(noise, fix_form=FixForm.XY_ATT if measurements == 5 else FixForm.XYZ_ATT,
-                                     fusion_horizon=horizon, gate_probability=gate)
+                                     fusion_horizon=horizon, gate_probability=gate,
+                                     monitor=MonitorConfig(r_scale_max=r_scale_max))
     except ValueError as exc:
         raise ConfigError(path, "filter", str(exc)) from None
     system_id = mav.get("system_id")
@@ -726,8 +741,12 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
             raise ConfigError(path, "mavlink.signing_key", str(exc)) from None
     settings = ServiceSettings(
         touchdown,
-        load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION),
-                         parsed_sha256=parsed_sha256),
+        dataclasses.replace(
+            load_calibration(_file(cam, "calibration", path, "camera", DEFAULT_CALIBRATION),
+                             parsed_sha256=parsed_sha256),
+            focal_sd=_non_negative(cam, "focal_sd", path, FOCAL_SD, "camera"),
+            principal_point_sd_px=_non_negative(cam, "principal_point_sd_px", path, PRINCIPAL_POINT_SD_PX,
+                                                "camera")),
         parse_mount(cam.get("mount") or {}, path, "camera.mount"),
         load_landmarks(_file(cam, "landmarks", path, "camera", DEFAULT_LANDMARKS)),
         filter_config,
@@ -738,12 +757,16 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
         output_frame=_choice(out, "frame", path, "ekf_origin", "output", ("ekf_origin", "touchdown")),
         local_frame=_choice(out, "local_frame", path, "auto", "output",
                             ("auto", "px4", "ardupilot", "tangent")),
-        detection_sigma_px=_positive(cam, "detection_sigma_px", path, 0.5, "camera"),
+        detection_sigma_px=_positive(cam, "detection_sigma_px", path, DETECTION_SIGMA_PX, "camera"),
+        capture_time_sd=_non_negative(cam, "time_sd_ms", path, TIME_SD_MS, "camera") * 1e-3,
+        reset_after_s=_positive(flt, "reset_after_s", path, 5.0, "filter"),
+        reset_fixes=_positive(flt, "reset_fixes", path, 10, "filter", integer=True),
         pos_sd_limit_m=_positive(out, "pos_sd_limit_m", path, 10.0, "output"),
         pos_sd_floor_m=_non_negative(out, "pos_sd_floor_m", path, 0.2, "output"),
         min_fixes=_positive(out, "min_fixes", path, 5, "output", integer=True),
         max_rejected_streak=_positive(out, "max_rejected_streak", path, 5, "output", integer=True),
-        coast_limit_s=_positive(out, "coast_limit_s", path, 5.0, "output"),
+        coast_limit_s=(None if out.get("coast_limit_s") is None
+                       else _positive(out, "coast_limit_s", path, None, "output")),
         system_id=system_id, shadow=shadow, baro_aiding=baro_aiding,
         output_mode=_choice(out, "mode", path, "fused", "output", ("fused", "camera")),
         decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"),
@@ -769,9 +792,13 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
         from companion import camera_sources
 
         try:
-            camera_sources.parse_source(source, path.parent)
+            parsed = camera_sources.parse_source(source, path.parent)
         except ValueError as exc:
             raise ConfigError(path, "camera.source", str(exc)) from None
+        if parsed.kind == "capture" and isinstance(parsed.target, int):
+            problem = camera_sources.check_device_index(parsed.target)
+            if problem is not None:
+                raise ConfigError(path, "camera.source", problem)
     recording = None
     if rec.get("dir") is not None:
         if not isinstance(rec["dir"], str):

@@ -301,6 +301,7 @@ class Session:
         self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
         self._output_late = False  # the last output instant was a backlog's (said once)
         self._coasting = False  # the output is on with no accepted fix for COAST_SAY_S (said once)
+        self._fix_bias_var = 0.0  # the latest accepted fix's calibration and mount position variance, m^2
         self._omega_ib_b = (0.0, 0.0, 0.0)  # the latest IMU sample's body rate, rad/s
         self._takeover_said = False  # the biases' sigmas said at the first accepted fix of an alignment
         self.events = []  # JSON-ready records of what happened, for the recording
@@ -453,6 +454,7 @@ class Session:
         out = []
         if result.accepted:
             self._last_fix_t = t
+            self._fix_bias_var = 0.0 if ps.cov_bias is None else largest_eigenvalue_sym3(ps.cov_bias[:3, :3].tolist())
             self._coasting = False
             self._rereference_baro()
             out += self._say_takeover()
@@ -583,9 +585,11 @@ class Session:
         r_n = self._output_point(*solution[:3], origin)
         rpy = frames.rpy_from_q(solution[6:])
         # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian;
-        # what the filter cannot know (camera calibration, mount and landmark survey errors, the
-        # correlated part of the fixes' errors: a P3P bias at short range) as a floor
-        cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], self.settings.pos_sd_floor_m**2)
+        # what the filter cannot know as a floor: the errors the same fix after fix (the latest
+        # fix's calibration and mount part, which averaging fixes does not remove: a focal length
+        # 1 % off is 4 m at 400 m) and pos_sd_floor_m (landmark survey, the rest)
+        floor_var = self.settings.pos_sd_floor_m**2 + self._fix_bias_var
+        cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], floor_var)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:
@@ -1140,6 +1144,7 @@ class Session:
         self._go_around_sent = False
         self._coasting = False
         self._takeover_said = False
+        self._fix_bias_var = 0.0
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S

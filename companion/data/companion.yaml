@@ -23,23 +23,38 @@ camera:
   latency_s: 0.05          # capture to arrival of a VideoCapture frame (the others carry their time)
   calibration: null        # OpenCV calibration file (cv2.FileStorage); null: the shipped default
   landmarks: null          # landmarks.yaml (touchdown-frame NED); null: the shipped default
-  mount: {rpy_deg: [0.0, -2.0, 0.0], r_cb_b_m: [0.5, 0.0, 0.1]}
-  detection_sigma_px: 0.5  # one-sigma of a landmark centroid: the detections stream's, and the floor
-                           # of the detector's own (its pixel noise alone: JPEG, edge sampling and
-                           # calibration are not in it)
+  mount: {rpy_deg: [0.0, -2.0, 0.0], r_cb_b_m: [0.5, 0.0, 0.1], sd_deg: 0.2}  # sd_deg: the
+                           # alignment's one sigma per axis (a mount measured, not calibrated)
+  # the fix noise budget (docs/photogrammetry.md "Noise budget"): each term goes into every fix's
+  # covariance; the filter scales them up (within filter.r_scale_max) when the fixes scatter more
+  detection_sigma_px: 1.0  # one-sigma of a landmark centroid: the detections stream's, and the floor
+                           # of the detector's own (its pixel noise alone: JPEG, blur, edge sampling
+                           # and the disc's print are not in it)
+  focal_sd: 0.01           # the calibration's focal length, relative one sigma (fx, fy together)
+  principal_point_sd_px: 3.0   # the calibration's cx, cy, one sigma each
+  time_sd_ms: 10.0         # a frame's capture time, one sigma (exposure, trigger, clock jitter, a
+                           # rolling shutter's readout): at the vehicle's speed and body rate it
+                           # moves the whole pose
 touchdown:                 # the surveyed touchdown point: the landmark frame's origin
   lat_deg: 55.0
   lon_deg: 37.0
   h_m: 150.0               # ellipsoidal
-imu:                       # the filter's belief about the autopilot's IMU
-  gyro_noise_dph_rthz: 10.0
-  gyro_bias_dph: 10.0
-  accel_noise_mps2_rthz: 7.0e-4
-  accel_bias_mps2: 0.05
+imu:                       # the filter's belief about the autopilot's IMU (HIGHRES_IMU as it comes:
+                           # the autopilot's boot calibration removed, nothing of its EKF's biases);
+                           # defaults for a consumer MEMS board (ICM-20689/BMI088 class, datasheet
+                           # noise with vibration margin; turn-on biases as the real logs show)
+  gyro_noise_dph_rthz: 30.0   # 0.008 deg/s/rtHz
+  gyro_bias_dph: 720.0     # 0.2 deg/s: a PX4 bench board's log shows 0.08-0.16 deg/s
+  accel_noise_mps2_rthz: 2.0e-3
+  accel_bias_mps2: 0.1
 filter:
   fusion_horizon_s: 0.5    # how late a camera fix may arrive and still be fused at its capture time
   gate_probability: 0.999  # chi-square NIS gate
   measurements: 6          # 6: x, y, z, roll, pitch, yaw; 5: the paper's (no height)
+  r_scale_max: 16.0        # the largest factor the consistency monitor puts on the fixes' covariance
+                           # (variance: 4x in sigma) when they scatter more than it says
+  reset_after_s: 5.0       # fixes refused this long while the last reset_fixes of them agree among
+  reset_fixes: 10          # themselves: the filter is reset to the camera (reset_counter + 1)
   baro_aiding: true        # SCALED_PRESSURE aids the SINS's vertical channel (5 s loop): with
                            # measurements 6 once the fixes end, referred to the last fix's height;
                            # with 5 from alignment on, referred to the height there
@@ -64,7 +79,9 @@ output:
   min_fixes: 5             # accepted fixes before the first output
   max_rejected_streak: 5   # no output after this many fixes in a row the filter (or P3P's prior check)
                            # refused; frames without a fix (landmarks out of view) do not count
-  coast_limit_s: 5.0       # no output this long after the last accepted fix
+  coast_limit_s: null      # no output this long after the last accepted fix; null: the output coasts
+                           # on the SINS (said in STATUSTEXT) as long as its position sigma is within
+                           # pos_sd_limit_m (the landmarks leave the view near touchdown)
   decision_height_m: 30.0  # an output stop below this height above the touchdown point is said to
                            # be final: the landing continues without vision
   go_around: false         # true: that stop asks the autopilot for MAV_CMD_DO_GO_AROUND (once)

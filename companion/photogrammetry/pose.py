@@ -116,7 +116,9 @@ class PsFix:
     body pose in the map frame (None when rejected); cov (6, 6): covariance of (north, east,
     down m, roll, pitch, yaw rad) or None; range_m: camera to landmarks' centroid, m, or None;
     detection: the DetectionResult (None if centroids were given directly); n_solutions: how
-    many P3P solutions survived the physical checks; uv_px: name -> (2,) raw centroids used.
+    many P3P solutions survived the physical checks; uv_px: name -> (2,) raw centroids used;
+    cov_bias (6, 6): the part of cov from the calibration and the mount (included in cov), errors
+    that are the same fix after fix and that no averaging of fixes removes (None: none).
     """
 
     t: float
@@ -128,6 +130,7 @@ class PsFix:
     detection: DetectionResult | None = None
     n_solutions: int = 0
     uv_px: dict = dataclasses.field(default_factory=dict)
+    cov_bias: np.ndarray | None = None
     # to_pose_fix's results by touchdown point (a replay's prefetch makes them ahead)
     _pose_fixes: dict = dataclasses.field(default_factory=dict, init=False, repr=False)
 
@@ -563,34 +566,36 @@ class Candidates:
         r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
         rng = _range(r_c.tolist(), centroid_w)
         if self._covariance is CovarianceMode.TABLE1:
-            cov = table1_cov(rng)
+            cov, cov_bias = table1_cov(rng), None
         else:
             J_body = _body_state_jacobian(C_wb, mount)
-            cov = _pixel_cov(J_body @ dpose, self.uv_px, self.sigma_px, camera)
+            cov, cov_bias = _pixel_cov(J_body @ dpose, self.uv_px, self.sigma_px, camera)
             if mount.sd > 0.0:
                 J_att = J_body[:, 3:]
-                cov += (mount.sd * mount.sd) * (J_att @ J_att.T)
+                cov_bias = cov_bias + (mount.sd * mount.sd) * (J_att @ J_att.T)
+            cov = cov + cov_bias
         cov = 0.5 * (cov + cov.T)
         used = dict(zip(landmark_map.names, self.uv_px, strict=True))
-        return PsFix(self.t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, len(self.poses), used)
+        return PsFix(self.t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, len(self.poses), used, cov_bias)
 
 
 def _pixel_cov(J, uv_px, sigma_px, camera):
-    """The fix's covariance (6, 6) through J = d state / d uv (6, 6) from the centroids' own sigmas
-    (3, 2) px, independent, and the calibration's: a focal-length scale error (camera.focal_sd,
-    relative) moves every centroid away from the principal point by (uv - c) times it, a
-    principal-point error (principal_point_sd_px) moves them all alike — errors common to the
-    three centroids, so correlated across them."""
+    """The fix's covariance (6, 6) through J = d state / d uv (6, 6): (from the centroids' own
+    sigmas (3, 2) px, independent; from the calibration's), the second zero when it has none. A
+    focal-length scale error (camera.focal_sd, relative) moves every centroid away from the
+    principal point by (uv - c) times it, a principal-point error (principal_point_sd_px) moves
+    them all alike: errors common to the three centroids, correlated across them."""
     J_sd = J * np.asarray(sigma_px, dtype=float).reshape(-1)
     cov = J_sd @ J_sd.T
+    bias = np.zeros((6, 6))
     if camera.focal_sd > 0.0 or camera.principal_point_sd_px > 0.0:
         G = np.zeros((6, 3))
         G[:, 0] = (np.asarray(uv_px, dtype=float) - (camera.K[0, 2], camera.K[1, 2])).reshape(-1) * camera.focal_sd
         G[0::2, 1] = camera.principal_point_sd_px
         G[1::2, 2] = camera.principal_point_sd_px
         J_c = J @ G
-        cov += J_c @ J_c.T
-    return cov
+        bias = J_c @ J_c.T
+    return cov, bias
 
 
 def candidates(t, uv_px, sigma_px, camera, mount, landmark_map, covariance=CovarianceMode.PIXEL,
