@@ -308,10 +308,12 @@ def print_result(result, stream=sys.stdout):
     print("\n".join(lines), file=stream)
 
 
-def record(record_dir, *, vehicle="plane", gnss_lost_s=15.0, seed=1, speed=1.0, scenario="consumer-mems"):
-    """Fly a SITL landing whose companion writes PX4's local frame (output.local_frame: px4) and
-    record it in record_dir (with truth.csv, in the emulated autopilot's frame, as
-    ``companion-sitl landing --record`` writes it). Returns the emulated autopilot's report."""
+def record(record_dir, *, vehicle="plane", gnss_lost_s=15.0, seed=1, speed=1.0, scenario="consumer-mems",
+           frame="px4"):
+    """Fly a SITL landing whose companion writes PX4's local frame (output.local_frame: px4; frame:
+    another, e.g. "tangent" for what it wrote before) and record it in record_dir (with
+    truth.csv, in the emulated autopilot's frame, as ``companion-sitl landing --record`` writes
+    it). Returns the emulated autopilot's report."""
     from sitl import landing
 
     record_dir = pathlib.Path(record_dir)
@@ -323,7 +325,7 @@ def record(record_dir, *, vehicle="plane", gnss_lost_s=15.0, seed=1, speed=1.0, 
         text = cfg.read_text()
         if "frame: ekf_origin}" not in text:
             raise RuntimeError("sitl.landing.service_config's output line changed: cannot set local_frame")
-        cfg.write_text(text.replace("frame: ekf_origin}", "frame: ekf_origin, local_frame: px4}"))
+        cfg.write_text(text.replace("frame: ekf_origin}", f"frame: ekf_origin, local_frame: {frame}}}"))
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
         daemon = landing.start_daemon(cfg, env)
         try:
