@@ -21,9 +21,12 @@ detector in the windows the SINS prediction gives, and the JSON-ready result rec
 
 import csv
 import dataclasses
+import os
 import pathlib
 import re
+import stat
 import struct
+import sys
 import threading
 import time
 
@@ -38,6 +41,8 @@ HEADER = struct.Struct("<4sqIHHB3x")
 MAGIC = b"CMF1"
 RAW_BGR8, JPEG = 0, 1
 MAX_FRAME_BYTES = 4096 * 4096 * 3  # a header announcing more is a broken stream, not a frame
+# what OpenCV's FFmpeg and GStreamer back ends open as a network or file URL
+URL_SCHEMES = ("rtsp", "rtsps", "rtmp", "rtmps", "http", "https", "udp", "tcp", "rtp", "srt", "file")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +74,43 @@ def parse_source(text, base_dir="."):
         if not (folder / "frames.csv").is_file():
             raise ValueError(f"{folder} has no frames.csv (columns time_usec,file)")
         return Source("folder", folder=folder.resolve())
-    return Source("capture", target=int(text) if text.isdigit() else text)
+    return Source("capture", target=int(text) if text.isdigit() else _capture_target(text, base_dir))
+
+
+def _capture_target(text, base_dir):
+    """A VideoCapture source string as far as it can be checked without opening it: a URL of a
+    known scheme, a GStreamer pipeline (``... ! appsink``), or a device or video file that exists
+    (relative to base_dir). A typo (``frmaes:x``, ``rstp://``, a path that is not there) is a
+    ValueError here rather than a camera that never opens, said nowhere."""
+    m = re.match(r"([A-Za-z][A-Za-z0-9+.-]*):(//)?", text)
+    if " ! " in text:
+        return text  # a GStreamer pipeline: only OpenCV can tell
+    if m and m.group(2):
+        if m.group(1).lower() not in URL_SCHEMES:
+            raise ValueError(f"unknown URL scheme {m.group(1)!r} in {text!r} (known: {', '.join(URL_SCHEMES)})")
+        return text
+    if m and not text.startswith(("/", ".")):
+        raise ValueError(f"unknown source kind {m.group(1) + ':'!r} in {text!r}; expected sitl:HOST:PORT, "
+                         "frames:FOLDER, a folder with frames.csv, a device (/dev/video0 or its index), "
+                         "a video file or a URL")
+    path = pathlib.Path(base_dir) / text
+    try:
+        mode = path.stat().st_mode
+    except OSError as exc:
+        raise ValueError(f"{path}: {exc.strerror or exc} (not a device, a video file, a folder with "
+                         "frames.csv or a URL)") from None
+    if not (stat.S_ISCHR(mode) or stat.S_ISREG(mode)):
+        raise ValueError(f"{path} is neither a device nor a video file")
+    if not os.access(path, os.R_OK):
+        raise ValueError(f"{path} cannot be read by this user")
+    return text
+
+
+def check_device_index(index):
+    """None, or why a VideoCapture device index cannot be a camera here (Linux: /dev/video<N>)."""
+    if sys.platform.startswith("linux") and not os.path.exists(f"/dev/video{index}"):
+        return f"device index {index}: there is no /dev/video{index}"
+    return None
 
 
 def read_frames_csv(folder):

@@ -263,6 +263,7 @@ class Daemon:
         self._frame_busy = False
         self._frame_waiting = None  # (time_usec, prior, load): the next frame to process
         self._capture = None
+        self.camera_error = None  # why the camera source gives no frames now (None: it does, or none)
 
     def count(self, key):
         self.counters[key] = self.counters.get(key, 0) + 1
@@ -314,7 +315,7 @@ class Daemon:
         """The Session's status with the daemon's own counters and uptime."""
         st = self.session.status()
         st["daemon"] = {"uptime_s": (_now_ns() - self.started_ns) * 1e-9, "link": str(self.endpoint.kind),
-                        "camera_source": self.service.camera_source,
+                        "camera_source": self.service.camera_source, "camera_error": self.camera_error,
                         "recording": None if self.recorder is None else self.recorder.status(),
                         "counters": dict(sorted(self.counters.items()))}
         return st
@@ -546,10 +547,11 @@ class Daemon:
                 reader, writer = await asyncio.open_connection(source.host, source.port)
             except OSError as exc:
                 self.count("camera_connect_failed")
-                log.debug("camera stream %s:%d: %s", source.host, source.port, exc)
+                self._camera_problem(f"camera stream {source.host}:{source.port}: cannot connect: "
+                                     f"{exc.strerror or exc}; retrying every {RECONNECT_S:g} s")
                 await self._sleep(RECONNECT_S)
                 continue
-            log.info("camera stream %s:%d connected", source.host, source.port)
+            self._camera_ok(f"camera stream {source.host}:{source.port} connected")
             parser = camera_sources.StreamParser()
             try:
                 while not self.stop.is_set():
@@ -576,8 +578,7 @@ class Daemon:
         try:
             rows = await asyncio.to_thread(camera_sources.read_frames_csv, source.folder)
         except (OSError, ValueError) as exc:
-            self.count("camera_source_errors")
-            log.error("camera source %s: %s (no frames will be used)", source.folder, exc)
+            self._camera_problem(f"camera source {source.folder}: {exc} (no frames will be used)")
             return
         k = 0
         while k < len(rows) and not self.stop.is_set():
@@ -596,6 +597,11 @@ class Daemon:
         latency_us = int(self.service.camera_latency_s * 1e6)
         while not self.stop.is_set():
             item = self._capture.latest()
+            error = self._capture.error
+            if error is not None and item is None:
+                self._camera_problem(f"camera source {error}; retrying every {self._capture.reopen_s:g} s")
+            elif item is not None and self.camera_error is not None:
+                self._camera_ok(f"camera source {source.target!r}: frames again")
             if item is not None:
                 arrival_ns, image = item
                 self.count("camera_frames")
@@ -605,6 +611,24 @@ class Daemon:
                 else:
                     self._frame(time_usec, lambda image=image: image, None)
             await self._sleep(CAPTURE_POLL_S)
+
+    def _camera_problem(self, text):
+        """The camera source gives no frames: said (log, STATUSTEXT) and counted once per
+        episode (``camera_source_errors``); ``companion status`` shows it as ``camera_error``
+        and ``companion check`` is not ready while it lasts."""
+        if self.camera_error == text:
+            return
+        first = self.camera_error is None
+        self.camera_error = text
+        self.count("camera_source_errors")
+        log.error("%s", text)
+        if first:
+            self.send(self.session.statustext("companion: camera source failed: no frames"))
+
+    def _camera_ok(self, text):
+        if self.camera_error is not None:
+            log.info("%s", text)
+        self.camera_error = None
 
     def _frame(self, time_usec, load, jpeg):
         """Hand a frame to the worker: load() gives its BGR image (or None) in the worker;
@@ -761,6 +785,9 @@ async def check(service, seconds):
     await daemon.run()
     status = daemon.status()
     ready, reasons, warnings = daemon.session.preflight(status)
+    if daemon.camera_error is not None:  # a configured camera that gives nothing: not ready
+        reasons.append("camera_source_error")
+        ready = False
     return ready, reasons, warnings, status
 
 

@@ -16,7 +16,7 @@ from sitl.camera_model import Renderer, landmark_patches
 
 def test_source_strings(tmp_path):
     assert cs.parse_source("sitl:127.0.0.1:5600") == cs.Source("sitl", host="127.0.0.1", port=5600)
-    assert cs.parse_source("/dev/video0").target == "/dev/video0"
+    assert cs.parse_source("/dev/null").target == "/dev/null"  # a device that exists (no camera here)
     assert cs.parse_source("0") == cs.Source("capture", target=0)  # a device index, as OpenCV takes it
     assert cs.parse_source("rtsp://10.0.0.2/live").kind == "capture"
     (tmp_path / "frames.csv").write_text("time_usec,file\n")
@@ -86,3 +86,59 @@ def test_the_detector_record_of_a_rendered_frame_and_of_a_bad_one():
     assert all(len(s) == 2 and min(s) > 0 for s in record["sigma_px"])
     assert cs.detect_frame(None, None, cam, mount, lm) == {"reason": "bad_image", "uv_px": None,
                                                             "sigma_px": None}
+
+
+# -- issue 14 item 6: a source that cannot give frames is said, at check-config or at run time ----
+
+@pytest.mark.parametrize("text, match", [
+    ("frmaes:x", "unknown source kind 'frmaes:'"),
+    ("rstp://10.0.0.2/live", "unknown URL scheme 'rstp'"),
+    ("/nonexistent/frames", "No such file"),
+    ("missing.mp4", "No such file"),
+])
+def test_a_source_that_cannot_exist_is_refused(tmp_path, text, match):
+    with pytest.raises(ValueError, match=match):
+        cs.parse_source(text, tmp_path)
+
+
+def test_sources_that_may_work_are_taken(tmp_path):
+    (tmp_path / "video.mp4").write_bytes(b"")
+    assert cs.parse_source("video.mp4", tmp_path).target == "video.mp4"
+    assert cs.parse_source("/dev/null").target == "/dev/null"  # a character device
+    assert cs.parse_source("rtsp://10.0.0.2/live").kind == "capture"
+    assert cs.parse_source("videotestsrc ! videoconvert ! appsink").kind == "capture"
+
+
+def test_check_config_refuses_a_missing_device_index(tmp_path, monkeypatch):
+    import os
+    import sys
+
+    from companion.errors import ConfigError
+
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setattr(os.path, "exists", lambda p: p != "/dev/video7")
+    path = tmp_path / "c.yaml"
+    path.write_text('mavlink: {connection: "udpin:127.0.0.1:14550"}\n'
+                    "touchdown: {lat_deg: 55.0, lon_deg: 37.0, h_m: 150.0}\ncamera: {source: '7'}\n")
+    with pytest.raises(ConfigError, match="/dev/video7") as exc:
+        config.load_service(path)
+    assert exc.value.key == "camera.source"
+
+
+def test_a_source_that_does_not_open_is_said_counted_and_makes_check_not_ready(tmp_path, caplog):
+    # a regular file OpenCV cannot open (issue 14: CaptureReader.error was never read: `companion
+    # run` said nothing)
+    import asyncio
+
+    from companion import daemon
+    from sitl.landing import free_port
+    from tests.scripted import loopback_config
+
+    (tmp_path / "notes.avi").write_text("not a video\n")
+    cfg = loopback_config(tmp_path, f"udpin:127.0.0.1:{free_port()}", free_port())
+    cfg.write_text(cfg.read_text().replace("camera: {", "camera: {source: notes.avi, "))
+    ready, reasons, _, status = asyncio.run(daemon.check(config.load_service(cfg), 1.5))
+    assert not ready and "camera_source_error" in reasons
+    assert "cannot open 'notes.avi'" in status["daemon"]["camera_error"]
+    assert status["daemon"]["counters"]["camera_source_errors"] == 1
+    assert caplog.text.count("cannot open 'notes.avi'") == 1
