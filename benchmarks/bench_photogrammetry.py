@@ -21,6 +21,15 @@ cylinder, the fraction of frames rejected per
 reason, and the empirical sigma of position and attitude next to the pixel covariance's and
 Table 1's. Frames carry read noise (2 DN, seeded).
 
+``--textured`` times detection on textured frames (``tests/textured.py``: grass and soil at
+several scales, some of it inside the green and red landmarks' colour boxes, a runway, eight
+look-alikes of the landmarks' colours, a same-size red twin in every other frame; 1.5 DN noise,
+0.6 px blur) at 1280 x 720 (the default camera) and 640 x 480 (the same 40 deg HFOV), along the
+approach from 1100 m to 150 m: full-frame acquisition (no prior) and tracking (prior 3 m /
+0.3 deg off, sigma 5 m / 0.5 deg: the windows), detection only and with the pose; prints the
+medians and p90 and the outcomes (fixes, refusals, wrong picks: a detection more than 4 px from
+its landmark's true image).
+
 ``--jpeg`` measures the detection centroid error and the fix error versus JPEG quality along
 the approach (:func:`jpeg_study`).
 
@@ -32,7 +41,7 @@ p99 (GC off). With ``--baseline REV`` the same timing also runs in child process
 ``companion`` taken from git revision REV (``git archive``), alternating with the working tree's
 (``--rounds``), and prints both and the ratio baseline / current. Run from the repo root::
 
-    python benchmarks/bench_photogrammetry.py [--study | --jpeg | --solve [--baseline REV]]
+    python benchmarks/bench_photogrammetry.py [--study | --jpeg | --textured | --solve [--baseline REV]]
         [--frames N] [--step-s S] [--calls N]
 """
 
@@ -373,10 +382,67 @@ def jpeg_study(step_s):
           + ", ".join(f"q{q[0]} {q[1]} {np.median(sizes[q]) / 1e3:.0f}" for q in JPEG_QUALITIES if q))
 
 
+def textured_timing(n_frames, repeats=5):
+    """The ``--textured`` timing (module docstring)."""
+    from companion.photogrammetry.camera import Camera
+    from companion.photogrammetry.landmarks import detect
+
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))  # tests/ is not installed: the frames' builder
+    from tests import textured
+
+    cam0, lm, mount, patches, _ = setup()
+    hfov = math.degrees(2.0 * math.atan(0.5 * cam0.width_px / cam0.K[0, 0]))
+    cams = {"1280x720": cam0, "640x480": Camera.from_fov(640, 480, hfov, cam0.dist)}
+    rng = np.random.default_rng(19)
+    ranges = np.linspace(1100.0, 150.0, n_frames)
+    print(f"textured frames, {n_frames} per size from 1100 to 150 m, each timed {repeats}x; "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (ms)")
+    print(f"{'':34s} {'median':>8s} {'p90':>8s}   outcomes")
+    for size, cam in cams.items():
+        ren = textured.renderer_for(cam)
+        scenes = []
+        for i, x_m in enumerate(ranges):
+            r_b, rpy = textured.approach_pose(float(x_m), rng)
+            C_wb = frames.C_nb_from_euler(*rpy)
+            r_c, C_wc = camera_pose_from_body(r_b, C_wb, mount)
+            extra = textured.distractors(rng, lm, 8, same_size_twin=i % 2 == 1)
+            img = textured.textured_frame(ren, r_c, C_wc, patches + extra, rng)
+            prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
+                np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5))
+            scenes.append((img, prior, cam.project((lm.positions_w - r_c) @ C_wc)))
+        for name, with_prior, full in (("acquisition, detection only", False, False),
+                                       ("acquisition, detection + pose", False, True),
+                                       ("tracking, detection only", True, False),
+                                       ("tracking, detection + pose", True, True)):
+            times, outcomes, wrong = [], collections.Counter(), 0
+            gc.disable()
+            for img, prior, true_uv in scenes:
+                p = prior if with_prior else None
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    if full:
+                        fix = pose.process_frame(0.0, img, cam, mount, lm, p)
+                        res = fix.detection
+                    else:
+                        res = detect(img, cam, lm, pose.predict(p, cam, mount, lm) if p else None)
+                    times.append(time.perf_counter() - t0)
+                outcomes[str(fix.reason if full else res.reason)] += 1
+                wrong += sum(float(np.linalg.norm(res.detections[n].uv_px - true_uv[k])) > 4.0
+                             for k, n in enumerate(lm.names) if n in res.detections)
+            gc.enable()
+            ms = np.array(times) * 1e3
+            print(f"{size + ' ' + name:34s} {np.median(ms):8.1f} {np.percentile(ms, 90):8.1f}   "
+                  f"{dict(outcomes)} wrong picks {wrong}")
+    print("targets: acquisition well under 100 ms, tracking under 20 ms")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", action="store_true")
     ap.add_argument("--jpeg", action="store_true", help="centroid and fix errors versus JPEG quality")
+    ap.add_argument("--textured", action="store_true",
+                    help="detection time and outcomes on textured frames with look-alikes")
     ap.add_argument("--solve", action="store_true", help="per-call time of the tracking pose solve")
     ap.add_argument("--baseline", metavar="REV", help="--solve: also time companion at git REV")
     ap.add_argument("--rounds", type=int, default=3, help="--baseline: alternating runs of each")
@@ -397,6 +463,8 @@ def main():
         study(args.step_s)
     elif args.jpeg:
         jpeg_study(args.step_s)
+    elif args.textured:
+        textured_timing(min(args.frames, 40))
     else:
         timing(args.frames)
 

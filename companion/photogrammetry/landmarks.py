@@ -335,9 +335,9 @@ class DetectorConfig:
     max_candidates: int = 6
     max_measured: int = 24
     flood_frac: float = 0.02
-    flood_quantile: float = 0.97
+    flood_k: float = 3.0
     max_blob_frac: float = 0.4
-    max_ring_noise: float = 0.2
+    max_ring_noise: float = 0.5
     fill_range: tuple = (0.45, 1.6)
     max_layout_candidates: int = 10
     max_layouts: int = 200
@@ -659,8 +659,9 @@ def _flood_limited(hsv, sat, color, config, allow_px=0.0):
     """One colour's classes (H, W) uint8 0/1 for a full frame; sat (H, W) uint8: the chroma
     (max - min of B, G, R). When more than ``flood_frac`` of the frame falls in the colour's
     box, the box holds texture (grass in the green one, soil in the red one) and a disc on it
-    would join it into one ragged region: then only the pixels of more chroma than the
-    ``flood_quantile`` of the box's own pixels are kept. Paint is the most colourful thing of
+    would join it into one ragged region: then only the pixels whose chroma stands out of the
+    box's own pixels' (above their median by ``flood_k`` times their robust sd, 1.4826 MAD)
+    are kept. Paint is the most colourful thing of
     its hue in a scene (chroma, not saturation: a dark pixel of grass is as saturated as paint); the disc's partly covered rim, left out here,
     is still weighed by :func:`_measure` (its gate is the dilated component). allow_px: pixels
     the landmark itself may cover (a tracking window's predicted blob, 3 x its area)."""
@@ -668,7 +669,11 @@ def _flood_limited(hsv, sat, color, config, allow_px=0.0):
     n = cv2.countNonZero(mask)
     if n > config.flood_frac * mask.size + allow_px:
         hist = cv2.calcHist([sat], [0], mask, [256], [0, 256]).ravel()
-        s_min = int(np.searchsorted(np.cumsum(hist), config.flood_quantile * n))
+        med = int(np.searchsorted(np.cumsum(hist), 0.5 * n))
+        dev = np.abs(np.arange(256) - med)
+        order = np.argsort(dev, kind="stable")
+        mad = float(dev[order][np.searchsorted(np.cumsum(hist[order]), 0.5 * n)])
+        s_min = int(math.ceil(med + config.flood_k * 1.4826 * max(mad, 1.0)))
         mask = cv2.bitwise_and(mask, cv2.inRange(sat, s_min, 255))
     return cv2.bitwise_and(mask, 1)
 
@@ -970,6 +975,10 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
                 continue
             gated[k] = _gated_predicted(cands[k], k, prediction, config)
             picks[k], reasons[k] = _choose_predicted(gated[k], config)
+        if all(picks) and layout_score(picks, camera, landmark_map, config) is None:
+            # the nearest blob of each window does not make the surveyed triangle (a look-alike
+            # nearer the prediction than its landmark, or the landmark not there at all)
+            picks, reasons = [None] * 3, [Reason.LANDMARK_AMBIGUOUS] * 3
         if Reason.LANDMARK_AMBIGUOUS in reasons and all(gated):
             # two look-alikes in a window: the layout decides among the gated ones
             picks, reasons = _choose_layout([[c for _, c in g] for g in gated], camera,
