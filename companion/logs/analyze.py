@@ -367,7 +367,7 @@ def _characterisation(st, settings):
                 "| accel bias instability (Allan), m/s^2 | " + " | ".join(f"{v:.2e}" for v in aa.bias_instability)
                 + (" (upper bounds)" if aa.bound else "") + f" | accel_bias_mps2 {settings['accel_bias_mps2']:g} (1 sigma) |", ""]
     else:
-        out += ["No stationary segment of 10 s or more (the rate's spread under 0.6 deg/s and |f|'s "
+        out += ["No stationary segment of 10 s or more (the rate's spread under 2.9 deg/s and |f|'s "
                 "under 0.05 m/s^2 in every second): no Allan deviation, no biases at rest.", ""]
     imp = st.get("implied")
     if imp is not None:

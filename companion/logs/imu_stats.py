@@ -21,7 +21,7 @@ import numpy as np
 G0 = 9.80665  # m/s^2, the standard gravity MAVLink and the autopilots scale by
 DEG_H = math.radians(1.0) / 3600.0  # 1 deg/h in rad/s
 STILL_WINDOW_S = 1.0  # the stationary test is made over windows this long
-STILL_GYRO_SD = 0.01  # rad/s: a window is still when the rate's spread is below this (0.6 deg/s)
+STILL_GYRO_SD = 0.05  # rad/s: a window is still when the rate's spread is below this (2.9 deg/s)
 STILL_GYRO_MEAN = 0.05  # rad/s (2.9 deg/s): and its mean rate below this
 STILL_ACCEL_SD = 0.05  # m/s^2: and |f|'s spread below this
 MIN_STILL_S = 10.0  # the shortest stationary segment an Allan deviation is drawn from
