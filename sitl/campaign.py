@@ -168,6 +168,8 @@ def availability(arrivals, t_from, t_to):
     if grid.size == 0:
         return None
     arrivals = np.sort(np.asarray(arrivals, dtype=float))
+    if arrivals.size == 0:
+        return 0.0
     i = np.searchsorted(arrivals, grid, side="right") - 1
     last = np.where(i >= 0, arrivals[np.maximum(i, 0)], -math.inf)
     return float(np.mean(grid - last <= AVAILABLE_GAP_S))

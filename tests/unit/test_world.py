@@ -163,3 +163,39 @@ def test_rolling_shutter_moves_patches_only():
     assert far.mean() > 0.99  # only around the disc do they differ
     with pytest.raises(ValueError, match="patch_poses"):
         renderer.render(r_cw_w, C_wc, disc, patch_poses=[])
+
+
+def test_world_camera_stream_uses_the_true_camera_and_the_faults():
+    """Detections mode in a world: centroids through the true camera (not the nominal file the
+    daemon has), stamped at the world's stamp times; an occluded landmark is null and not painted."""
+    from sitl import camera_stream
+    from sitl.clock import parse_fault
+
+    w = draw_world(4)
+    motion, t_td = w.approach()
+    t_cap, t_stamp = w.frame_times(10.0, 0.5 * t_td)
+    rows = camera_stream.world_detections(w, motion, t_cap[-3:], t_stamp[-3:], sigma_px=0.0)
+    assert [t for t, _ in rows] == pytest.approx(list(t_stamp[-3:]))
+    (r_cw_w, C_wc), = w.camera_poses(motion, [t_cap[-1]])
+    P = np.array([lm.position_w for lm in w.landmarks])
+    true_uv = w.camera_true().project((P - r_cw_w) @ C_wc)
+    nominal_uv = w.camera_nominal().project((P - r_cw_w) @ C_wc)
+    sent = np.array(rows[-1][1], dtype=float)
+    assert np.abs(sent - true_uv).max() < 1.0  # the true projection, plus the disc's centroid offset
+    assert np.abs(sent - nominal_uv).max() > 1.0
+    occlude = [parse_fault("occlude=G@0")]
+    rows = camera_stream.world_detections(w, motion, t_cap[-1:], t_stamp[-1:], faults=occlude)
+    assert rows[0][1][1] is None and rows[0][1][0] is not None
+    names = [tuple(p.bgr) for p in camera_stream.world_patches(w, 1.0, occlude)]
+    assert tuple(w.landmarks[1].paint_bgr) not in names and tuple(w.landmarks[0].paint_bgr) in names
+
+
+def test_campaign_availability_counts_slots_with_a_recent_vpe():
+    from sitl.campaign import availability
+
+    steady = np.arange(0.0, 10.0, 1.0 / 30.0)
+    assert availability(steady, 0.0, 10.0) == pytest.approx(1.0)
+    gap = steady[(steady < 4.0) | (steady >= 6.0)]
+    assert availability(gap, 0.0, 10.0) == pytest.approx(0.82, abs=0.02)  # 2 s out, 0.2 s grace
+    assert availability([], 0.0, 10.0) == 0.0
+    assert availability(steady, None, 10.0) is None and availability(steady, 5.0, 4.0) is None
