@@ -66,6 +66,8 @@ FAST_TIMESYNC_HZ = 5.0  # TIMESYNC requests until settled (window full, ~3 s) an
 FOLDER_POLL_S = 0.005  # how often a frames folder source checks the IMU time
 CAPTURE_POLL_S = 0.005  # how often a VideoCapture source's newest frame is taken
 RECONNECT_S = 1.0  # a lost camera stream is retried this often
+DETECTIONS_MAX_BYTES = 2048  # a detections record is ~100 bytes: more is not one
+UV_LIMIT_PX = 1e5  # a centroid this far outside any image is not a detection
 
 
 def _now_ns():
@@ -106,7 +108,7 @@ class _DetectionsInput(asyncio.DatagramProtocol):
     def datagram_received(self, data, addr):
         try:
             time_usec, uv_px = parse_detections(data)
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, RecursionError) as exc:
             self.daemon.count("detections_malformed")
             log.debug("malformed detections datagram: %s", exc)
             return
@@ -115,11 +117,19 @@ class _DetectionsInput(asyncio.DatagramProtocol):
 
 def parse_detections(data):
     """(time_usec, uv_px) of one detections datagram: JSON {"time_usec": int, "uv_px": three
-    [u, v] (finite) or null}. Raises ValueError, KeyError or TypeError."""
+    [u, v] (finite) or null}, at most DETECTIONS_MAX_BYTES. Raises ValueError (a record too
+    large or too deep to be one, a time_usec outside 0-2^63, a coordinate that is not a JSON
+    number - "600", true - or beyond +-UV_LIMIT_PX), KeyError or TypeError."""
+    if len(data) > DETECTIONS_MAX_BYTES:
+        raise ValueError(f"{len(data)} bytes: a detections record is under {DETECTIONS_MAX_BYTES}")
+    if data.count(b"[") > 8 or data.count(b"{") > 2:  # three pairs in a list, in one object
+        raise ValueError("nested deeper than a detections record")
     record = json.loads(data)
+    if not isinstance(record, dict):
+        raise ValueError(f"expected a JSON object, got {type(record).__name__}")
     time_usec = record["time_usec"]
-    if isinstance(time_usec, bool) or not isinstance(time_usec, int):
-        raise ValueError(f"time_usec must be an integer, got {time_usec!r}")
+    if isinstance(time_usec, bool) or not isinstance(time_usec, int) or not 0 <= time_usec < 1 << 63:
+        raise ValueError(f"time_usec must be an integer within 0-2^63, got {str(time_usec)[:40]}")
     uv_px = record["uv_px"]
     if not isinstance(uv_px, list) or len(uv_px) != 3:
         raise ValueError("uv_px must be a list of 3 entries")
@@ -128,10 +138,16 @@ def parse_detections(data):
         if p is None:
             out.append(None)
             continue
-        pair = np.asarray(p, dtype=float)
-        if pair.shape != (2,) or not np.isfinite(pair).all():
-            raise ValueError("each uv_px entry must be a finite [u, v] pair or null")
-        out.append([float(pair[0]), float(pair[1])])
+        if (not isinstance(p, list) or len(p) != 2
+                or any(isinstance(x, bool) or not isinstance(x, int | float) for x in p)):
+            raise ValueError("each uv_px entry must be a [u, v] pair of numbers or null")
+        try:
+            u, v = float(p[0]), float(p[1])
+        except OverflowError:  # an integer of 400 digits
+            raise ValueError("a uv_px coordinate too large for a float") from None
+        if not (abs(u) <= UV_LIMIT_PX and abs(v) <= UV_LIMIT_PX):  # NaN and inf fail too
+            raise ValueError(f"each uv_px coordinate must be finite and within +-{UV_LIMIT_PX:g} px")
+        out.append([u, v])
     return time_usec, out
 
 

@@ -89,6 +89,38 @@ def _detections_case(folder, rng):
     parse_detections(mutate(b'{"time_usec": 12345, "uv_px": [[1.5, 2.5], null, [3.0, 4.0]]}', rng))
 
 
+def _detections_json_case(folder, rng):
+    """A hostile but well-formed (or nearly) detections record: deep nesting, numbers of every
+    size (400 digits, 1e400, NaN), strings and booleans for numbers, wrong shapes; what parses
+    must be a record the Session takes (checked: it takes it without raising)."""
+    number = rng.choice(("1.5", "600", '"600"', "true", "false", "null", "1e400", "-1e400", "NaN",
+                         "Infinity", "9" * 400, "-" + "9" * 30, "1e5", "100001", "[1]", "{}", "0"))
+    pair = rng.choice((f"[{number}, 2.5]", f"[2.5, {number}]", "[1, 2, 3]", "[]", number, "null"))
+    time_usec = rng.choice(("12345", "-1", "9" * 400, "1.5", '"12"', "true", str(1 << 63), str((1 << 63) - 1)))
+    depth = rng.choice((0, 0, 0, 1, 50, 5000, 30000))
+    text = f'{{"time_usec": {time_usec}, "uv_px": [{pair}, null, [3.0, 4.0]]}}'
+    if depth:
+        text = "[" * depth + text + "]" * depth
+    if rng.random() < 0.2:
+        text = mutate(text.encode(), rng).decode("latin-1")
+    time_usec, uv_px = parse_detections(text.encode("latin-1"))
+    assert isinstance(time_usec, int) and 0 <= time_usec < 1 << 63
+    assert all(p is None or (len(p) == 2 and all(isinstance(x, float) and abs(x) <= 1e5 for x in p)) for p in uv_px)
+    _detections_session().on_detections(time_usec, uv_px, 5_000_000_000)
+
+
+_DETECTIONS_SESSION = []
+
+
+def _detections_session():
+    if not _DETECTIONS_SESSION:
+        from companion.session import Session
+        from tests.scripted import session_settings
+
+        _DETECTIONS_SESSION.append(Session(session_settings()))
+    return _DETECTIONS_SESSION[0]
+
+
 def _log_case(make):
     """A case of read_log on the mutated bytes of the log make() gives as (name, bytes)."""
     made = {}
@@ -176,6 +208,7 @@ PARSERS = {
     "calibration": (_calibration_case, CompanionError),
     "frames_csv": (_frames_csv_case, (ValueError, OSError)),
     "detections": (_detections_case, (ValueError, KeyError, TypeError)),
+    "detections_json": (_detections_json_case, (ValueError, KeyError, TypeError)),
     "ulog": (_log_case(_ulog), CompanionError),
     "dataflash": (_log_case(_dataflash), CompanionError),
     "tlog": (_log_case(_tlog), CompanionError),

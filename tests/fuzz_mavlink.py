@@ -254,12 +254,163 @@ def campaign(seconds, seed, signed=False, out=sys.stdout):
     return totals
 
 
+# -- sender identities (issue 14): valid frames from systems that are not the autopilot ----------
+
+SENDERS_FLIGHT_S = 12.0  # the scripted approach flown by each case (fusing from ~4 s)
+OUTPUTS = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE")
+
+
+def foreign_frame(rng, packer, t):
+    """One valid, hostile frame from packer's sender at flight time t: a HEARTBEAT claiming an
+    autopilot, a GCS or a peripheral, or a message that would move the navigation if believed
+    (an origin, ON_GROUND, a trusted GNSS, an attitude, an IMU on its own clock, a pressure,
+    a mission item, an ack, a TIMESYNC), its values drawn at random."""
+    lat, lon = rng.randint(-900_000_000, 900_000_000), rng.randint(-1_800_000_000, 1_800_000_000)
+    tms = rng.randint(0, 2**32 - 1)
+    f = rng.choice((0.0, 1e6, -9.8, rng.uniform(-1e3, 1e3), float("nan")))
+    choices = (
+        lambda: packer.heartbeat_encode(rng.randint(0, 40), rng.choice((3, 12, 0, 8)), 0x81, rng.randint(0, 30), 4),
+        lambda: packer.heartbeat_encode(6, 8, 0, 0, 4),  # a GCS
+        lambda: packer.gps_global_origin_encode(lat, lon, rng.randint(-10**6, 10**7)),
+        lambda: packer.extended_sys_state_encode(0, rng.choice((1, 2, 3, 4))),
+        lambda: packer.gps_raw_int_encode(tms * 1000, 3, lat, lon, 100_000, 100, 100, 1000, 0, 12),
+        lambda: packer.global_position_int_encode(tms, lat, lon, 100_000, 0, rng.randint(-30000, 30000), 0, 0, 0),
+        lambda: packer.attitude_quaternion_encode(tms, 0.0, 1.0, 0.0, 0.0, 0, 0, 0),
+        lambda: packer.highres_imu_encode(int(t * 1e6) + rng.randint(-10**9, 10**12), f, 0, -9.8, f, 0, 0,
+                                          0, 0, 0, 1000, 0, 0, 20, 0x3F),
+        lambda: packer.raw_imu_encode(int(t * 1e6), 0, 0, -1000, 0, 0, 0, 0, 0, 0),
+        lambda: packer.scaled_pressure_encode(tms, rng.uniform(300, 1100), 0.0, 2000),
+        lambda: packer.ekf_status_report_encode(0x1FF, 0, 0, 0, 0, 0),
+        lambda: packer.mission_current_encode(rng.randint(0, 65535)),
+        lambda: packer.command_ack_encode(rng.randint(0, 65535), rng.randint(0, 255)),
+        lambda: packer.timesync_encode(rng.randint(0, 2**62), rng.randint(0, 2**62)),
+    )
+    return rng.choice(choices)().pack(packer)
+
+
+def _senders_setup():
+    """(settings, the scripted approach's events, the clean flight's outputs), built once."""
+    if not _SENDERS:
+        import numpy as np
+
+        from tests.scripted import approach_events, session_settings
+
+        settings = session_settings()
+        events = list(approach_events(np.random.default_rng(7), settings.camera, settings.mount,
+                                      settings.landmark_map, duration_s=SENDERS_FLIGHT_S))
+        _SENDERS.append((settings, events, fly_session(settings, events, [])[0]))
+    return _SENDERS[0]
+
+
+_SENDERS = []
+
+
+def fly_session(settings, events, injected):
+    """Fly events (tests.scripted.approach_events) with injected [(t, bytes)] datagrams into a
+    Session on the simulated clock (ticks at whole seconds, TIMESYNC answered on the autopilot's
+    clock). Returns (the navigation outputs' (type, payload bytes) in order, the VPE messages, the
+    Session)."""
+    import math
+
+    from companion.session import Session
+    from tests.scripted import BOOT_US, autopilot_packer
+
+    local_ns = 5_000_000_000
+    session, ap = Session(settings), autopilot_packer()
+    reader = mavlink.MAVLink(None)
+    reader.robust_parsing = True
+    nav, vpe = [], []
+
+    def deliver(outputs, now_ns, t):
+        for data in outputs:
+            for m in reader.parse_buffer(data) or []:
+                kind = m.get_type()
+                if kind == "TIMESYNC" and m.tc1 == 0:
+                    reply = ap.timesync_encode(BOOT_US * 1000 + int(t * 1e9) + 100_000, m.ts1).pack(ap)
+                    deliver(session.on_bytes(reply, now_ns + 200_000), now_ns, t)
+                elif kind in OUTPUTS:
+                    nav.append((kind, bytes(m.get_payload())))  # (the sequence number moves with
+                    # our answers to foreign TIMESYNC requests and STATUSTEXTs: not compared)
+                    if kind == "VISION_POSITION_ESTIMATE":
+                        vpe.append(m)
+
+    merged = sorted([(t, 0, kind, p) for t, kind, p in events] + [(t, 1, "bytes", d) for t, d in injected],
+                    key=lambda e: (e[0], e[1]))
+    next_tick = 0.0
+    for t, _, kind, payload in merged:
+        while next_tick <= t:
+            now = local_ns + int(next_tick * 1e9)
+            deliver(session.tick_second(now), now, next_tick)
+            next_tick += 1.0
+        now = local_ns + int(t * 1e9)
+        if kind == "mavlink":
+            deliver(session.on_bytes(payload.pack(ap), now), now, t)
+        elif kind == "bytes":
+            deliver(session.on_bytes(payload, now), now, t)
+        else:
+            deliver(session.on_detections(payload[0], payload[1].tolist(), now), now, t)
+    assert math.isfinite(next_tick)
+    return nav, vpe, session
+
+
+def senders_case(seed):
+    """One case: the scripted approach with 1-4 foreign senders (random system and component
+    ids, some on the autopilot's own system; a second autopilot, a GCS, peripherals) sending
+    valid hostile frames at random times. Returns None, or what broke: the navigation outputs
+    must be byte for byte those of the flight without them (so 0 wrong positions), nothing
+    raised, every foreign frame counted."""
+    rng = random.Random(f"senders:{seed}")
+    settings, events, clean = _senders_setup()
+    packers = []
+    for _ in range(rng.randint(1, 4)):
+        sysid = rng.choice((1, rng.randint(2, 255)))
+        compid = rng.choice((0, 2, 154, 190, 191, 197, rng.randint(2, 255)))
+        packers.append(mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid))
+    injected = []
+    for _ in range(rng.randint(50, 400)):
+        t = rng.uniform(0.0, SENDERS_FLIGHT_S)
+        injected.append((t, foreign_frame(rng, rng.choice(packers), t)))
+    try:
+        nav, vpe, session = fly_session(settings, events, injected)
+    except Exception:  # noqa: BLE001 - the property: nothing escapes
+        return traceback.format_exc()
+    if nav != clean:
+        differ = next((k for k, (a, b) in enumerate(zip(nav, clean)) if a != b), min(len(nav), len(clean)))
+        return f"outputs differ from the clean flight's at #{differ} ({len(nav)} vs {len(clean)})"
+    c = session.counters
+    counted = sum(c.get(k, 0) for k in ("ignored_not_autopilot", "ignored_before_autopilot",
+                                         "second_autopilot_heartbeat")) + c.get("rx_timesync", 0)
+    if counted < len(injected):
+        return f"{len(injected)} foreign frames, {counted} counted"
+    return None
+
+
+def senders_campaign(cases, seed, out=sys.stdout):
+    """Run cases of senders_case; returns the totals (dict)."""
+    totals = {"cases": 0, "frames": 0, "broken": 0}
+    for k in range(cases):
+        what = senders_case(seed * 1_000_003 + k)
+        totals["cases"] += 1
+        if what is not None:
+            totals["broken"] += 1
+            if totals["broken"] <= 3:
+                print(f"FAILED senders case {seed * 1_000_003 + k}: {what}", file=out)
+    return totals
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m tests.fuzz_mavlink", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="wall-clock budget (default 60)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the case generator (default 1)")
     parser.add_argument("--signed", action="store_true", help="sign the stream and give the codec the key")
+    parser.add_argument("--senders", type=int, default=0, metavar="N",
+                        help="instead: N flights with foreign senders' valid frames through the Session")
     args = parser.parse_args(argv)
+    if args.senders:
+        totals = senders_campaign(args.senders, args.seed)
+        print(f"fuzz_mavlink senders (seed {args.seed}): {totals['cases']} flights; {totals['broken']} "
+              "changed an output or escaped")
+        return 1 if totals["broken"] else 0
     totals = campaign(args.seconds, args.seed, args.signed)
     mode = "signed" if args.signed else "unsigned"
     print(f"fuzz_mavlink ({mode}, seed {args.seed}, {args.seconds:g} s): {totals['cases']} cases, "

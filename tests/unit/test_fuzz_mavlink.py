@@ -154,3 +154,11 @@ def test_the_campaign_command_reports_its_counts():
     totals = fz.campaign(0.3, seed=7, out=out)
     assert totals["cases"] > 10 and totals["bytes"] > 0
     assert totals["crashed"] == 0 and totals["broken"] == 0, out.getvalue()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_foreign_senders_change_no_output(seed):
+    # issue 14: valid frames of other systems and components (a second autopilot, a GCS,
+    # peripherals, ids on the autopilot's own system) claiming an origin, ON_GROUND, a GNSS
+    # solution, an IMU: the navigation outputs are those of the flight without them
+    assert fz.senders_case(seed) is None
