@@ -153,6 +153,7 @@ def imu_statistics(log):
         st["gyro_allan"], st["accel_allan"] = imu_stats.allan_of_segment(imu, segments[0])
         st["rest"] = imu_stats.at_rest(imu, segments[0])
     st["implied"] = imu_stats.implied_biases(imu, log.solution)
+    st["reference_is_truth"] = log.format == "ansfl"
     vt, vib = imu_stats.vibration(imu)
     st["vibration"] = (vt, vib)
     x = log.extra
@@ -185,12 +186,13 @@ def imu_statistics(log):
         st["accel_bias_mps2"] = (abs(st["rest"]["accel_norm_minus_g"]), "norm of f minus 9.80665, at rest")
     elif st["implied"] is not None:
         imp = st["implied"]
+        whose = "the RTK reference's" if log.format == "ansfl" else "the autopilot's"
         st["gyro_bias_dph"] = (float(np.max(np.abs(imp["gyro_b"]))) / imu_stats.DEG_H,
-                               f"largest axis, against the autopilot's attitude over {imp['windows']} "
+                               f"largest axis, against {whose} attitude over {imp['windows']} "
                                f"windows of {imu_stats.BIAS_WINDOW_S:g} s")
         if imp["accel_n"] is not None:
             st["accel_bias_mps2"] = (float(np.max(np.abs(imp["accel_n"]))),
-                                     "largest NED axis, against the autopilot's velocity and attitude")
+                                     f"largest NED axis, against {whose} velocity and attitude")
     return st
 
 
@@ -227,23 +229,30 @@ def _summary(log, timing, run, why_not, st, settings, vision, checks):
 
 def _drift_figure(run):
     d = run.drift
+    ref = "the RTK reference" if run.log.format == "ansfl" else "the autopilot's solution"
     fig, (ax_r, ax_v, ax_a) = _figure(3, f"{os.path.basename(run.log.path)}: free-inertial SINS "
-                                         "minus the autopilot's solution")
-    for i, name in enumerate("NED"):
-        ax_r.plot(d.t, d.dr_n[:, i], label=f"d{name}")
-        ax_v.plot(d.t, d.dv_n[:, i], label=f"dv{name}")
+                                         f"minus {ref}", fast=True)
+    for i, name in enumerate(("north", "east", "down")):
+        ax_r.plot(d.t, d.dr_n[:, i], label=name)
+        ax_v.plot(d.t, d.dv_n[:, i], label=name)
     for i, name in enumerate(("roll", "pitch", "yaw")):
         ax_a.plot(d.t, np.degrees(d.drpy[:, i]), label=name)
-    for ax, unit in ((ax_r, "position, m"), (ax_v, "velocity, m/s"), (ax_a, "attitude, deg")):
-        ax.set_ylabel(unit)
-        ax.legend(loc="upper left", fontsize=8)
+    for ax, unit, values, what in ((ax_r, "position error, m", d.dr_n, "position"),
+                                   (ax_v, "velocity error, m/s", d.dv_n, "velocity"),
+                                   (ax_a, "attitude error, deg", d.drpy, "attitude")):
+        ax.set_ylabel(unit, fontsize=8)
+        if not np.isfinite(values).any():  # an empty panel says why
+            ax.text(0.5, 0.5, f"the log has no {what} to compare with", transform=ax.transAxes,
+                    ha="center", va="center", fontsize=9, color="gray")
+        else:
+            ax.legend(loc="upper left", fontsize=8)
         ax.grid(alpha=0.3)
     ax_a.set_xlabel("t, s from the log's start")
     return fig
 
 
 def _modes_figure(log):
-    fig, (ax_m, ax_g) = _figure(2, f"{os.path.basename(log.path)}: modes and GNSS")
+    fig, (ax_m, ax_g) = _figure(2, f"{os.path.basename(log.path)}: modes and GNSS", fast=True)
     end = float(log.imu.t[-1])
     names = sorted({m.mode for m in log.modes})
     for i, m in enumerate(log.modes):
@@ -371,7 +380,8 @@ def _characterisation(st, settings):
                 "under 0.05 m/s^2 in every second): no Allan deviation, no biases at rest.", ""]
     imp = st.get("implied")
     if imp is not None:
-        out += [f"Against the autopilot's own attitude (median of {imp['windows']} windows of "
+        out += [f"Against {'the reference' if st.get('reference_is_truth') else 'the autopilot'}'s own attitude "
+                f"(median of {imp['windows']} windows of "
                 f"{imu_stats.BIAS_WINDOW_S:g} s; its attitude error included): gyro bias "
                 + " / ".join(f"{v / dph:.1f}" for v in imp["gyro_b"]) + " deg/h (x / y / z)"
                 + ("" if imp["accel_n"] is None else "; accelerometer error in NED "

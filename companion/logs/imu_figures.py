@@ -32,7 +32,7 @@ def imu_figure(log, timing, st):
     imu = log.imu
     rows = 4 if st.get("vibration") is not None and len(st["vibration"][0]) else 3
     fig, axes = _figure(rows, f"{os.path.basename(log.path)}: IMU {imu.source} (body axes FRD); "
-                              "armed time shaded")
+                              "armed time shaded", fast=True)
     end = float(imu.t[-1])
     ax_dt = axes[0]
     dt = np.diff(imu.t)
@@ -71,7 +71,8 @@ def imu_figure(log, timing, st):
 def allan_figure(log, st, settings):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(9.0, 4.2), layout="constrained")
+    fig = Figure(figsize=(9.0, 4.2))
+    fig.subplots_adjust(left=0.09, right=0.98, top=0.9, bottom=0.13, wspace=0.3)
     ax_g, ax_a = fig.subplots(1, 2)
     a, b = st["still"]
     fig.suptitle(f"{os.path.basename(log.path)}: overlapping Allan deviation at rest, t = {a:.0f}-{b:.0f} s",

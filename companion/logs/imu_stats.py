@@ -93,7 +93,15 @@ def stationary_segments(imu, armed=()):
         if start is not None and (not ok or k == len(still) - 1):
             runs.append((float(start), float(b if ok else still[k - 1][2])))
             start = None
-    return sorted(runs, key=lambda r: r[0] - r[1])
+    # a window at either end of a run may hold the start or the end of a motion: one is dropped
+    # from each end that is not the log's own (the bench ULog: 26 -> 13 deg/h/rtHz)
+    trimmed = []
+    for a, b in runs:
+        a2 = a if a <= imu.t[0] else a + STILL_WINDOW_S
+        b2 = b if b >= imu.t[-1] else b - STILL_WINDOW_S
+        if b2 > a2:
+            trimmed.append((float(a2), float(b2)))
+    return sorted(trimmed, key=lambda r: r[0] - r[1])
 
 
 def overlapping_adev(x, tau0, m_values):

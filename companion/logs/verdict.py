@@ -180,6 +180,12 @@ def imu_checks(log, timing, run, why_not, st, settings, max_gap):
 
 def _reference_checks(log):
     out = []
+    glitches = [(t, text) for t, _, text in log.messages if "gps glitch" in text.lower()
+                and "cleared" not in text.lower()]
+    if glitches:
+        out.append(Check("GNSS", ATTENTION, f"{len(glitches)} \"GPS Glitch\" messages, the first at "
+                         f"t = {glitches[0][0]:.1f} s", "the autopilot's own solution jumped there: a drift "
+                         "measured across one is against a wrong reference"))
     if log.info.get("sitl"):
         out.append(Check("real sensor", ATTENTION, f"SITL ({log.info.get('hardware')})",
                          "a simulated IMU: says nothing about the aircraft's sensor"))
