@@ -20,8 +20,10 @@ fix's NIS 15-25 under the single gate of 22.5 for six rows, p ~ 0.01 each) passe
 and pulls the filter, which then sends positions it shrinks its sigma around; five such fixes in
 a row do not pass (59.7 for 30 rows), while one noisy fix among agreeing ones does.
 
-The scale ``r_scale`` multiplies every fix's R: the scatter's robust mean over ``MARGIN``
-(the median's own spread: fixes as noisy as their R leave it at 1), clipped to [1, r_scale_max], once the window holds ``window`` steps (a fix after more than ``max_step_s``
+The scales multiply every fix's R, one per row group (position, attitude: R becomes D R D with
+D the square roots of the groups' scales, its correlations kept): the group's scatter's robust
+mean over ``MARGIN`` (the median's own spread: fixes as noisy as their R leave it at 1), clipped
+to [1, r_scale_max], once the window holds ``window`` steps (a fix after more than ``max_step_s``
 starts a new chain). It never goes below 1 (the configured noise is a floor) and a few spurious
 fixes cannot move a median. A run of ``consistent_run`` fixes whose steps each pass the scatter
 test at ``gate_probability`` (with the scaled R) is what a reset asks for: fixes that agree with
@@ -67,7 +69,8 @@ class MonitorConfig:
 class FixMonitor:
     """Windows of NIS and fix-to-fix scatter over a filter's fixes; state changes in place.
 
-    Attributes: ``r_scale`` (the factor on R now), ``nis_mean`` and ``scatter_median`` (per row,
+    Attributes: ``scales`` (the factors on R now, position and attitude rows), ``r_scale`` (the
+    larger), ``nis_mean`` and ``scatter_median`` (per row,
     over the windows; nan before the first), ``consistent_run`` (consecutive fixes whose step
     agreed since the last accepted one), ``run`` (those fixes as (t, z) pairs: capture time s,
     residual (m,); an accepted fix starts it anew with its residual after the update: the SINS
@@ -77,13 +80,17 @@ class FixMonitor:
     def __init__(self, config, dof):
         self.config = config
         self.dof = dof
-        self.r_scale = 1.0
+        self.scales = (1.0, 1.0)
+        self.growth = 1.0
+        self._rows = (slice(0, dof - 3), slice(dof - 3, dof))  # position, attitude
+        self._D = np.ones(dof)
         self._nis = collections.deque(maxlen=config.window)
-        self._scatter = collections.deque(maxlen=config.window)
+        self._scatter = collections.deque(maxlen=config.window)  # the whole vector's, per row
+        self._group_scatter = tuple(collections.deque(maxlen=config.window) for _ in self._rows)
         self._prev = None  # (t, z after its update, R unscaled) of the previous fix
         self._step_gate = eskf.chi2_gate(config.gate_probability, dof) / dof
-        # the median of chi2_m / m: the scatter's median is that when the fixes are as their R says
-        self._median = eskf.chi2_gate(0.5, dof) / dof
+        # the median of chi2_m / m: a group's scatter's median is that when the fixes are as their R says
+        self._medians = tuple(eskf.chi2_gate(0.5, r.stop - r.start) / (r.stop - r.start) for r in self._rows)
         self.consistent_run = 0
         self.run = collections.deque(maxlen=4 * config.window)
         self._recent = collections.deque(maxlen=config.sequence - 1)  # the NIS of the latest fixes
@@ -93,6 +100,15 @@ class FixMonitor:
     def sequence_passes(self, nis):
         """Whether a fix of this NIS passes the sequential test with the fixes before it."""
         return sum(self._recent) + nis <= self._sequence_gate[len(self._recent)]
+
+    @property
+    def r_scale(self):
+        return max(self.scales)
+
+    def scaled(self, R):
+        """R (m, m) with the scales applied: D R D."""
+        D = self._D
+        return R * np.outer(D, D)
 
     @property
     def nis_mean(self):
@@ -105,7 +121,10 @@ class FixMonitor:
     def on_fix(self, t, z, z_post, R, nis, accepted):
         """One fix at capture time t s: its residual z (m,) before the update and z_post after it
         (z itself when it was not applied), R (m, m) unscaled, the NIS it got (nan: none), and
-        whether it was applied."""
+        whether it was applied. Returns how much the scale grew (>= 1): the filter's P came from
+        fixes weighted with the old one, so it is that much too small (a P made of fixes scales
+        with their R) and the caller grows it by this."""
+        self.growth = 1.0
         if math.isfinite(nis):
             self._nis.append(nis / self.dof)
             self._recent.append(nis)
@@ -115,22 +134,31 @@ class FixMonitor:
             self.consistent_run = 0
             self.run.clear()
             self.run.append((t, z_post))
-            return
+            return self.growth
         d = z - prev[1]
-        s = float(d @ np.linalg.solve(R + prev[2], d)) / self.dof
-        if not math.isfinite(s):
-            return
+        S = R + prev[2]
+        group = [float(d[r] @ np.linalg.solve(S[r, r], d[r])) / (r.stop - r.start) for r in self._rows]
+        s = float(d @ np.linalg.solve(self.scaled(S), d)) / self.dof
+        if not (math.isfinite(s) and all(map(math.isfinite, group))):
+            return self.growth
         self._scatter.append(s)
+        for window, value in zip(self._group_scatter, group, strict=True):
+            window.append(value)
         if len(self._scatter) == self.config.window:
-            estimate = float(np.median(self._scatter)) / (self._median * MARGIN)
-            self.r_scale = min(max(estimate, 1.0), self.config.r_scale_max)
-        if accepted or s > self._step_gate * self.r_scale:
+            before = self.r_scale
+            self.scales = tuple(min(max(float(np.median(w)) / (m * MARGIN), 1.0), self.config.r_scale_max)
+                                for w, m in zip(self._group_scatter, self._medians, strict=True))
+            for r, scale in zip(self._rows, self.scales, strict=True):
+                self._D[r] = math.sqrt(scale)
+            self.growth = max(self.growth, self.r_scale / before)
+        if accepted or s > self._step_gate:
             self.consistent_run = 0
             self.run.clear()
             self.run.append((t, z_post))
-            return
+            return self.growth
         self.consistent_run += 1
         self.run.append((t, z))
+        return self.growth
 
     def forget_run(self):
         """After a reset: the run that led to it is spent."""

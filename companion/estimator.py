@@ -183,12 +183,16 @@ class Estimator:
         z = vision.residual(nav, fix, form)
         R = vision.R_matrix(fix, form, frames.rpy_from_q(nav.q_nb))
         self._last_R = R
-        dx, P, result = eskf.correct(self.P, z, self._H, R * self.monitor.r_scale, self._gate, fix.t)
+        dx, P, result = eskf.correct(self.P, z, self._H, self.monitor.scaled(R), self._gate, fix.t)
         if result.accepted and not self.monitor.sequence_passes(result.nis):
             result = eskf.CorrectionResult(fix.t, False, result.nis, result.dof, Reason.GATED)
         if result.reason is not Reason.NUMERICAL_FAULT:
             z_post = z - self._H @ dx if result.accepted else z
-            self.monitor.on_fix(fix.t, z, z_post, R, result.nis, result.accepted)
+            growth = self.monitor.on_fix(fix.t, z, z_post, R, result.nis, result.accepted)
+            if growth > 1.0:  # the fixes are noisier than P was built with: P is too small by as much
+                P = P * growth if result.accepted else self.P * growth
+                if not result.accepted:
+                    self._set_P(P)
         if result.accepted:
             if not (_all(np.isfinite(P), axis=None) and _all(P.diagonal() > 0.0)):
                 self._numerical_fault(fix.t)
@@ -228,7 +232,7 @@ class Estimator:
         d = np.concatenate((dr, dv, value[p:]))
         self.sins.correct_inplace(dr, dv, value[p:], (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         P = self.config.P0()
-        Rs = R * self.monitor.r_scale
+        Rs = self.monitor.scaled(R)
         rows = [*range(p), 6, 7, 8]
         P[np.ix_(rows, rows)] = Rs
         run = self.monitor.run

@@ -13,6 +13,7 @@ last one's, and no older than 0.1 s when it goes out), and the counters and STAT
 happened.
 """
 
+import copy
 import dataclasses
 import functools
 import math
@@ -325,6 +326,7 @@ def test_a_landmark_a_few_pixels_off_is_gated_or_harmless():
     flown = fly(Session(settings()), with_detections(events(), off))
     assert_safe(flown)
     assert fixes(flown, "gated", 10.0, 13.0)
+    assert not flown.session.counters.get("camera_resets")  # 3 s of it: shorter than reset_after_s
 
 
 def test_a_single_spurious_frame_is_refused_without_stopping_the_output():
@@ -333,6 +335,52 @@ def test_a_single_spurious_frame_is_refused_without_stopping_the_output():
     assert_safe(flown)
     assert not fixes(flown, "accepted", 9.99, 10.05)
     assert not flown.said("companion: vision output stopped")
+    assert not flown.session.counters.get("camera_resets")  # one spurious fix is no reason to reset
+
+
+def test_fixes_noisier_than_configured_are_scaled_not_gated():
+    # Given detections of 0.3 px noise sent to a service told 0.08 px (a sigma tuned to someone
+    # else's camera: R 14x too small in variance): the monitor scales R by the fixes' own
+    # scatter, the fixes stay accepted and the output honest
+    flown = fly(Session(settings(detection_sigma_px=0.08)), events(20.0))
+    assert_safe(flown)
+    f = flown.session.status()["filter"]
+    # the scale estimates 14 / MARGIN (1.3) ~ 11; the window's median spreads ~15 %
+    assert 7.0 < f["r_scale"] <= 16.0, f
+    assert len(fixes(flown, "accepted", 8.0, 20.0)) > 0.9 * 120
+    assert not flown.said("companion: vision output stopped")
+
+
+def glitched_imu(t0, t1, df_b):
+    """HIGHRES_IMU with df_b (3,) m/s^2 added to its specific force in [t0, t1): an IMU glitch
+    (clipping, a bad sample run) that leaves the SINS metres and metres a second off while its
+    covariance says centimetres: a filter that lost the world."""
+    def fn(t, msg):
+        if not t0 <= t < t1:
+            return msg
+        m = copy.copy(msg)
+        m.xacc, m.yacc, m.zacc = msg.xacc + df_b[0], msg.yacc + df_b[1], msg.zacc + df_b[2]
+        return m
+    return fn
+
+
+def test_a_diverged_filter_is_reset_to_the_agreeing_fixes_and_says_so():
+    # Given an IMU glitch at 10 s (0.5 s of 36 m/s^2 more): the SINS runs off, every fix is gated; after
+    # reset_after_s (5 s) of agreeing refused fixes the filter is reset to them, the reset counter
+    # goes up, STATUSTEXT says it, and the output resumes after min_fixes with right positions
+    # (the positions sent before the rejected streak stops the output are the glitch's: what an
+    # IMU glitch does to any INS before the fixes can say so)
+    s = Session(settings())
+    flown = fly(s, with_imu(events(25.0), glitched_imu(10.0, 10.5, (30.0, 20.0, 0.0))))
+    assert s.counters.get("camera_resets") == 1, s.counters
+    (said,) = flown.said("companion: filter reset to the camera")
+    assert 15.0 < said < 16.5
+    assert s.reset_counter == 1
+    after = [m for t, m in flown.vpe if t > said]
+    assert after and all(m.reset_counter == 1 for m in after)
+    late = [w for w in flown.wrong() if w[0] > said]
+    assert not late, late[:3]
+    assert flown.sent_between(said + 1.0, 25.0) > 0.9 * 30 * (24.0 - said)
 
 
 def occluded(t0, t1, which=(1,)):
