@@ -75,7 +75,9 @@ def _now_ns():
 
 
 class _MavlinkLink(asyncio.DatagramProtocol):
-    """UDP: udpin replies to whoever last sent; udpout sends to the configured peer."""
+    """UDP: udpin replies to the address the autopilot's datagrams last came from (before the
+    autopilot is known, to whoever sent last): a datagram of another system must not take our
+    output away from it; udpout sends to the configured peer."""
 
     def __init__(self, daemon, peer):
         self.daemon = daemon
@@ -86,8 +88,13 @@ class _MavlinkLink(asyncio.DatagramProtocol):
         self.transport = transport
 
     def datagram_received(self, data, addr):
-        self.peer = addr if self.daemon.endpoint.kind == "udpin" else self.peer
+        session = self.daemon.session
+        session.autopilot_heard = False
         self.daemon.receive(data)
+        if self.daemon.endpoint.kind == "udpin" and (session.autopilot_heard or session.ap.system_id is None):
+            if self.peer is not None and addr != self.peer and session.ap.system_id is not None:
+                self.daemon.count("link_peer_changes")  # the autopilot's address moved (a router restart)
+            self.peer = addr
 
     def error_received(self, exc):
         self.daemon.count("link_errors")

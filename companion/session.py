@@ -267,6 +267,9 @@ class Session:
         self._autopilot_ids = None  # (system, component) of the first autopilot HEARTBEAT, for good
         self._other_senders = set()  # senders not the autopilot already logged (bounded)
         self._other_autopilots = set()  # second autopilots already said (bounded)
+        # set when a message of the autopilot arrives; whoever reads it clears it (the daemon's
+        # udpin link answers the address the autopilot's datagrams come from, nobody else's)
+        self.autopilot_heard = False
         self._camera_height = settings.filter.fix_form is FixForm.XYZ_ATT  # the fixes measure height
         self._C_we = earth.C_en(*settings.touchdown_lla[:2]).T  # ECEF -> touchdown NED axes
         self._codec_problems = None  # the codec's problem counters last copied into counters
@@ -323,6 +326,7 @@ class Session:
         # the fast path only for the autopilot's frames: the rest goes through on_message's rule
         imu = None if self._autopilot_ids is None else self.codec.highres_imu(data)
         if imu is not None:  # the 200 Hz stream: the same steps as on_message, without its object
+            self.autopilot_heard = True
             self._received("HIGHRES_IMU", "rx_highres_imu")
             out = self._highres(*imu, now_ns)
             if self._codec_problems is not None:
@@ -360,7 +364,10 @@ class Session:
             route = self._routes[kind] = (f"rx_{kind.lower()}", getattr(self, f"_on_{kind.lower()}", None))
         counter, handler = route
         self._received(kind, counter)
-        return handler(msg, now_ns) if handler is not None else []
+        out = handler(msg, now_ns) if handler is not None else []
+        if (msg.get_srcSystem(), msg.get_srcComponent()) == self._autopilot_ids:
+            self.autopilot_heard = True
+        return out
 
     def _not_autopilot(self, msg):
         """A message the sender rule refuses: counted (one counter each way), its sender said once."""

@@ -274,3 +274,64 @@ def test_a_tcp_link_reset_or_closed_by_the_peer_is_reconnected(tmp_path):
     assert log_text.count("reconnecting every 1 s") == 2 and log_text.count("reconnected") >= 2
     counters = logged_counters(log_text)
     assert counters["link_errors"] == 2 and counters["link_reconnects"] == 2
+
+
+def test_a_foreign_system_on_the_udp_link_neither_moves_nor_takes_the_output(tmp_path):
+    # Given `companion run` on udpin, the scripted autopilot, and from another address a system 42
+    # sending 50 times a second an origin 100 km off, ON_GROUND, a second autopilot's HEARTBEAT
+    # and a GCS's (issue 14 items 1, 2; and udpin answered whoever sent last, so each foreign
+    # datagram took our output away from the autopilot); Then the autopilot gets the output at
+    # 30 Hz, none of it wrong, the foreign sender gets no navigation output, it is counted
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav_port, det_port = free_port(), free_port()
+    cfg = loopback_config(tmp_path, f"udpin:127.0.0.1:{mav_port}", det_port,
+                          "output: {rate_hz: 30, frame: ekf_origin}\n" + SERVICE)
+    settings = config.load_service(cfg).settings
+    proc = start_daemon(cfg, tmp_path / "daemon.log")
+    link = LoopbackAutopilot(mav_port, det_port)
+    foreign = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    foreign.bind(("127.0.0.1", 0))
+    foreign.setblocking(False)
+    other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+    bad = [other.heartbeat_encode(1, 3, 0x81, 10, 4), other.gps_global_origin_encode(560000000, 380000000, 0),
+           other.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_ON_GROUND)]
+    sent = []
+
+    def send_foreign():
+        for m in bad:
+            foreign.sendto(m.pack(other), link.mav)
+        sent.append(len(bad))
+
+    try:
+        wait_bound(mav_port)
+        events = approach_events(np.random.default_rng(5), settings.camera, settings.mount,
+                                 settings.landmark_map, duration_s=9.0)
+        link.fly(events, hooks=[(1.0 + 0.02 * k, send_foreign) for k in range(400)])
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    got_foreign = []
+    while True:
+        try:
+            got_foreign.append(foreign.recv(65536))
+        except BlockingIOError:
+            break
+    foreign.close()
+    link.close()
+    reader = mavlink.MAVLink(None)
+    reader.robust_parsing = True
+    foreign_kinds = {m.get_type() for d in got_foreign for m in reader.parse_buffer(d) or []}
+    assert not foreign_kinds & {"VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"}, foreign_kinds
+    vpe = vpe_of(link.received, link.start_ns)
+    arrivals = np.array([a for a, _, _ in vpe])
+    late = arrivals[arrivals > 5.5]
+    assert late.size > 0.9 * 30 * (9.0 - 5.5), late.size  # every output instant reached the autopilot
+    assert not [(a, t) for a, t, m in vpe if is_wrong(m, truth_ned(t)[0])]
+    counters = logged_counters((tmp_path / "daemon.log").read_text())
+    assert counters["second_autopilot_heartbeat"] >= 0.9 * len(sent)
+    assert counters["ignored_not_autopilot"] >= 0.9 * 2 * len(sent)
