@@ -8,7 +8,10 @@ position, so it runs from ``--origin``). Three figures:
 - the console script end to end (``companion ins --log ...`` as a user runs it: interpreter start,
   imports, reading, the SINS, NAV.csv, the drift table);
 - in-process, reading the log (:func:`companion.logs.readers.read_log`);
-- in-process, the free-inertial run writing NAV.csv (:func:`companion.ins.run_log_file`).
+- in-process, the free-inertial run writing NAV.csv (:func:`companion.ins.run_log_file`);
+- in-process, ``companion analyze`` of the same log: its IMU characterisation (still segments,
+  Allan deviation, the biases against the autopilot's attitude, vibration) alone, and the whole
+  report with its figures (:func:`companion.logs.analyze.analyze`).
 
     python benchmarks/bench_logs.py [--log LOG] [--origin LAT,LON,H] [--runs 5]
 """
@@ -23,7 +26,7 @@ import time
 from pathlib import Path
 
 from companion import ins
-from companion.logs import readers
+from companion.logs import analyze, readers
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real-logs"
 DEFAULT_LOG = SHARED / "px4_real_auav-x21_bench_pyulog-sample.ulg"
@@ -70,6 +73,17 @@ def main():
     total = med(reads) + med(runs)
     print(f"in-process: read {med(reads):.3f} s + SINS and NAV.csv {med(runs):.3f} s "
           f"({med(runs) / samples * 1e6:.1f} us per sample) = {simulated / total:.0f}x real time")
+    stats, reports = [], []
+    with tempfile.TemporaryDirectory() as out:
+        for _ in range(args.runs):
+            start = time.perf_counter()
+            analyze.imu_statistics(log)
+            stats.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            report = analyze.analyze(args.log, out, origin=origin)
+            reports.append(time.perf_counter() - start)
+    print(f"analyze: IMU characterisation {med(stats):.2f} s; the whole report {med(reports):.2f} s "
+          f"({len(report.figures)} figures; verdict {report.verdict})")
 
 
 if __name__ == "__main__":

@@ -239,15 +239,10 @@ def implied_biases(imu, solution, g=G0, window_s=BIAS_WINDOW_S):
         if i0 == 0:
             steps, q = steps[1:], q
         # the gyro's attitude change, step by step, in body axes
-        chain = np.array([1.0, 0.0, 0.0, 0.0])
-        for phi in steps:
-            ang = math.sqrt(phi @ phi)
-            s = 0.5 if ang < 1e-8 else math.sin(0.5 * ang) / ang
-            dq = np.array([math.cos(0.5 * ang), s * phi[0], s * phi[1], s * phi[2]])
-            chain = _q_mul(chain[None], dq[None])[0]
+        chain = _chain(steps.tolist())
         span = float(np.sum(dt[i0:i1])) if i0 > 0 else float(np.sum(dt[i0 + 1:i1]))
         rel = _q_mul(_q_conj(q[:1]), q[-1:])  # the autopilot's attitude change
-        gyro_rows.append(_rotvec(_q_mul(_q_conj(rel), chain[None]))[0] / span)
+        gyro_rows.append(_rotvec(_q_mul(_q_conj(rel), chain))[0] / span)
         if vel is not None and vel.t[0] <= a and vel.t[-1] >= b:
             C = _C_from_q_stack(q[1:])
             fn = np.einsum("nij,nj->ni", C, f[i0:i1] if i0 > 0 else f[i0 + 1:i1])
@@ -260,6 +255,19 @@ def implied_biases(imu, solution, g=G0, window_s=BIAS_WINDOW_S):
     return {"gyro_b": np.median(np.array(gyro_rows), axis=0),
             "accel_n": np.median(np.array(accel_rows), axis=0) if accel_rows else None,
             "windows": len(gyro_rows)}
+
+
+def _chain(steps):
+    """The product of the rotations of the rotation vectors steps [[x, y, z]] (rad), in order:
+    (1, 4) scalar first. Float code: a numpy call per sample costs ~20 us."""
+    w, x, y, z = 1.0, 0.0, 0.0, 0.0
+    for px, py, pz in steps:
+        ang = math.sqrt(px * px + py * py + pz * pz)
+        k = 0.5 if ang < 1e-8 else math.sin(0.5 * ang) / ang
+        c, bx, by, bz = math.cos(0.5 * ang), k * px, k * py, k * pz
+        w, x, y, z = (w * c - x * bx - y * by - z * bz, w * bx + x * c + y * bz - z * by,
+                      w * by - x * bz + y * c + z * bx, w * bz + x * by - y * bx + z * c)
+    return np.array([[w, x, y, z]])
 
 
 def _C_from_q_stack(q):

@@ -68,12 +68,12 @@ def nav_figure(name, t, r_td, nav):
     tt, r = broken(t, r_td)
     _, v = broken(t, nav[:, 5:8])
     _, a = broken(t, np.degrees(nav[:, 8:11]))
-    for i, axis in enumerate("NED"):
-        ax_r.plot(tt, r[:, i], label=f"r_{axis}")
-        ax_v.plot(tt, v[:, i], label=f"v_{axis}")
+    for i, axis in enumerate(("north", "east", "down")):
+        ax_r.plot(tt, r[:, i], label=axis)
+        ax_v.plot(tt, v[:, i], label=axis)
     for i, axis in enumerate(("roll", "pitch", "yaw")):
         ax_a.plot(tt, a[:, i], label=axis)
-    for ax, unit in ((ax_r, "position about the touchdown point (NED), m"), (ax_v, "v_eb_n, m/s"),
+    for ax, unit in ((ax_r, "position about the touchdown point (NED), m"), (ax_v, "velocity over the ground (NED), m/s"),
                      (ax_a, "attitude (ZYX), deg")):
         ax.set_ylabel(unit, fontsize=8)
         ax.legend(loc="upper left", fontsize=7)
