@@ -398,7 +398,7 @@ def textured_timing(n_frames, repeats=5):
     ranges = np.linspace(1100.0, 150.0, n_frames)
     print(f"textured frames, {n_frames} per size from 1100 to 150 m, each timed {repeats}x; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (ms)")
-    print(f"{'':34s} {'median':>8s} {'p90':>8s}   outcomes")
+    print(f"{'':38s} {'median':>8s} {'p90':>8s} {'CPU med':>8s}   outcomes")
     for size, cam in cams.items():
         ren = textured.renderer_for(cam)
         scenes = []
@@ -415,25 +415,26 @@ def textured_timing(n_frames, repeats=5):
                                        ("acquisition, detection + pose", False, True),
                                        ("tracking, detection only", True, False),
                                        ("tracking, detection + pose", True, True)):
-            times, outcomes, wrong = [], collections.Counter(), 0
+            times, cpu, outcomes, wrong = [], [], collections.Counter(), 0
             gc.disable()
             for img, prior, true_uv in scenes:
                 p = prior if with_prior else None
                 for _ in range(repeats):
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     if full:
                         fix = pose.process_frame(0.0, img, cam, mount, lm, p)
                         res = fix.detection
                     else:
                         res = detect(img, cam, lm, pose.predict(p, cam, mount, lm) if p else None)
                     times.append(time.perf_counter() - t0)
+                    cpu.append(time.thread_time() - c0)
                 outcomes[str(fix.reason if full else res.reason)] += 1
                 wrong += sum(float(np.linalg.norm(res.detections[n].uv_px - true_uv[k])) > 4.0
                              for k, n in enumerate(lm.names) if n in res.detections)
             gc.enable()
             ms = np.array(times) * 1e3
-            print(f"{size + ' ' + name:34s} {np.median(ms):8.1f} {np.percentile(ms, 90):8.1f}   "
-                  f"{dict(outcomes)} wrong picks {wrong}")
+            print(f"{size + ' ' + name:38s} {np.median(ms):8.1f} {np.percentile(ms, 90):8.1f} "
+                  f"{np.median(cpu) * 1e3:8.1f}   {dict(outcomes)} wrong picks {wrong}")
     print("targets: acquisition well under 100 ms, tracking under 20 ms")
 
 

@@ -19,7 +19,6 @@ It prints the cases tried, per outcome, and exits 1 on any failure (with its see
 """
 
 import argparse
-import math
 import sys
 import time
 import traceback

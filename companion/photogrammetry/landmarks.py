@@ -10,21 +10,40 @@ Pipeline (:func:`detect`)
    (else ``bad_image``).
 2. **Colour classes**: one HSV conversion; per landmark ``cv2.inRange`` on its hue/saturation/
    value box (hue boxes with lo > hi wrap through 0, as red needs). Hue and saturation do not
-   change with exposure, so a 3x exposure change keeps the classes. The classes are packed as
-   bits into one label image (no morphology: it would erase a 1.5-px-tall disc).
-3. **One connected-components pass** over the packed image (``connectedComponentsWithStats``).
-4. **Sub-pixel centroid** of each candidate in a window around its box: weights are the pixel
-   chroma (max - min of B, G, R) above the local background for pixels of the right hue, so the
-   partly covered edge pixels count by how much of them the disc covers (area averaging). The
-   weighted second moments give the blob's axes; the centroid's sigma comes from the background
-   noise propagated through the centroid formula.
-5. **Identification**: one candidate per colour. With a :class:`Prediction` (from the prior
-   pose) candidates must lie in the search window and match the expected apparent area; the
-   nearest wins unless a second one is as good (``landmark_ambiguous``). Without one, the three
-   discs must look alike for their size: the combination with the most consistent apparent
-   size per metre of diameter wins, unless the runner-up is within a factor 1.5.
+   change with exposure, so a 3x exposure change keeps the classes (no morphology: it would
+   erase a 1.5-px-tall disc). A box that holds more than ``flood_frac`` of the searched pixels
+   (grass in the green box, soil in the red one) keeps only its pixels whose chroma stands out
+   of the box's own (:func:`_flood_limited`): paint is the most colourful thing of its hue.
+3. **Connected components per colour** (``connectedComponentsWithStats`` of the dilated class:
+   a far disc's sliver breaks into pieces); components too large for a disc are refused
+   (``too_large``) and at most ``max_measured`` per colour are measured, the most colourful
+   first.
+4. **Sub-pixel centroid** of each candidate in a window around its box (:func:`_measure`):
+   weights are each pixel's covered fraction, its colour above a plane fitted to the window's
+   ring projected on (paint - ground), so the partly covered edge pixels count by how much of
+   them the disc covers (area averaging). The weighted second moments give the blob's axes; the
+   centroid's sigma comes from the ring's noise propagated through the centroid formula. A
+   blob is refused, by a named rule counted in ``DetectionResult.refused``, when it cannot be
+   measured or is not paint on ground: ``degenerate`` (under 3 x 3 px of window, under three
+   ring pixels for the plane - the under-determined fit - or weights without mass),
+   ``surround`` (its ring is mostly its own colour), ``contrast`` (no colour step),
+   ``textured_surround`` (the ring scatters by more than ``max_ring_noise`` of the step: texture
+   against texture), ``shape`` (it fills its moment ellipse by less than ``fill_range[0]`` or
+   more than ``fill_range[1]``).
+5. **Identification**: one candidate per colour.
+   *Without a prediction*, by the layout (:func:`_choose_layout`): every triple whose pairs are
+   possible for the surveyed distances (:func:`_pair_ok`) is solved by P3P, and a triple is
+   the landmarks only if one of its poses (landmarks in front, camera above their plane) makes
+   each blob's area, major axis and direction those of the disc it would be
+   (:func:`layout_score`). The best triple wins unless another that differs in a landmark
+   scores within ``layout_ambiguity`` (that landmark is ``landmark_ambiguous``). With a colour
+   missing there is no P3P: the other two must agree in size per metre of diameter.
+   *With a* :class:`Prediction` (from the prior pose), candidates must lie in the search
+   window and match the expected area; the nearest wins unless a second one is as near, and
+   the three picks must pass :func:`layout_score` too; otherwise the layout chooses among the
+   windows' candidates, or the frame is refused (never a confident wrong pick).
 
-With a prediction whose windows are small, only the windows are searched (tracking, ~1 ms).
+With a prediction whose windows are small, only the windows are searched (tracking, ~1-3 ms).
 
 The centroid of a perspective image of a disc is not the image of the disc's centre; the bias
 is computed from the disc's image conic (:func:`disc_ellipse`) and removed in
@@ -34,8 +53,9 @@ Rejection reasons (:class:`~companion.reasons.Reason`, the wire strings in paren
 landmark, and for the frame the first in this order: ``bad_image``, ``out_of_frame``
 (predicted outside the frame, or the chosen blob touches the border), ``too_small`` (a blob,
 or the prediction, below ``min_area_px`` or thinner than ``min_minor_px``),
-``landmark_ambiguous`` (two or more equally good blobs), ``landmark_missing`` (nothing of
-that colour).
+``landmark_ambiguous`` (two or more equally good blobs, or none that makes the surveyed
+triangle), ``landmark_missing`` (nothing of that colour that passes the blob rules).
+Nothing raises on image content: a blob that cannot be measured is refused by a rule.
 """
 
 import dataclasses
@@ -577,9 +597,9 @@ def _components(bgr, classes, colors, origin, full_shape, config, sat=None):
     ground they are not (grass of the green box, soil of the red one): then the components are
     screened before they are measured, from their statistics alone - a box wider than
     ``max_blob_frac`` of the frame's or holding more than ``max_blob_frac`` ** 2 of its pixels
-    is ``too_large`` - and at most ``max_measured`` per colour are measured, the ones whose
-    class pixels fill their bounding box best first (a disc's image fills it; a ragged patch of
-    texture does not), then the largest."""
+    is ``too_large`` - and at most ``max_measured`` per colour are measured: all of them when
+    there are no more, else the most colourful first (sat: the :class:`_Chroma` of the
+    array; without it, the largest first)."""
     out = [[] for _ in colors]
     tiny = [0] * len(colors)
     refused = [{} for _ in colors]
@@ -590,7 +610,6 @@ def _components(bgr, classes, colors, origin, full_shape, config, sat=None):
     x0, y0 = max(bx - m, 0), max(by - m, 0)
     x1, y1 = min(bx + bw + m, classes.shape[1]), min(by + bh + m, classes.shape[0])
     bgr, classes = bgr[y0:y1, x0:x1], classes[y0:y1, x0:x1]
-    sat = None if sat is None else sat[y0:y1, x0:x1]
     origin = (origin[0] + x0, origin[1] + y0)
     # a 1-px sliver of a far disc breaks into pieces along its length: bridge 1-px gaps by
     # labelling the dilated mask, and measure each group on its own (undilated) pixels
@@ -616,7 +635,7 @@ def _components(bgr, classes, colors, origin, full_shape, config, sat=None):
         # chroma, weighted by itself, over their classified pixels
         if sat is not None and n - 1 > config.max_measured:
             lab = labels[classes != 0]
-            sv = sat[classes != 0].astype(np.float64)
+            sv = sat.get()[y0:y1, x0:x1][classes != 0].astype(np.float64)
             key = np.bincount(lab, sv * sv, minlength=n)[1:] / np.maximum(
                 np.bincount(lab, sv, minlength=n)[1:], 1.0)
         else:
@@ -648,33 +667,44 @@ def _components(bgr, classes, colors, origin, full_shape, config, sat=None):
     return out, tiny, refused
 
 
-def _hsv_chroma(bgr):
-    """(HSV (H, W, 3), chroma (H, W)) uint8 of a BGR array; chroma = max - min of B, G, R."""
-    b, g, r = cv2.split(bgr)
-    return (cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV),
-            cv2.subtract(cv2.max(cv2.max(b, g), r), cv2.min(cv2.min(b, g), r)))
+class _Chroma:
+    """The chroma (H, W) uint8 of an HSV array (H, W, 3), ``S V / 255`` (max - min of B, G, R),
+    made on first use (a plain frame never needs it: its classes are not flooded)."""
+
+    __slots__ = ("_hsv", "_value")
+
+    def __init__(self, hsv):
+        self._hsv, self._value = hsv, None
+
+    def get(self):
+        if self._value is None:
+            self._value = cv2.multiply(cv2.extractChannel(self._hsv, 1),
+                                       cv2.extractChannel(self._hsv, 2), scale=1.0 / 255.0)
+        return self._value
 
 
 def _flood_limited(hsv, sat, color, config, allow_px=0.0):
-    """One colour's classes (H, W) uint8 0/1 for a full frame; sat (H, W) uint8: the chroma
-    (max - min of B, G, R). When more than ``flood_frac`` of the frame falls in the colour's
-    box, the box holds texture (grass in the green one, soil in the red one) and a disc on it
-    would join it into one ragged region: then only the pixels whose chroma stands out of the
-    box's own pixels' (above their median by ``flood_k`` times their robust sd, 1.4826 MAD)
-    are kept. Paint is the most colourful thing of
-    its hue in a scene (chroma, not saturation: a dark pixel of grass is as saturated as paint); the disc's partly covered rim, left out here,
-    is still weighed by :func:`_measure` (its gate is the dilated component). allow_px: pixels
-    the landmark itself may cover (a tracking window's predicted blob, 3 x its area)."""
+    """One colour's classes (H, W) uint8 0/1 of an HSV array; sat: its :class:`_Chroma`.
+
+    When more than ``flood_frac`` of the pixels (beyond allow_px: what the landmark itself may
+    cover, 3 x a tracking window's predicted area) fall in the colour's box, the box holds
+    texture (grass in the green one, soil in the red one), and a disc on it would join it into
+    one ragged region: then only the pixels whose chroma stands out of the box's own (above
+    their median by ``flood_k`` robust sd, 1.4826 MAD) are kept. Paint is the most colourful
+    thing of its hue in a scene (chroma, not saturation: a dark pixel of grass is as saturated
+    as paint); the disc's partly covered rim, left out here, is still weighed by
+    :func:`_measure` (its gate is the dilated component)."""
     mask = _in_range(hsv, color)
     n = cv2.countNonZero(mask)
     if n > config.flood_frac * mask.size + allow_px:
-        hist = cv2.calcHist([sat], [0], mask, [256], [0, 256]).ravel()
+        chroma = sat.get()
+        hist = cv2.calcHist([chroma], [0], mask, [256], [0, 256]).ravel()
         med = int(np.searchsorted(np.cumsum(hist), 0.5 * n))
         dev = np.abs(np.arange(256) - med)
         order = np.argsort(dev, kind="stable")
         mad = float(dev[order][np.searchsorted(np.cumsum(hist[order]), 0.5 * n)])
         s_min = int(math.ceil(med + config.flood_k * 1.4826 * max(mad, 1.0)))
-        mask = cv2.bitwise_and(mask, cv2.inRange(sat, s_min, 255))
+        mask = cv2.bitwise_and(mask, cv2.inRange(chroma, s_min, 255))
     return cv2.bitwise_and(mask, 1)
 
 
@@ -736,8 +766,7 @@ def layout_score(cands3, camera, landmark_map, config=None):
     nearly always does - but not one that gives the blobs their sizes and shapes.
     """
     config = DetectorConfig() if config is None else config
-    uv = np.array([c.uv for c in cands3], dtype=float)
-    xy = camera.normalised_from_px(uv)
+    xy = camera.normalised_from_px(np.array([c.uv for c in cands3], dtype=float))
     try:
         n, rvecs, tvecs = cv2.solveP3P(
             np.ascontiguousarray(landmark_map.positions_w, dtype=np.float64).reshape(3, 1, 3),
@@ -754,15 +783,16 @@ def layout_score(cands3, camera, landmark_map, config=None):
     s_area, s_major = math.log(config.layout_area_tol) / 3.0, math.log(config.layout_major_tol) / 3.0
     best = None
     for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
-        R = cv2.Rodrigues(rvec)[0]  # C_cw
-        r_c = -(R.T @ tvec.reshape(3))
-        if not np.isfinite(r_c).all():
+        (a, b, c_), (d, e, f_), (g, h, i) = cv2.Rodrigues(rvec)[0].tolist()  # C_cw
+        t0, t1, t2 = tvec.ravel().tolist()
+        # the camera at r_c = -C_wc t (OpenCV's pose takes map points into the camera)
+        rn, re, rd = -(a * t0 + d * t1 + g * t2), -(b * t0 + e * t1 + h * t2), -(c_ * t0 + f_ * t1 + i * t2)
+        if not math.isfinite(rn + re + rd):
             continue
-        rn, re, rd = r_c.tolist()
         if not un * (rn - an) + ue * (re - ae) + ud * (rd - ad) > config.layout_min_height_m:
             continue
-        C_wc = R.T
-        ell = disc_ellipse_tuples(r_c.tolist(), C_wc.tolist(), P, D)
+        C_wc = ((a, d, g), (b, e, h), (c_, f_, i))
+        ell = disc_ellipse_tuples((rn, re, rd), C_wc, P, D)
         if any(e is None for e in ell):
             continue  # a landmark behind the camera or not imaged as an ellipse
         score = 0.0
@@ -792,8 +822,8 @@ def layout_score(cands3, camera, landmark_map, config=None):
                     break
                 score += e_t * e_t
         if score < math.inf and (best is None or score < best[0]):
-            best = (score, r_c, C_wc)
-    return best
+            best = (score, (rn, re, rd), C_wc)
+    return None if best is None else (best[0], np.array(best[1]), np.array(best[2]))
 
 
 def _pair_ok(ca, cb, L_ab, D_a, D_b, config):
@@ -952,7 +982,8 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
             if x1 - x0 < 3 or y1 - y0 < 3:
                 continue
             crop = image[y0:y1, x0:x1]
-            hsv, chroma = _hsv_chroma(crop)
+            hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
+            chroma = _Chroma(hsv)
             allow = 3.0 * float(prediction.area_px[k]) if math.isfinite(prediction.area_px[k]) else 0.0
             c, t, r = _components(crop, _flood_limited(hsv, chroma, colors[k], config, allow),
                                   [colors[k]], (x0, y0), full_shape, config, chroma)
@@ -960,7 +991,8 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
     else:
         # one labelling per colour (on its own classes' box): on a textured ground one colour's
         # texture would otherwise crowd the others' blobs out of the measured ones
-        hsv, sat = _hsv_chroma(image)
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        sat = _Chroma(hsv)
         for k in range(3):
             c, t, r = _components(image, _flood_limited(hsv, sat, colors[k], config), [colors[k]],
                                   (0, 0), full_shape, config, sat)

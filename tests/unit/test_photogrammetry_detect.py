@@ -256,7 +256,7 @@ def test_textured_acquisition_finds_the_true_triple(textured_frames):
     """Without a prior: the true discs, never a look-alike (a refusal is allowed, a wrong pick
     is not); at least 4 of the 5 frames give a fix."""
     fixed = 0
-    for img, r_b, C_wb, true_uv in textured_frames:
+    for img, r_b, _, true_uv in textured_frames:
         fix = pose.process_frame(0.0, img, CAM, MOUNT, MAP)
         assert _right(fix.detection, true_uv), (fix.detection.per_landmark, true_uv)
         if fix.reason is Reason.ACCEPTED:
@@ -285,3 +285,48 @@ def test_a_lookalike_in_place_of_a_landmark_is_not_taken(renderer):
     extra = [red_car((105.0, -35.0), yaw_deg=80.0), Patch((90.0, -60.0), (6.0,), PATCHES[0].bgr)]
     res = detect(frame(renderer, r_b, C_wb, PATCHES[1:] + extra), CAM, MAP)
     assert res.reason is not Reason.ACCEPTED and "R" not in res.detections, res.per_landmark
+
+
+def _blobs_at(r_c, C_wc):
+    """The three discs' blobs as the detector would measure them, from their image conics:
+    (uv (2,) px, area px, axes (2,) px, mom px^2) records."""
+    from types import SimpleNamespace
+
+    from companion.photogrammetry.landmarks import disc_ellipse_tuples
+
+    out = []
+    f2 = CAM.f_px ** 2
+    for (c, (m00, m01, m11), _) in disc_ellipse_tuples(r_c.tolist(), C_wc.tolist(),
+                                                       MAP.positions_w.tolist(), MAP.diameters_m.tolist()):
+        mom = (m00 * f2, m01 * f2, m11 * f2)
+        ev = np.linalg.eigvalsh([[mom[0], mom[1]], [mom[1], mom[2]]])[::-1]
+        out.append(SimpleNamespace(uv=CAM.px_from_normalised(np.array([c]))[0],
+                                   area=4.0 * math.pi * math.sqrt(mom[0] * mom[2] - mom[1] ** 2),
+                                   axes=4.0 * np.sqrt(ev), mom=mom))
+    return out
+
+
+@pytest.mark.parametrize("x_m", [1000.0, 300.0, 80.0])
+def test_layout_score_knows_the_triangle(x_m):
+    """The true blobs score near 0 at the true pose; a blob a quarter of its disc's area (a car),
+    twice its major axis, or 1.5 major axes from where the others put it (a look-alike elsewhere) makes
+    no pose explain the three."""
+    import copy
+
+    from companion.photogrammetry.landmarks import layout_score
+
+    r_b, C_wb = body(x_m)
+    r_c, C_wc = camera_pose_from_body(r_b, C_wb, MOUNT)
+    blobs = _blobs_at(r_c, C_wc)
+    score, r_found, _ = layout_score(blobs, CAM, MAP)
+    # (the blobs are the area centroids, not the centres: the pose is off by their bias)
+    assert score < 0.1 and np.linalg.norm(r_found - r_c) < 0.01 * x_m
+    for change in ("area", "major", "place"):
+        bad = copy.deepcopy(blobs)
+        if change == "area":
+            bad[0].area /= 4.0
+        elif change == "major":
+            bad[0].axes = bad[0].axes * (2.0, 1.0)
+        else:
+            bad[0].uv = bad[0].uv + np.array([1.5, 0.2]) * bad[0].axes[0]
+        assert layout_score(bad, CAM, MAP) is None, change
