@@ -354,6 +354,7 @@ def print_table(r, stream):
              f"speed {r['speed']:g}x, camera {r['camera_mode']}"
              + (f", through {r['router']}" if r.get("router") else ""),
              f"  segment                    {segment}; faults: {', '.join(r.get('faults') or []) or 'none'}",
+             *_world_lines(r.get("world")),
              "",
              f"  vision messages received   VPE {r.get('vpe_count', 0)}, VSE {r.get('vse_count', 0)}",
              f"  VPE rate (simulated clock) {_fmt(r.get('vpe_rate_hz'), '.1f')} Hz",
@@ -380,6 +381,16 @@ def print_table(r, stream):
         lines.append(f"  WARNING: the machine did not keep up at speed {r['speed']:g}x (up to {worst:.3f} "
                      "simulated s late): rates and timing above are not those of the simulated clock")
     print("\n".join(lines), file=stream)
+
+
+def _world_lines(world):
+    """The table's line about a randomised world (none for the nominal one)."""
+    if not isinstance(world, dict):
+        return []
+    return [f"  world                      random seed {world['seed']}: heading {world['heading_deg']:.0f} deg, "
+            f"focal {world['focal_error_pct']:+.2f} %, JPEG {world['effects']['jpeg_quality']}, offset "
+            f"{world['time_offset_ms']:+.1f} ms, readout {world['readout_ms']:.0f} ms, "
+            f"{world['distractors']} distractors"]
 
 
 def parse_hostport(text):
