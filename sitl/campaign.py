@@ -282,17 +282,27 @@ def run(runs, seed, *, world="random", profile=None, workers=2, json_out=None, s
         raise ValueError(f"runs: expected >= 1, got {runs}")
     wall0 = time.perf_counter()
     jobs = [(world, seed + i, profile) for i in range(runs)]
+    per_run = []
+
+    def result(done):
+        out = summarise(done)
+        out.update(world=world, seed=seed, profile=profile, workers=workers,
+                   wall_s=round(time.perf_counter() - wall0, 2), complete=len(done) == runs)
+        out["per_run"] = done
+        if json_out is not None:  # after every run: an interrupted campaign keeps what it flew
+            pathlib.Path(json_out).write_text(json.dumps(out, indent=1) + "\n")
+        return out
+
     if workers <= 1 or runs == 1:
-        per_run = [_fly_args(j) for j in jobs]
+        for j in jobs:
+            per_run.append(_fly_args(j))
+            result(per_run)
     else:
         with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, runs)) as pool:
-            per_run = list(pool.map(_fly_args, jobs))
-    out = summarise(per_run)
-    out.update(world=world, seed=seed, profile=profile, workers=workers,
-               wall_s=round(time.perf_counter() - wall0, 2))
-    out["per_run"] = per_run
-    if json_out is not None:
-        pathlib.Path(json_out).write_text(json.dumps(out, indent=1) + "\n")
+            for r in pool.map(_fly_args, jobs):  # in run order, as they finish
+                per_run.append(r)
+                result(per_run)
+    out = result(per_run)
     if stream is not None:
         print_table(out, stream)
     return out
