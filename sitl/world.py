@@ -396,6 +396,8 @@ def draw_world(seed, profile=None):
                         > 0.5 * lm.diameter_m + 0.5 * max(size) + 15.0 for lm in landmarks)
             if clear:
                 break
+        else:
+            continue  # no clear place found (never seen in practice): this one is left out
         yaw = u(0.0, 180.0)
         if kind == "car":
             distractors.append(dataclasses.replace(red_car((n, e), yaw), bgr=bgr))

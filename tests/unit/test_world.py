@@ -61,11 +61,11 @@ def test_parameters_within_the_stated_ranges(worlds):
         assert -4.0 <= w.mount_nominal_rpy_deg[1] <= -1.0
         assert sorted(lm.color for lm in w.landmarks) == ["blue", "green", "red"]
         assert all(8.0 <= lm.diameter_m <= 16.0 for lm in w.landmarks)
-        assert 3 <= len(w.distractors) <= 6
+        assert 3 <= len(w.distractors) <= 6  # (one left out only if no clear place was found)
         for p in w.distractors:  # clear of every landmark
             for lm in w.landmarks:
                 gap = math.hypot(p.centre_ne[0] - lm.position_w[0], p.centre_ne[1] - lm.position_w[1])
-                assert gap > 0.5 * lm.diameter_m + 0.5 * max(p.size_m) or gap > 15.0
+                assert gap > 0.5 * lm.diameter_m + 0.5 * max(p.size_m) + 15.0
         assert w.imu is REAL_BOARD
     # the draws do spread over their ranges
     assert {w.profile for w in worlds} == set(PROFILES)
