@@ -111,7 +111,8 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
     if vision is not None and vision.get("received"):
         figures.append(_save(autopilot_vision.figure(vision, os.path.basename(path),
                                                      "t, s from the log's start"), out_dir, "vision.png"))
-    checks = verdict.imu_checks(log, timing, run, why_not, st, settings, max_gap) + verdict.vision_checks(vision)
+    checks = (verdict.imu_checks(log, timing, run, why_not, st, settings, max_gap)
+              + verdict.vision_checks(vision))
     text = "\n".join(_markdown(log, timing, integrable, run, why_not, figures, checks, st, settings,
                                 vision))
     report = os.path.join(out_dir, "report.md")
@@ -168,8 +169,8 @@ def imu_statistics(log):
         st["vibration_source"] = "spread of the sample-to-sample change in 1 s, max"
     clip_fields = next(((k, ax) for k, ax in (("VIBE", ("Clip0", "Clip1", "Clip2")),
                                               ("VIBRATION", ("clipping_0", "clipping_1", "clipping_2")),
-                                              ("vehicle_imu_status", ("accel_clipping[0]", "accel_clipping[1]",
-                                                                      "accel_clipping[2]")))
+                                              ("vehicle_imu_status", tuple(f"accel_clipping[{k}]"
+                                                                           for k in range(3))))
                         if k in x and all(a in x[k] for a in ax)), None)
     if clip_fields is not None:
         k, ax = clip_fields
@@ -201,8 +202,8 @@ def _summary(log, timing, run, why_not, st, settings, vision, checks):
     from companion.logs.session_analysis import _plain
 
     def allan(a):
-        return None if a is None else {"noise_density": a.noise_density, "bias_instability": a.bias_instability,
-                                       "segment_s": a.segment}
+        return None if a is None else {"noise_density": a.noise_density,
+                                       "bias_instability": a.bias_instability, "segment_s": a.segment}
 
     out = {**verdict.as_json(checks), "log": log.path, "format": log.format, "info": log.info,
            "imu": {"source": log.imu.source, "samples": len(log.imu.t), "rate_hz": timing.rate_hz,
@@ -223,7 +224,8 @@ def _summary(log, timing, run, why_not, st, settings, vision, checks):
                                                   if not isinstance(v, np.ndarray) and k != "test_ratio"},
            "truncated": None if log.truncated is None else dataclasses.asdict(log.truncated)}
     if vision is not None and vision.get("test_ratio"):
-        out["vision"]["test_ratio"] = {k: v for k, v in vision["test_ratio"].items() if k not in ("t", "values")}
+        out["vision"]["test_ratio"] = {k: v for k, v in vision["test_ratio"].items()
+                                       if k not in ("t", "values")}
     return _plain(out)
 
 
@@ -282,7 +284,8 @@ def _markdown(log, timing, integrable, run, why_not, figures, checks, st, settin
     sitl = {True: "yes (simulated sensors)", False: "no", None: "cannot tell"}[info.get("sitl")]
     out += ["## The log", "",
             f"- file: `{log.path}` ({os.path.getsize(log.path)} bytes), format {log.format}",
-            f"- hardware: {info.get('hardware') or 'not logged'}; firmware: {info.get('firmware') or 'not logged'}"
+            f"- hardware: {info.get('hardware') or 'not logged'}; "
+            f"firmware: {info.get('firmware') or 'not logged'}"
             + (f"; vehicle: {info['vehicle']}" if info.get("vehicle") else "") + f"; SITL: {sitl}",
             f"- IMU: {imu.source}, {'increments' if imu.increments else 'rates'}, body axes FRD, "
             f"{len(imu.t)} samples over {imu.t[0]:.3f} to {imu.t[-1]:.3f} s "
@@ -341,7 +344,8 @@ def _markdown(log, timing, integrable, run, why_not, figures, checks, st, settin
     out += ["", "## The autopilot's messages", ""]
     if log.messages:
         out += ["| t, s | severity | text |", "|---:|---|---|"]
-        out += [f"| {t:.3f} | {sev or ''} | {text.strip().replace('|', '/')} |" for t, sev, text in log.messages[:60]]
+        out += [f"| {t:.3f} | {sev or ''} | {text.strip().replace('|', '/')} |"
+                for t, sev, text in log.messages[:60]]
         if len(log.messages) > 60:
             out.append(f"| ... | | {len(log.messages) - 60} more (summary.json has them all) |")
     else:
@@ -364,28 +368,37 @@ def _characterisation(st, settings):
                 "z down), against the filter's `imu:` settings:", "",
                 "| | x | y | z | imu: setting |", "|---|---:|---:|---:|---|",
                 "| gyro mean at rest, deg/h | " + " | ".join(f"{v / dph:.1f}" for v in r["gyro_mean"])
-                + f" | gyro_bias_dph {settings['gyro_bias_dph']:g} (1 sigma; earth rate up to 15 deg/h included) |",
-                "| gyro noise density (Allan), deg/h/rtHz | " + " | ".join(f"{v / dph:.2f}" for v in ga.noise_density)
+                + f" | gyro_bias_dph {settings['gyro_bias_dph']:g} (1 sigma; earth rate up to 15 deg/h "
+                "included) |",
+                "| gyro noise density (Allan), deg/h/rtHz | "
+                + " | ".join(f"{v / dph:.2f}" for v in ga.noise_density)
                 + f" | gyro_noise_dph_rthz {settings['gyro_noise_dph_rthz']:g} |",
-                "| gyro bias instability (Allan), deg/h | " + " | ".join(f"{v / dph:.2f}" for v in ga.bias_instability)
-                + (" | an upper bound: the segment ends before the deviation's minimum |" if ga.bound else " | |"),
+                "| gyro bias instability (Allan), deg/h | "
+                + " | ".join(f"{v / dph:.2f}" for v in ga.bias_instability)
+                + (" | an upper bound: the segment ends before the deviation's minimum |" if ga.bound
+                   else " | |"),
                 "| accel mean at rest, m/s^2 | " + " | ".join(f"{v:.4f}" for v in r["accel_mean"])
                 + f" | norm {r['accel_norm']:.4f}: {r['accel_norm_minus_g']:+.4f} from 9.80665 |",
-                "| accel noise density (Allan), m/s^2/rtHz | " + " | ".join(f"{v:.2e}" for v in aa.noise_density)
+                "| accel noise density (Allan), m/s^2/rtHz | "
+                + " | ".join(f"{v:.2e}" for v in aa.noise_density)
                 + f" | accel_noise_mps2_rthz {settings['accel_noise_mps2_rthz']:g} |",
-                "| accel bias instability (Allan), m/s^2 | " + " | ".join(f"{v:.2e}" for v in aa.bias_instability)
-                + (" (upper bounds)" if aa.bound else "") + f" | accel_bias_mps2 {settings['accel_bias_mps2']:g} (1 sigma) |", ""]
+                "| accel bias instability (Allan), m/s^2 | "
+                + " | ".join(f"{v:.2e}" for v in aa.bias_instability)
+                + (" (upper bounds)" if aa.bound else "")
+                + f" | accel_bias_mps2 {settings['accel_bias_mps2']:g} (1 sigma) |", ""]
     else:
         out += ["No stationary segment of 10 s or more (the rate's spread under 2.9 deg/s and |f|'s "
                 "under 0.05 m/s^2 in every second): no Allan deviation, no biases at rest.", ""]
     imp = st.get("implied")
     if imp is not None:
-        out += [f"Against {'the reference' if st.get('reference_is_truth') else 'the autopilot'}'s own attitude "
+        whose = "the reference" if st.get("reference_is_truth") else "the autopilot"
+        out += [f"Against {whose}'s own attitude "
                 f"(median of {imp['windows']} windows of "
                 f"{imu_stats.BIAS_WINDOW_S:g} s; its attitude error included): gyro bias "
                 + " / ".join(f"{v / dph:.1f}" for v in imp["gyro_b"]) + " deg/h (x / y / z)"
                 + ("" if imp["accel_n"] is None else "; accelerometer error in NED "
-                   + " / ".join(f"{v:.3f}" for v in imp["accel_n"]) + " m/s^2 (north / east / down)") + ".", ""]
+                   + " / ".join(f"{v:.3f}" for v in imp["accel_n"]) + " m/s^2 (north / east / down)")
+                + ".", ""]
     if st.get("vibration_max") is not None:
         out.append(f"Vibration: {st['vibration_max']:.2f} m/s^2 ({st['vibration_source']}).")
     if st.get("clipping") is not None:

@@ -102,7 +102,8 @@ def _ulog(x):
                        fused_source="estimator_status_flags cs_ev_pos")
             for name in ("cs_ev_yaw", "cs_ev_hgt", "cs_ev_vel"):
                 if name in flags:
-                    out[f"{name}_fraction"] = float(np.mean(_during(flags["t"], flags[name], t[0], t[-1])[1] != 0))
+                    on = _during(flags["t"], flags[name], t[0], t[-1])[1] != 0
+                    out[f"{name}_fraction"] = float(np.mean(on))
     st = x.get("estimator_status")
     if st is not None:
         out["resets"] = {k: int(np.sum(np.diff(st[k]) > 0)) for k in PX4_RESETS if k in st}
@@ -146,8 +147,8 @@ def markdown(v, log_name, on_session=False):
         out.append(f"- innovation test ratio ({tr['source']}): median {tr['median']:.2f}, "
                    f"{100 * tr['above_1']:.1f} % above 1 (rejected)")
     if v.get("fused_fraction") is not None:
-        extra = ", ".join(f"{k[3:-9]} {100 * v[k]:.0f} %" for k in ("cs_ev_yaw_fraction", "cs_ev_hgt_fraction",
-                                                                     "cs_ev_vel_fraction") if k in v)
+        names = ("cs_ev_yaw_fraction", "cs_ev_hgt_fraction", "cs_ev_vel_fraction")
+        extra = ", ".join(f"{k[3:-9]} {100 * v[k]:.0f} %" for k in names if k in v)
         out.append(f"- fused ({v['fused_source']}): {100 * v['fused_fraction']:.0f} % of the samples while "
                    "vision came" + (f"; also {extra}" if extra else ""))
     if v.get("innovation") is not None and len(v["innovation"]):
@@ -165,8 +166,8 @@ def figure(v, name, t_label, sent_t=None):
     from companion.logs.report import figure as _figure
 
     fig, (ax_n, ax_r, ax_f) = _figure(3, f"{name}: the autopilot's side of our vision", fast=True)
-    edges = np.arange(np.floor(min(v["t"][0], sent_t[0] if sent_t is not None and len(sent_t) else v["t"][0])),
-                      np.ceil(v["t"][-1]) + 1.0, 1.0)
+    first = min(v["t"][0], sent_t[0]) if sent_t is not None and len(sent_t) else v["t"][0]
+    edges = np.arange(np.floor(first), np.ceil(v["t"][-1]) + 1.0, 1.0)
     ax_n.stairs(np.histogram(v["t"], edges)[0], edges, label=f"received ({v['source']})")
     if sent_t is not None and len(sent_t):
         ax_n.stairs(np.histogram(sent_t, edges)[0], edges, label="sent (our tlog)", ls="--")

@@ -27,9 +27,9 @@ from companion.logs import autopilot_vision, readers, replay, verdict
 from companion.logs.report import GAP_FACTOR, Report
 from companion.logs.report import fmt as _fmt
 from companion.logs.report import save as _save
-from companion.logs.session_figures import (NIS_BAND, NIS_WINDOW, SAMPLE_S, T_LABEL, fixes_figure,  # noqa: F401
-                                            imu_session_figure, nav_figure, nis_figure, output_figure,
-                                            sigma_figure, timeline_figure)
+from companion.logs.session_figures import (NIS_BAND, NIS_WINDOW, SAMPLE_S, T_LABEL,  # noqa: F401
+                                            fixes_figure, imu_session_figure, nav_figure, nis_figure,
+                                            output_figure, sigma_figure, timeline_figure)
 from companion.logs.session_report import STAMP_OFF_S, session_markdown
 
 
@@ -473,7 +473,8 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         figures.append(_save(output_figure(name, sent, vs_ap, vs_truth, limit), out_dir, "output.png"))
     vision = _autopilot_side(ap_log, sampler.timesync, t0_ns)
     if vision is not None and vision.get("received"):
-        figures.append(_save(autopilot_vision.figure(vision, name, T_LABEL, sent["t"]), out_dir, "vision.png"))
+        figures.append(_save(autopilot_vision.figure(vision, name, T_LABEL, sent["t"]), out_dir,
+                             "vision.png"))
     stamp = np.abs(sent["stamp_error_s"])
     summary = {
         "session": str(folder), "span_s": replay.span_s(result), "calls": result.calls,
@@ -504,12 +505,12 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
     if ap_log is not None:
         summary["autopilot_log"] = {"log": ap_log.path, "format": ap_log.format, "info": ap_log.info,
                                     "vision": None if vision is None else {
-                                        k: v for k, v in vision.items() if not isinstance(v, np.ndarray | dict)}}
+                                        k: v for k, v in vision.items()
+                                        if not isinstance(v, np.ndarray | dict)}}
     title, rest = session_markdown(summary, settings, events, figures, nav_t, nav, sent).split("\n", 1)
-    text = "\n".join([title, "", *verdict.markdown(checks, "Did this flight's vision work? What the session's "
-                                                   "own records say" + (", and what the autopilot's log says it "
-                                                                        "did with it." if ap_log is not None
-                                                                        else "."))]) + rest
+    question = ("Did this flight's vision work? What the session's own records say"
+                + (", and what the autopilot's log says it did with it." if ap_log is not None else "."))
+    text = "\n".join([title, "", *verdict.markdown(checks, question)]) + rest
     if ap_log is not None:
         text += "\n".join(autopilot_vision.markdown(vision, os.path.basename(ap_log.path), on_session=True)
                           + (["![the autopilot's side](vision.png)", ""] if vision and vision.get("received")
@@ -532,7 +533,8 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
     lines.append(f"verdict: {verdict.overall(checks)} ("
                  + ", ".join(f"{c.name} {c.result}" for c in checks if c.result != verdict.PASS) + ")")
     return Report(os.path.join(out_dir, "report.md"), tuple(figures), truncated, tuple(lines),
-                  verdict.overall(checks), None if summary["vpe"]["count"] or summary["calls"] else "nothing replayed")
+                  verdict.overall(checks),
+                  None if summary["vpe"]["count"] or summary["calls"] else "nothing replayed")
 
 
 def _autopilot_side(log, timesync, t0_ns):

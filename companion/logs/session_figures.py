@@ -73,7 +73,8 @@ def nav_figure(name, t, r_td, nav):
         ax_v.plot(tt, v[:, i], label=axis)
     for i, axis in enumerate(("roll", "pitch", "yaw")):
         ax_a.plot(tt, a[:, i], label=axis)
-    for ax, unit in ((ax_r, "position about the touchdown point (NED), m"), (ax_v, "velocity over the ground (NED), m/s"),
+    for ax, unit in ((ax_r, "position about the touchdown point (NED), m"),
+                     (ax_v, "velocity over the ground (NED), m/s"),
                      (ax_a, "attitude (ZYX), deg")):
         ax.set_ylabel(unit, fontsize=8)
         ax.legend(loc="upper left", fontsize=7)

@@ -3,8 +3,8 @@
 
 A session recorded with camera frames holds ``on_frame_detection`` calls whose argument is the
 detection record (a JSON object): the analysis once took every object argument for a ``{"b64": ...}``
-blob and refused the session (issue 15). Each segment is 7 s of the copter approach at 2x; the images one is analysed again with
-the autopilot's DataFlash log of the same flight beside it.
+blob and refused the session (issue 15). Each segment is 7 s of the copter approach at 2x; the
+images one is analysed again with the autopilot's DataFlash log of the same flight beside it.
 """
 
 import json

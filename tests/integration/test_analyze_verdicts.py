@@ -30,7 +30,8 @@ def analyze(log, tmp_path, capsys):
     code = companion_main.main(["analyze", str(log), "--out", str(out), "--config", str(cfg)])
     summary = json.loads((out / "summary.json").read_text())
     text = (out / "report.md").read_text()
-    assert text.splitlines()[2] == f"## Verdict: {dict(attention='**attention**', fail='**FAIL**').get(summary['verdict'], 'pass')}"
+    mark = {"attention": "**attention**", "fail": "**FAIL**"}.get(summary["verdict"], "pass")
+    assert text.splitlines()[2] == f"## Verdict: {mark}"
     checks = {c["name"]: c for c in summary["checks"]}
     assert f"companion analyze: verdict: {summary['verdict']}" in capsys.readouterr().out
     return code, summary, checks, text, out
@@ -69,7 +70,8 @@ def test_ansfl_xsens(tmp_path, capsys):
     code, s, checks, text, _ = analyze(ANSFL_IMU, tmp_path, capsys)
     assert code == 0 and s["verdict"] == "fail"
     assert checks["IMU rate"]["result"] == "attention"
-    assert checks["gyro bias"]["result"] == "fail" and "RTK reference's attitude" in checks["gyro bias"]["value"]
+    bias = checks["gyro bias"]
+    assert bias["result"] == "fail" and "RTK reference's attitude" in bias["value"]
     assert 1500 < s["imu"]["gyro_bias_dph"][0] < 3000  # 0.4-0.8 deg/s (docs/logs.md)
     assert checks["reference"]["value"] == "RTK ground truth"
     assert "the reference position: GT latitude" in text and "the autopilot's position" not in text
