@@ -278,6 +278,21 @@ def _color(value, path, key):
     return ColorRange(out["h"], out["s"], out["v"])
 
 
+LANDMARK_RANGE_M = 1e5  # a landmark of the landing site lies within 100 km of its touchdown point
+LANDMARK_DIAMETER_MAX_M = 1000.0
+
+
+def _hue_set(h):
+    """The hues (0-179) of a hue box, wrapping through 0 when h[0] > h[1]."""
+    return set(range(h[0], h[1] + 1)) if h[0] <= h[1] else set(range(h[0], 180)) | set(range(0, h[1] + 1))
+
+
+def _colors_overlap(a, b):
+    """Whether two HSV boxes share a colour (hue, saturation and value all overlapping)."""
+    return (bool(_hue_set(a.h) & _hue_set(b.h)) and a.s[0] <= b.s[1] and b.s[0] <= a.s[1]
+            and a.v[0] <= b.v[1] and b.v[0] <= a.v[1])
+
+
 def parse_landmarks(data, path, prefix="landmarks"):
     """LandmarkMap from the mapping under ``landmarks`` (data is that mapping's value)."""
     _mapping(data, path, prefix, LANDMARK_NAMES, LANDMARK_NAMES)
@@ -286,13 +301,21 @@ def parse_landmarks(data, path, prefix="landmarks"):
         key = _join(prefix, name)
         entry = _mapping(data[name], path, key, _LANDMARK_KEYS, _LANDMARK_KEYS)
         pos = np.array(vector(entry["position_m"], path, _join(key, "position_m"), "ned"))
+        for i, x in enumerate(pos):
+            if not abs(x) <= LANDMARK_RANGE_M:
+                raise ConfigError(path, _join(key, f"position_m[{i}]"), f"must be within "
+                                  f"+-{LANDMARK_RANGE_M:g} m of the touchdown point, got {x!r}")
         diam = number(entry["diameter_m"], path, _join(key, "diameter_m"))
-        if not diam > 0.0:
-            raise ConfigError(path, _join(key, "diameter_m"), f"must be > 0, got {diam!r}")
+        if not 0.0 < diam <= LANDMARK_DIAMETER_MAX_M:
+            raise ConfigError(path, _join(key, "diameter_m"),
+                              f"must be > 0 and at most {LANDMARK_DIAMETER_MAX_M:g} m, got {diam!r}")
         lms.append(Landmark(name, pos, diam, _color(entry["color"], path, _join(key, "color"))))
     for a in range(3):
         for b in range(a + 1, 3):
             la, lb = lms[a], lms[b]
+            if _colors_overlap(la.color, lb.color):
+                raise ConfigError(path, _join(prefix, f"{lb.name}.color"),
+                                  f"overlaps {la.name}'s colour: the detector could not tell them apart")
             gap = float(np.linalg.norm(la.position_w - lb.position_w))
             if gap <= 0.5 * (la.diameter_m + lb.diameter_m):
                 raise ConfigError(path, _join(prefix, lb.name),
@@ -301,8 +324,9 @@ def parse_landmarks(data, path, prefix="landmarks"):
     p = np.array([lm.position_w for lm in lms])
     cross = np.linalg.norm(np.cross(p[1] - p[0], p[2] - p[0]))
     longest = max(np.linalg.norm(p[i] - p[j]) for i, j in ((0, 1), (1, 2), (0, 2)))
-    # sine of the smallest possible angle, roughly: below 0.05 (3 deg) P3P has no geometry
-    if cross / longest ** 2 < 0.05:
+    # sine of the smallest possible angle, roughly: below 0.05 (3 deg) P3P has no geometry (written
+    # so that a NaN - an overflow of the cross product - fails it too)
+    if not cross / longest ** 2 >= 0.05:
         raise ConfigError(path, prefix, "the three landmarks are (nearly) collinear: "
                                         "P3P needs a triangle")
     return LandmarkMap(tuple(lms))
@@ -415,13 +439,55 @@ def _precheck_calibration(path):
     if head.startswith("%YAML"):
         seen = {}
         for i, line in enumerate(text.splitlines(), 1):
-            m = re.match(r"([A-Za-z_][\w-]*)\s*:", line)
+            # a top-level key, plain or quoted (FileStorage keeps the first of two silently)
+            m = re.match(r"""(?:"([^"]*)"|'([^']*)'|([A-Za-z_][\w-]*))\s*:""", line)
             if m:
-                if m.group(1) in seen:
-                    raise ConfigError(path, m.group(1),
-                                      f"given twice (lines {seen[m.group(1)]} and {i})")
-                seen[m.group(1)] = i
+                name = next(g for g in m.groups() if g is not None)
+                if name in seen:
+                    raise ConfigError(path, name, f"given twice (lines {seen[name]} and {i})")
+                seen[name] = i
+    elif head.startswith("{"):
+        _json_duplicates(text, path)
+    else:
+        _xml_duplicates(text, path)
     return raw
+
+
+def _json_duplicates(text, path):
+    """ConfigError on a key given twice in any object of a JSON calibration (or invalid JSON)."""
+    def pairs(items):
+        seen = set()
+        for k, _ in items:
+            if k in seen:
+                raise ConfigError(path, k, "given twice")
+            seen.add(k)
+        return dict(items)
+
+    try:
+        json.loads(text, object_pairs_hook=pairs)
+    except (ValueError, RecursionError) as exc:
+        raise ConfigError(path, None, f"not valid JSON: {exc}") from None
+
+
+def _xml_duplicates(text, path):
+    """ConfigError on a top-level element given twice in an XML calibration (the children of
+    opencv_storage), and on DOCTYPE / ENTITY declarations (entity expansion is not ours to run)."""
+    if re.search(r"<!(DOCTYPE|ENTITY)", text, re.IGNORECASE):
+        raise ConfigError(path, None, "XML with a DOCTYPE or ENTITY declaration: not a calibration file")
+    body = re.sub(r"<!--.*?-->", "", text, flags=re.DOTALL)
+    depth, seen = 0, {}
+    for m in re.finditer(r"<(/?)([A-Za-z_][\w.-]*)[^>]*?(/?)>", body):
+        closing, name, empty = m.groups()
+        if closing:
+            depth -= 1
+            continue
+        if depth == 1:
+            line = body.count("\n", 0, m.start()) + 1
+            if name in seen:
+                raise ConfigError(path, name, f"given twice (lines {seen[name]} and {line})")
+            seen[name] = line
+        if not empty:
+            depth += 1
 
 
 def _read_filestorage(path, keys, isolated):

@@ -39,6 +39,7 @@ number. This module raises and returns; only ``companion.__main__`` prints and e
 import dataclasses
 import math
 import os
+import re
 import secrets
 
 import numpy as np
@@ -213,6 +214,12 @@ def check_imu_header(line, path):
                          line=1, column=len(IMU_COLUMNS) + 1)
 
 
+# a decimal number as a CSV writer writes it (and nan, inf), with optional spaces around: what
+# float() reads besides (1_000, non-ASCII digits) is refused
+_CSV_NUMBER = re.compile(r"\s*[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|nan|inf|infinity)\s*",
+                         re.IGNORECASE | re.ASCII)
+
+
 def parse_imu_row(line, lineno, path):
     """Parse one data line (without its newline) into 7 floats (t_s, gx, gy, gz, ax, ay, az).
 
@@ -222,7 +229,9 @@ def parse_imu_row(line, lineno, path):
     """
     fields = line.split(",")
     n = len(fields)
-    if n == 7:
+    # float() also reads Python's digit separators ("-9_8" is -98) and non-ASCII digits: a line
+    # with either takes the strict path below
+    if n == 7 and line.isascii() and "_" not in line:
         try:
             t, a, b, c, d, e, f = map(float, fields)
             return t, a, b, c, d, e, f
@@ -232,11 +241,11 @@ def parse_imu_row(line, lineno, path):
     # (a wrong separator makes both: "0.1;2,..." has too few fields and a bad first one)
     count = "" if n == 7 else f" (and the line has {n} columns, expected 7)"
     for i, field in enumerate(fields[:7]):
-        try:
-            float(field)
-        except ValueError:
+        if not _CSV_NUMBER.fullmatch(field):
             raise InputFileError(path, f"cannot read {field!r} as a number{count}", line=lineno,
-                                 column=i + 1, column_name=IMU_COLUMNS[i]) from None
+                                 column=i + 1, column_name=IMU_COLUMNS[i])
+    if n == 7:
+        return tuple(map(float, fields))
     if n < 7:
         raise InputFileError(path, f"expected 7 columns, got {n}", line=lineno, column=n + 1,
                              column_name=IMU_COLUMNS[n])
