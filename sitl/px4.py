@@ -29,6 +29,7 @@ tangent truth, so they carry the two frames' difference (``frame_note``).
 that the session is what a PX4 would have received.
 """
 
+import concurrent.futures
 import json
 import math
 import os
@@ -180,9 +181,11 @@ def prepared(session, work):
     return view, facts
 
 
-def run_mode(view, mode, binary, work, extra=()):
-    """One EKF2 run of the tool (from_session.py) on the prepared view; its figures (a dict)."""
-    out, csv = pathlib.Path(work) / f"{mode}.json", pathlib.Path(work) / f"{mode}-ekf2.csv"
+def run_mode(view, mode, binary, work, extra=(), name=None):
+    """One EKF2 run of the tool (from_session.py) on the prepared view; its figures (a dict).
+    name: its files' name in work (default: the mode)."""
+    name = name or mode
+    out, csv = pathlib.Path(work) / f"{name}.json", pathlib.Path(work) / f"{name}-ekf2.csv"
     cmd = [sys.executable, str(tool_dir() / "from_session.py"), str(view), "--mode", mode,
            "--bin", str(binary), "--json", str(out), "--ekf-csv", str(csv), "--quiet", *extra]
     res = subprocess.run(cmd, capture_output=True, text=True)
@@ -225,11 +228,18 @@ def summary(fig):
             and fig["ekf_local"]["last_before_touchdown"]["err_3d_m"]}
 
 
+WRONG_POSITION = 44.8  # chi2_3(1 - 1e-9): the product's wrong position (sitl.autopilot)
+
+
 def vpe_figures(session):
-    """The VPEs themselves against truth, each read back through the frame it was written in
-    (the tool's own "VPE itself" compares PX4-frame numbers with tangent truth): RMS and mean
-    NED over all, the last one's error, and how far the last one's numbers would have named
-    had they been read as the other frame (tangent for px4 numbers, px4 for any other)."""
+    """The VPEs themselves against truth up to touchdown, each read back through the frame it was
+    written in (the tool's own "VPE itself" compares PX4-frame numbers with tangent truth, and
+    the emulated autopilot reads them in its own frame): RMS and mean NED, the last one's error,
+    wrong positions (Mahalanobis distance under the sent covariance above WRONG_POSITION), and
+    how far the last one's numbers would have named had they been read as the other frame
+    (tangent for px4 numbers, px4 for any other). Touchdown: where truth.csv stops moving (the
+    SITL holds its last sample on the ground, while the IMU it sends does not decelerate: the
+    VPEs sent after it, before the landed state stops the output, are counted apart)."""
     from pymavlink import mavutil
 
     folder = _session_folder(session)
@@ -238,25 +248,42 @@ def vpe_figures(session):
     if frame == "touchdown":
         return None
     truth_csv = next(p for p in (folder / "truth.csv", folder.parent / "truth.csv") if p.exists())
-    truth = {int(r[0]): r[1:] for r in np.loadtxt(truth_csv, delimiter=",", skiprows=1, ndmin=2)}
+    rows = np.loadtxt(truth_csv, delimiter=",", skiprows=1, ndmin=2)
+    truth = {int(r[0]): r[1:] for r in rows}
+    still = np.linalg.norm(rows[:, 1:4] - rows[-1, 1:4], axis=1) < 1e-3
+    k = len(still) - 1
+    while k > 0 and still[k - 1]:
+        k -= 1
+    usec_touchdown = int(rows[k, 0]) if still[-1] and k < len(still) - 1 else None
     other = "tangent" if frame == "px4" else "px4"
-    errors, other_offsets = [], []
+    errors, other_offsets, wrong, after = [], [], 0, 0
     for part in sorted(folder.glob("session-*.tlog")):
         log = mavutil.mavlink_connection(str(part), dialect="ardupilotmega", robust_parsing=True)
         while (m := log.recv_match(type="VISION_POSITION_ESTIMATE")) is not None:
             if m.usec not in truth:
+                continue
+            if usec_touchdown is not None and m.usec > usec_touchdown:
+                after += 1
                 continue
             lla_true = local_frame.lla_from_ned(truth_frame, *truth[m.usec], origin)
             r_true = earth.ned_point(*lla_true, origin)
             r_sent = earth.ned_point(*local_frame.lla_from_ned(frame, m.x, m.y, m.z, origin), origin)
             r_other = earth.ned_point(*local_frame.lla_from_ned(other, m.x, m.y, m.z, origin), origin)
             errors.append(np.subtract(r_sent, r_true))
+            c = m.covariance
+            P = np.array([[c[0], c[1], c[2]], [c[1], c[6], c[7]], [c[2], c[7], c[11]]])
+            try:
+                d2 = float(errors[-1] @ np.linalg.solve(P, errors[-1]))
+            except np.linalg.LinAlgError:
+                d2 = math.inf
+            wrong += not d2 <= WRONG_POSITION
             other_offsets.append(float(np.linalg.norm(np.subtract(r_other, r_sent))))
     if not errors:
         return None
     e = np.array(errors)
     return {"frame": frame, "count": len(e), "rms_m": float(np.sqrt(np.mean(np.sum(e**2, axis=1)))),
             "mean_n_e_d_m": [float(x) for x in e.mean(axis=0)], "last_m": float(np.linalg.norm(e[-1])),
+            "wrong_positions": wrong, "after_touchdown": after,
             "read_as": other, "read_as_offset_last_m": other_offsets[-1],
             "read_as_offset_max_m": max(other_offsets)}
 
@@ -268,8 +295,12 @@ def analyse(session, modes=MODES, binary=None, extra=(), variants=()):
     with tempfile.TemporaryDirectory(prefix="companion-px4-") as work:
         view, facts = prepared(session, work)
         result = {"facts": facts, "modes": {}, "raw": {}, "vpe": vpe_figures(session)}
-        for name, mode, more in [(m, m, ()) for m in modes] + list(variants):
-            fig = run_mode(view, mode, binary, work, [*extra, *more])
+        runs = [(m, m, ()) for m in modes] + list(variants)
+        # two at a time: each is a Python conversion and a single-threaded EKF2 (~3 s)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+            figs = list(pool.map(lambda run: run_mode(view, run[1], binary, work, [*extra, *run[2]], run[0]),
+                                 runs))
+        for (name, _, _), fig in zip(runs, figs, strict=True):
             result["modes"][name] = summary(fig)
             result["modes"][name]["mean_n_e_d_m"] = fig["ekf_global"] and fig["ekf_global"]["mean_n_e_d_m"]
             keep = ("timesync", "frame_scale_px4_vs_tangent", "vpe", "events", "params")
@@ -309,11 +340,12 @@ def print_result(result, stream=sys.stdout):
 
 
 def record(record_dir, *, vehicle="plane", gnss_lost_s=15.0, seed=1, speed=1.0, scenario="consumer-mems",
-           frame="px4"):
+           frame="px4", messages=None):
     """Fly a SITL landing whose companion writes PX4's local frame (output.local_frame: px4; frame:
     another, e.g. "tangent" for what it wrote before) and record it in record_dir (with
     truth.csv, in the emulated autopilot's frame, as ``companion-sitl landing --record`` writes
-    it). Returns the emulated autopilot's report."""
+    it); messages: the output.messages list (None: the default VPE + VSE). Returns the emulated
+    autopilot's report."""
     from sitl import landing
 
     record_dir = pathlib.Path(record_dir)
@@ -325,7 +357,8 @@ def record(record_dir, *, vehicle="plane", gnss_lost_s=15.0, seed=1, speed=1.0, 
         text = cfg.read_text()
         if "frame: ekf_origin}" not in text:
             raise RuntimeError("sitl.landing.service_config's output line changed: cannot set local_frame")
-        cfg.write_text(text.replace("frame: ekf_origin}", f"frame: ekf_origin, local_frame: {frame}}}"))
+        more = f", messages: [{', '.join(messages)}]" if messages else ""
+        cfg.write_text(text.replace("frame: ekf_origin}", f"frame: ekf_origin, local_frame: {frame}{more}}}"))
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
         daemon = landing.start_daemon(cfg, env)
         try:
