@@ -158,21 +158,79 @@ class StreamParser:
         return frames
 
 
+MAX_IMAGE_FILE_BYTES = 64 << 20  # a frame file; a camera's frame is a few MB at most
+
+
+def declared_size(data):
+    """(width, height) an encoded image's header declares (PNG, JPEG, BMP), read without
+    decoding it, or None for another format or a header that says nothing. A 1 MB PNG may declare
+    20000 x 20000 pixels - 1.2 GB once decoded: the size is checked before cv2 decodes it."""
+    data = bytes(data[:1 << 16]) if not isinstance(data, bytes) else data
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        return struct.unpack(">II", data[16:24])
+    if data[:2] == b"BM" and len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return abs(w), abs(h)
+    if data[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 <= len(data):
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            length = struct.unpack(">H", data[i + 2:i + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame
+                h, w = struct.unpack(">HH", data[i + 5:i + 9])
+                return w, h
+            i += 2 + length
+    return None
+
+
+def _size_ok(data, width, height):
+    """Whether an encoded image declares exactly width x height (an unknown format: no)."""
+    return declared_size(data) == (width, height)
+
+
 def decode(width, height, encoding, payload):
-    """A stream frame's BGR image (H, W, 3) uint8, or None if it does not decode."""
+    """A stream frame's BGR image (H, W, 3) uint8, or None if it does not decode (or its JPEG
+    declares another size than the header's: it is not decoded at all)."""
     if encoding == RAW_BGR8:
         if len(payload) != width * height * 3:
             return None
         return np.frombuffer(payload, dtype=np.uint8).reshape(height, width, 3)
+    if not _size_ok(payload, width, height):
+        return None
     image = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), cv2.IMREAD_COLOR)
     if image is None or image.shape[:2] != (height, width):
         return None
     return image
 
 
-def read_image(path):
-    """A frame file as BGR (H, W, 3) uint8, or None if it cannot be read."""
-    return cv2.imread(str(path), cv2.IMREAD_COLOR)
+def read_image(path, size=None):
+    """A frame file as BGR (H, W, 3) uint8, or None if it cannot be read. size: (width, height)
+    the camera gives: a file that is not a regular file, over MAX_IMAGE_FILE_BYTES, or whose
+    header declares another size (or a format whose size cannot be read: PNG, JPEG, BMP only)
+    is not decoded."""
+    if size is None:
+        return cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        with os.fdopen(fd, "rb") as f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_IMAGE_FILE_BYTES:
+                return None
+            data = f.read(MAX_IMAGE_FILE_BYTES + 1)
+    except OSError:
+        return None
+    if not _size_ok(data, *size):
+        return None
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    return image if image is not None and image.shape[:2] == (size[1], size[0]) else None
 
 
 def detect_frame(image, prior, camera, mount, landmark_map):

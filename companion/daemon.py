@@ -581,8 +581,12 @@ class Daemon:
                     data = await reader.read(1 << 20)
                     if not data:
                         break
+                    cam = self.service.settings.camera
                     for time_usec, width, height, encoding, payload in parser.feed(data):
                         self.count("camera_frames")
+                        if (width, height) != (cam.width_px, cam.height_px):  # not decoded (a bomb)
+                            self.count("camera_frames_wrong_size")
+                            continue
                         self._frame(time_usec, functools.partial(camera_sources.decode, width, height,
                                                                  encoding, payload),
                                     payload if encoding == camera_sources.JPEG else None)
@@ -609,7 +613,9 @@ class Daemon:
             while k < len(rows) and imu_us is not None and rows[k][0] <= imu_us:
                 time_usec, path = rows[k]
                 self.count("camera_frames")
-                self._frame(time_usec, functools.partial(camera_sources.read_image, path), None)
+                cam = self.service.settings.camera  # the size checked before decoding (a PNG bomb)
+                self._frame(time_usec, functools.partial(camera_sources.read_image, path,
+                                                         (cam.width_px, cam.height_px)), None)
                 k += 1
             await self._sleep(FOLDER_POLL_S)
         log.info("camera source %s: all %d frames used", source.folder, len(rows))

@@ -80,3 +80,29 @@ def test_an_xml_calibration_with_entities_is_refused(tmp_path):
                  "<image_width>&a;</image_width></opencv_storage>\n")
     with pytest.raises(ConfigError, match="ENTITY"):
         config.load_calibration(p, isolated=False)
+
+
+def test_an_image_declaring_more_pixels_than_the_camera_is_not_decoded(tmp_path, monkeypatch):
+    # item 14: a 1.1 MB PNG decoding to 20000 x 20000 took the daemon (a frames-folder frame) to
+    # 1.23 GB, the sitl stream decoded before checking
+    import cv2
+    import numpy as np
+
+    from companion import camera_sources as cs
+
+    small = np.zeros((8, 12, 3), np.uint8)
+    for ext in (".png", ".jpg", ".bmp"):
+        ok, data = cv2.imencode(ext, small)
+        assert cs.declared_size(data.tobytes()) == (12, 8), ext
+    ok, png = cv2.imencode(".png", np.zeros((2000, 3000), np.uint8))  # compresses to a few kB
+    (tmp_path / "big.png").write_bytes(png.tobytes())
+    (tmp_path / "ok.png").write_bytes(cv2.imencode(".png", small)[1].tobytes())
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real(*a))
+    assert cs.read_image(tmp_path / "big.png", (12, 8)) is None and not decoded  # never decoded
+    assert cs.read_image(tmp_path / "ok.png", (12, 8)).shape == (8, 12, 3)
+    ok, jpeg = cv2.imencode(".jpg", np.zeros((2000, 3000, 3), np.uint8))
+    decoded.clear()
+    assert cs.decode(12, 8, cs.JPEG, jpeg.tobytes()) is None and not decoded
+    assert cs.read_image(tmp_path, (12, 8)) is None  # a folder, not a frame
