@@ -370,9 +370,15 @@ class Daemon:
         if self.service.camera_source is not None:
             source = camera_sources.parse_source(self.service.camera_source, self.service.path.parent)
             self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="frames")
-        log.info("companion %s: MAVLink %s, detections udpin:%s:%d, reset_counter %d",
+        if self.recorder is not None and self.recorder.folder is not None:
+            recording = f"recording to {self.recorder.folder}"
+        elif self.recorder is not None:
+            recording = f"recording failed: {self.recorder.failed}"
+        else:  # said at every start: a config without recording.dir records nothing
+            recording = "recording off (check)" if self.check_mode else "recording off (no recording.dir)"
+        log.info("companion %s: MAVLink %s, detections udpin:%s:%d, reset_counter %d, %s",
                  "check" if self.check_mode else "running", self.endpoint, det.host, det.port,
-                 self.session.reset_counter)
+                 self.session.reset_counter, recording)
         self._notify("READY=1")
         try:
             async with asyncio.TaskGroup() as tasks:

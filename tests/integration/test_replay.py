@@ -58,6 +58,7 @@ def test_the_session_is_recorded_in_rotated_parts(session):
     assert len(cores) >= 2 and tlogs, (cores, tlogs)
     header = json.loads(cores[0].read_text().splitlines()[0])["h"]
     assert header["format"] == recording.FORMAT and header["reset_counter"] == 0
+    assert f"reset_counter 0, recording to {folder}" in session["stderr"]  # said at start-up
     # the config copy loads on its own (replay needs nothing outside the session folder): with
     # the calibration and landmarks the run used (the shipped defaults here), the calibration
     # with the digest that lets replay parse it in its own process

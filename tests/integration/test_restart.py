@@ -271,6 +271,7 @@ def test_a_tcp_link_reset_or_closed_by_the_peer_is_reconnected(tmp_path):
         server.close()
     log_text = (tmp_path / "daemon.log").read_text()
     assert "Traceback" not in log_text, log_text[-3000:]
+    assert "recording off (no recording.dir)" in log_text  # item 17: said at start-up
     assert log_text.count("reconnecting every 1 s") == 2 and log_text.count("reconnected") >= 2
     counters = logged_counters(log_text)
     assert counters["link_errors"] == 2 and counters["link_reconnects"] == 2
