@@ -402,6 +402,7 @@ def textured_timing(n_frames, repeats=5):
     for size, cam in cams.items():
         ren = textured.renderer_for(cam)
         scenes = []
+        wrong_list = []
         for i, x_m in enumerate(ranges):
             r_b, rpy = textured.approach_pose(float(x_m), rng)
             C_wb = frames.C_nb_from_euler(*rpy)
@@ -410,14 +411,14 @@ def textured_timing(n_frames, repeats=5):
             img = textured.textured_frame(ren, r_c, C_wc, patches + extra, rng)
             prior = pose.Prior(r_b + [3.0, -2.0, 1.0], C_wb @ frames.C_from_rotvec(
                 np.radians([0.3, -0.2, 0.1])), 5.0, math.radians(0.5))
-            scenes.append((img, prior, cam.project((lm.positions_w - r_c) @ C_wc)))
+            scenes.append((img, prior, cam.project((lm.positions_w - r_c) @ C_wc), float(x_m)))
         for name, with_prior, full in (("acquisition, detection only", False, False),
                                        ("acquisition, detection + pose", False, True),
                                        ("tracking, detection only", True, False),
                                        ("tracking, detection + pose", True, True)):
             times, cpu, outcomes, wrong = [], [], collections.Counter(), 0
             gc.disable()
-            for img, prior, true_uv in scenes:
+            for img, prior, true_uv, x_m in scenes:
                 p = prior if with_prior else None
                 for _ in range(repeats):
                     t0, c0 = time.perf_counter(), time.thread_time()
@@ -429,12 +430,19 @@ def textured_timing(n_frames, repeats=5):
                     times.append(time.perf_counter() - t0)
                     cpu.append(time.thread_time() - c0)
                 outcomes[str(fix.reason if full else res.reason)] += 1
-                wrong += sum(float(np.linalg.norm(res.detections[n].uv_px - true_uv[k])) > 4.0
-                             for k, n in enumerate(lm.names) if n in res.detections)
+                for k, n in enumerate(lm.names):
+                    off = (float(np.linalg.norm(res.detections[n].uv_px - true_uv[k]))
+                           if n in res.detections else 0.0)
+                    if off > 4.0:
+                        wrong += 1
+                        wrong_list.append(f"{name} at {x_m:.0f} m: {n} {off:.0f} px off, frame "
+                                          f"{fix.reason if full else res.reason}")
             gc.enable()
             ms = np.array(times) * 1e3
             print(f"{size + ' ' + name:38s} {np.median(ms):8.1f} {np.percentile(ms, 90):8.1f} "
                   f"{np.median(cpu) * 1e3:8.1f}   {dict(outcomes)} wrong picks {wrong}")
+        for line in dict.fromkeys(wrong_list):
+            print(f"  {size} wrong pick: {line}")
     print("targets: acquisition well under 100 ms, tracking under 20 ms")
 
 

@@ -60,7 +60,6 @@ Nothing raises on image content: a blob that cannot be measured is refused by a 
 
 import dataclasses
 import functools
-import itertools
 import math
 
 import cv2
@@ -363,8 +362,11 @@ class DetectorConfig:
     max_layouts: int = 200
     layout_area_tol: float = 2.0
     layout_major_tol: float = 1.5
+    layout_area_tol_prior: float = 2.5
+    layout_major_tol_prior: float = 1.8
     layout_angle_deg: float = 12.0
     layout_min_height_m: float = 0.5
+    layout_min_upright: float = -0.5
     layout_slack: float = 2.0
     layout_size_ratio: float = 4.0
     layout_ambiguity: float = 6.0
@@ -749,19 +751,24 @@ def _choose_predicted(good, config):
 
 # -- the layout: which three blobs are the surveyed triangle -----------------------------------------
 
-def layout_score(cands3, camera, landmark_map, config=None):
+def layout_score(cands3, camera, landmark_map, config=None, prior=False):
     """How well three blobs (R, G, B candidates: anything with ``uv`` (2,) px, ``area`` px,
     ``axes`` (2,) px and ``mom`` (m00, m01, m11) px^2) are the landmarks under some camera pose:
     (score, r_cw_w (3,) m, C_wc (3, 3)) of the best P3P pose, or None if no pose explains them.
 
-    For each P3P pose of the three centroids (OpenCV's, undistorted) that has every landmark
-    in front of the camera and the camera above their plane, each disc's image ellipse is
+    For each P3P pose of the three centroids (OpenCV's, undistorted) that has the camera above
+    the landmarks' plane and not upside down (the image's down direction at least
+    ``layout_min_upright`` along the map's down: -0.5, 120 deg from upright; a nadir camera's
+    is horizontal) and every disc imaged as an ellipse in front of it, each disc's image ellipse is
     predicted (:func:`disc_ellipse_tuples`, scaled by the focal length) and compared with the
     blob's: the area (``ln`` of the ratio within ``ln layout_area_tol``; the weighted area is
     blur-invariant), the major axis (within ``ln layout_major_tol``) and, where both are
     elongated (axis ratio > 2), the major axis's direction (within ``layout_angle_deg`` plus
     what two pixels at its end allow). A pose that passes every disc scores the sum of the
-    squared normalised differences (the tolerances as 3 sigma). A wrong correspondence (a car
+    squared normalised differences (the tolerances as 3 sigma). prior: the blobs were found
+    near a prior's prediction (the prior's own gate follows in the pose): the wider
+    ``layout_area_tol_prior`` and ``layout_major_tol_prior``; without one the layout is all that
+    stands between a look-alike and a fix, and the tolerances are tighter. A wrong correspondence (a car
     for a disc, a disc of another size, a blob of texture) finds a pose for the centroids - P3P
     nearly always does - but not one that gives the blobs their sizes and shapes.
     """
@@ -780,7 +787,9 @@ def layout_score(cands3, camera, landmark_map, config=None):
     an, ae, ad = P[0]
     f = camera.f_px
     f2 = f * f
-    s_area, s_major = math.log(config.layout_area_tol) / 3.0, math.log(config.layout_major_tol) / 3.0
+    area_tol, major_tol = ((config.layout_area_tol_prior, config.layout_major_tol_prior) if prior
+                           else (config.layout_area_tol, config.layout_major_tol))
+    s_area, s_major = math.log(area_tol) / 3.0, math.log(major_tol) / 3.0
     best = None
     for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
         (a, b, c_), (d, e, f_), (g, h, i) = cv2.Rodrigues(rvec)[0].tolist()  # C_cw
@@ -790,6 +799,10 @@ def layout_score(cands3, camera, landmark_map, config=None):
         if not math.isfinite(rn + re + rd):
             continue
         if not un * (rn - an) + ue * (re - ae) + ud * (rd - ad) > config.layout_min_height_m:
+            continue
+        if not un * d + ue * e + ud * f_ < -config.layout_min_upright:
+            # the image's down (the camera's y axis, C_cw's second row) points up: P3P's
+            # upside-down camera beyond the landmarks looking back (no aircraft flies so)
             continue
         C_wc = ((a, d, g), (b, e, h), (c_, f_, i))
         ell = disc_ellipse_tuples((rn, re, rd), C_wc, P, D)
@@ -838,13 +851,14 @@ def _pair_ok(ca, cb, L_ab, D_a, D_b, config):
     return math.hypot(ua - ub, va - vb) <= config.layout_slack * L_ab * max(sa, sb) + 4.0
 
 
-def _choose_layout(pools, camera, landmark_map, config):
+def _choose_layout(pools, camera, landmark_map, config, prior=False):
     """One candidate per landmark by the layout (:func:`layout_score`). pools: three lists of
     candidates (the ones a colour's rules and, with a prediction, its window kept).
 
     Returns (picks, reasons): the best-scoring triple unless another triple that differs in a
-    landmark also explains the blobs with a score within ``layout_ambiguity`` of the best (that
-    landmark is then ``landmark_ambiguous``); no triple explains them: ``landmark_ambiguous``
+    landmark also explains the blobs with a score within ``layout_ambiguity`` of the best (then
+    every landmark is ``landmark_ambiguous`` and none is picked); no triple explains them:
+    ``landmark_ambiguous``
     for every landmark that had a choice, ``landmark_missing`` for one that had a single
     candidate (it cannot be told from the others' failure; a frame of texture blobs alone ends
     here)."""
@@ -864,7 +878,8 @@ def _choose_layout(pools, camera, landmark_map, config):
     for i, j in sorted(ok01):
         for k in range(len(pools[2])):
             if (i, k) in ok02 and (j, k) in ok12:
-                s = layout_score((pools[0][i], pools[1][j], pools[2][k]), camera, landmark_map, config)
+                s = layout_score((pools[0][i], pools[1][j], pools[2][k]), camera, landmark_map, config,
+                                 prior)
                 if s is not None:
                     scored.append((s[0], (i, j, k)))
                 if len(scored) >= config.max_layouts:
@@ -876,57 +891,40 @@ def _choose_layout(pools, camera, landmark_map, config):
         return picks, reasons
     scored.sort(key=lambda s: s[0])
     best_s, best = scored[0]
-    for k in range(3):
-        rival = any(combo[k] != best[k] and s <= best_s + config.layout_ambiguity
-                    for s, combo in scored[1:])
-        if rival:
-            reasons[k] = Reason.LANDMARK_AMBIGUOUS
-        else:
-            picks[k] = pools[k][best[k]]
-    return picks, reasons
+    rivals = [k for k in range(3) if any(combo[k] != best[k] and s <= best_s + config.layout_ambiguity
+                                         for s, combo in scored[1:])]
+    if rivals:
+        # the triple is not known, so neither is any of its members (a pick shared by the two
+        # best triples can still be a look-alike that fits both): none is reported
+        return picks, [Reason.LANDMARK_AMBIGUOUS] * 3
+    return [pools[k][best[k]] for k in range(3)], reasons
 
 
 def _choose_unpredicted(cands, camera, landmark_map, config):
     """One candidate per colour without a prediction: by the layout when all three colours
-    have candidates; otherwise (a landmark missing: no P3P) by the apparent size per metre of
-    diameter of the others, which must agree, unless the runner-up is within
-    ``ambiguity_ratio``."""
+    have candidates. Otherwise (a landmark missing: no P3P, and the frame gives no fix) a colour
+    with one candidate reports it (unless two such cannot be those two landmarks by
+    :func:`_pair_ok`: both ``landmark_ambiguous``) and one with more is ``landmark_ambiguous``:
+    without the layout nothing tells a disc from a look-alike of its colour (a size per metre of
+    diameter agreeing with the other landmark's picks a disc of the wrong size as readily)."""
     if all(cands):
         return _choose_layout(cands, camera, landmark_map, config)
     picks, reasons = [None] * 3, [Reason.ACCEPTED] * 3
-    if any(len(c) > config.max_candidates for c in cands):
-        for k, c in enumerate(cands):
-            if len(c) > config.max_candidates:
-                reasons[k] = Reason.LANDMARK_AMBIGUOUS
-            elif not c:
-                reasons[k] = Reason.LANDMARK_MISSING
-            else:
-                picks[k] = c[0] if len(c) == 1 else None
-                if len(c) > 1:
-                    reasons[k] = Reason.LANDMARK_AMBIGUOUS
-        return picks, reasons
-    pools = [c if c else [None] for c in cands]
-    diam = [lm.diameter_m for lm in landmark_map.landmarks]
-    scored = []
-    for combo in itertools.product(*pools):
-        sizes = [math.log(math.sqrt(c.area) / diam[k]) for k, c in enumerate(combo) if c is not None]
-        spread = (max(sizes) - min(sizes)) if len(sizes) > 1 else 0.0
-        scored.append((spread, combo))
-    scored.sort(key=lambda s: s[0])
-    best = scored[0]
-    for k in range(3):
-        if not cands[k]:
+    for k, c in enumerate(cands):
+        if not c:
             reasons[k] = Reason.LANDMARK_MISSING
-            continue
-        if len(cands[k]) == 1:
-            picks[k] = best[1][k]
-            continue
-        # another choice for this landmark that is nearly as consistent -> ambiguous
-        rivals = [s for s, combo in scored[1:] if combo[k] is not best[1][k]]
-        if rivals and rivals[0] <= best[0] + math.log(config.ambiguity_ratio):
-            reasons[k] = Reason.LANDMARK_AMBIGUOUS
+        elif len(c) == 1:
+            picks[k] = c[0]
         else:
-            picks[k] = best[1][k]
+            reasons[k] = Reason.LANDMARK_AMBIGUOUS
+    both = [k for k in range(3) if picks[k] is not None]
+    if len(both) == 2:
+        a, b = both
+        P, D = landmark_map.positions_w, landmark_map.diameters_m.tolist()
+        if not _pair_ok(picks[a], picks[b], float(np.linalg.norm(P[a] - P[b])), D[a], D[b], config):
+            # two blobs that cannot be these two landmarks: at least one is a look-alike
+            for k in both:
+                picks[k], reasons[k] = None, Reason.LANDMARK_AMBIGUOUS
     return picks, reasons
 
 
@@ -1007,14 +1005,14 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
                 continue
             gated[k] = _gated_predicted(cands[k], k, prediction, config)
             picks[k], reasons[k] = _choose_predicted(gated[k], config)
-        if all(picks) and layout_score(picks, camera, landmark_map, config) is None:
+        if all(picks) and layout_score(picks, camera, landmark_map, config, True) is None:
             # the nearest blob of each window does not make the surveyed triangle (a look-alike
             # nearer the prediction than its landmark, or the landmark not there at all)
             picks, reasons = [None] * 3, [Reason.LANDMARK_AMBIGUOUS] * 3
         if Reason.LANDMARK_AMBIGUOUS in reasons and all(gated):
             # two look-alikes in a window: the layout decides among the gated ones
             picks, reasons = _choose_layout([[c for _, c in g] for g in gated], camera,
-                                            landmark_map, config)
+                                            landmark_map, config, True)
         for k in range(3):
             if picks[k] is not None or reasons[k] is not Reason.LANDMARK_MISSING:
                 continue

@@ -309,8 +309,10 @@ def _blobs_at(r_c, C_wc):
 @pytest.mark.parametrize("x_m", [1000.0, 300.0, 80.0])
 def test_layout_score_knows_the_triangle(x_m):
     """The true blobs score near 0 at the true pose; a blob a quarter of its disc's area (a car),
-    twice its major axis, or 1.5 major axes from where the others put it (a look-alike elsewhere) makes
-    no pose explain the three."""
+    twice its major axis, or 5 major axes from where the others put it (a look-alike elsewhere)
+    makes no pose explain the three. (At 1.5 major axes another pose can fit within the
+    tolerances at 1 km: the blobs are slivers; then the true triple's lower score, the
+    ambiguity rule or, in tracking, the prior decide.)"""
     import copy
 
     from companion.photogrammetry.landmarks import layout_score
@@ -328,5 +330,5 @@ def test_layout_score_knows_the_triangle(x_m):
         elif change == "major":
             bad[0].axes = bad[0].axes * (2.0, 1.0)
         else:
-            bad[0].uv = bad[0].uv + np.array([1.5, 0.2]) * bad[0].axes[0]
+            bad[0].uv = bad[0].uv + np.array([-1.0, 0.2]) * 5.0 * bad[0].axes[0]
         assert layout_score(bad, CAM, MAP) is None, change
