@@ -140,61 +140,8 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
 
 
 def imu_statistics(log):
-    """The IMU's characterisation (dict): still (t0, t1) s or None, rest, gyro_allan, accel_allan
-    (imu_stats.Allan) at rest; implied biases against the autopilot; vibration (t, (w, 3)) and
-    its maximum with its source; clipping count and source; gyro_bias_dph and accel_bias_mps2 as
-    (value, how measured)."""
-    imu = log.imu
-    st = {"still": None, "rest": None, "gyro_allan": None, "accel_allan": None}
-    armed = [(m.t, log.modes[i + 1].t if i + 1 < len(log.modes) else float(imu.t[-1]))
-             for i, m in enumerate(log.modes) if m.armed]
-    segments = imu_stats.stationary_segments(imu, armed)
-    if segments and segments[0][1] - segments[0][0] >= imu_stats.MIN_STILL_S:
-        st["still"] = segments[0]
-        st["gyro_allan"], st["accel_allan"] = imu_stats.allan_of_segment(imu, segments[0])
-        st["rest"] = imu_stats.at_rest(imu, segments[0])
-    st["implied"] = imu_stats.implied_biases(imu, log.solution)
-    st["reference_is_truth"] = log.format == "ansfl"
-    vt, vib = imu_stats.vibration(imu)
-    st["vibration"] = (vt, vib)
-    x = log.extra
-    logged = next(((k, ax) for k, ax in (("VIBE", ("VibeX", "VibeY", "VibeZ")),
-                                         ("VIBRATION", ("vibration_x", "vibration_y", "vibration_z")))
-                   if k in x and all(a in x[k] for a in ax)), None)
-    if logged is not None:
-        st["vibration_max"] = float(max(np.nanmax(x[logged[0]][a]) for a in logged[1]))
-        st["vibration_source"] = f"the autopilot's {logged[0]}, max"
-    elif len(vib):
-        st["vibration_max"] = float(np.nanmax(vib))
-        st["vibration_source"] = "spread of the sample-to-sample change in 1 s, max"
-    clip_fields = next(((k, ax) for k, ax in (("VIBE", ("Clip0", "Clip1", "Clip2")),
-                                              ("VIBRATION", ("clipping_0", "clipping_1", "clipping_2")),
-                                              ("vehicle_imu_status", tuple(f"accel_clipping[{k}]"
-                                                                           for k in range(3))))
-                        if k in x and all(a in x[k] for a in ax)), None)
-    if clip_fields is not None:
-        k, ax = clip_fields
-        st["clipping"] = int(sum(np.nanmax(x[k][a]) - np.nanmin(x[k][a]) for a in ax))
-        st["clipping_source"] = f"the autopilot's {k} counters"
-    else:
-        flat = imu_stats.clipping(imu)
-        if flat is not None:
-            st["clipping"], st["clipping_source"] = int(flat.sum()), "flat tops at the extremes"
-    if st["rest"] is not None:
-        a, b = st["still"]
-        st["gyro_bias_dph"] = (float(np.max(np.abs(st["rest"]["gyro_mean"]))) / imu_stats.DEG_H,
-                               f"largest axis, mean at rest over {a:.0f}-{b:.0f} s")
-        st["accel_bias_mps2"] = (abs(st["rest"]["accel_norm_minus_g"]), "norm of f minus 9.80665, at rest")
-    elif st["implied"] is not None:
-        imp = st["implied"]
-        whose = "the RTK reference's" if log.format == "ansfl" else "the autopilot's"
-        st["gyro_bias_dph"] = (float(np.max(np.abs(imp["gyro_b"]))) / imu_stats.DEG_H,
-                               f"largest axis, against {whose} attitude over {imp['windows']} "
-                               f"windows of {imu_stats.BIAS_WINDOW_S:g} s")
-        if imp["accel_n"] is not None:
-            st["accel_bias_mps2"] = (float(np.max(np.abs(imp["accel_n"]))),
-                                     f"largest NED axis, against {whose} velocity and attitude")
-    return st
+    """The IMU's characterisation (:func:`companion.logs.imu_stats.characterise`)."""
+    return imu_stats.characterise(log)
 
 
 def _summary(log, timing, run, why_not, st, settings, vision, checks):
@@ -318,7 +265,7 @@ def _markdown(log, timing, integrable, run, why_not, figures, checks, st, settin
             out.append("")
     out += ["![IMU](imu.png)", ""] if "imu.png" in names else []
     if integrable:
-        out += _characterisation(st, settings) + (["![Allan deviation](allan.png)", ""]
+        out += characterisation(st, settings) + (["![Allan deviation](allan.png)", ""]
                                                   if "allan.png" in names else [])
     out += [f"## Free-inertial drift against {reference} solution", ""]
     if run is None:
@@ -357,8 +304,9 @@ def _markdown(log, timing, integrable, run, why_not, figures, checks, st, settin
     return out
 
 
-def _characterisation(st, settings):
-    """The IMU characterisation section: at rest, Allan, implied biases, vibration, clipping."""
+def characterisation(st, settings):
+    """The IMU characterisation section (lines): at rest, Allan, implied biases, vibration,
+    clipping."""
     out = ["## The IMU characterised", ""]
     dph = imu_stats.DEG_H
     if st.get("still") is not None:

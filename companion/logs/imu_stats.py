@@ -276,3 +276,62 @@ def _C_from_q_stack(q):
                      np.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)], -1),
                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z], -1)],
                     -2)
+
+
+def characterise(log):
+    """The IMU's characterisation (dict): still (t0, t1) s or None, rest, gyro_allan, accel_allan
+    (Allan) at rest; implied biases against the autopilot; vibration (t, (w, 3)) and
+    its maximum with its source; clipping count and source; gyro_bias_dph and accel_bias_mps2 as
+    (value, how measured)."""
+    imu = log.imu
+    st = {"still": None, "rest": None, "gyro_allan": None, "accel_allan": None}
+    armed = [(m.t, log.modes[i + 1].t if i + 1 < len(log.modes) else float(imu.t[-1]))
+             for i, m in enumerate(log.modes) if m.armed]
+    segments = stationary_segments(imu, armed)
+    if segments and segments[0][1] - segments[0][0] >= MIN_STILL_S:
+        st["still"] = segments[0]
+        st["gyro_allan"], st["accel_allan"] = allan_of_segment(imu, segments[0])
+        st["rest"] = at_rest(imu, segments[0])
+    st["implied"] = implied_biases(imu, log.solution)
+    st["reference_is_truth"] = log.format == "ansfl"
+    vt, vib = vibration(imu)
+    st["vibration"] = (vt, vib)
+    x = log.extra
+    logged = next(((k, ax) for k, ax in (("VIBE", ("VibeX", "VibeY", "VibeZ")),
+                                         ("VIBRATION", ("vibration_x", "vibration_y", "vibration_z")))
+                   if k in x and all(a in x[k] for a in ax)), None)
+    if logged is not None:
+        st["vibration_max"] = float(max(np.nanmax(x[logged[0]][a]) for a in logged[1]))
+        st["vibration_source"] = f"the autopilot's {logged[0]}, max"
+    elif len(vib):
+        st["vibration_max"] = float(np.nanmax(vib))
+        st["vibration_source"] = "spread of the sample-to-sample change in 1 s, max"
+    clip_fields = next(((k, ax) for k, ax in (("VIBE", ("Clip0", "Clip1", "Clip2")),
+                                              ("VIBRATION", ("clipping_0", "clipping_1", "clipping_2")),
+                                              ("vehicle_imu_status", tuple(f"accel_clipping[{k}]"
+                                                                           for k in range(3))))
+                        if k in x and all(a in x[k] for a in ax)), None)
+    if clip_fields is not None:
+        k, ax = clip_fields
+        st["clipping"] = int(sum(np.nanmax(x[k][a]) - np.nanmin(x[k][a]) for a in ax))
+        st["clipping_source"] = f"the autopilot's {k} counters"
+    else:
+        flat = clipping(imu)
+        if flat is not None:
+            st["clipping"], st["clipping_source"] = int(flat.sum()), "flat tops at the extremes"
+    if st["rest"] is not None:
+        a, b = st["still"]
+        st["gyro_bias_dph"] = (float(np.max(np.abs(st["rest"]["gyro_mean"]))) / DEG_H,
+                               f"largest axis, mean at rest over {a:.0f}-{b:.0f} s")
+        st["accel_bias_mps2"] = (abs(st["rest"]["accel_norm_minus_g"]), "norm of f minus 9.80665, at rest")
+    elif st["implied"] is not None:
+        imp = st["implied"]
+        whose = "the RTK reference's" if log.format == "ansfl" else "the autopilot's"
+        st["bias_windows"] = imp["windows"]
+        st["gyro_bias_dph"] = (float(np.max(np.abs(imp["gyro_b"]))) / DEG_H,
+                               f"largest axis, against {whose} attitude over {imp['windows']} "
+                               f"windows of {BIAS_WINDOW_S:g} s")
+        if imp["accel_n"] is not None:
+            st["accel_bias_mps2"] = (float(np.max(np.abs(imp["accel_n"]))),
+                                     f"largest NED axis, against {whose} velocity and attitude")
+    return st

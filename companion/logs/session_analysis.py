@@ -500,7 +500,8 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         "vs_truth": None if vs_truth is None else {k: v for k, v in vs_truth.items() if k not in ("e", "d2")},
         "wrong_position_d2": limit, "wrong_positions": wrong, "session_log": session_log,
         "status": status}
-    checks = verdict.session_checks(summary) + verdict.vision_checks(vision)
+    sensor, sensor_st, imu_settings = _sensor(folder, settings)
+    checks = verdict.session_checks(summary) + sensor + verdict.vision_checks(vision)
     summary = {**verdict.as_json(checks), **summary}
     if ap_log is not None:
         summary["autopilot_log"] = {"log": ap_log.path, "format": ap_log.format, "info": ap_log.info,
@@ -511,6 +512,12 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
     question = ("Did this flight's vision work? What the session's own records say"
                 + (", and what the autopilot's log says it did with it." if ap_log is not None else "."))
     text = "\n".join([title, "", *verdict.markdown(checks, question)]) + rest
+    if sensor_st is not None:
+        from companion.logs import analyze
+
+        text += "\n".join(analyze.characterisation(sensor_st, imu_settings)).replace(
+            "## The IMU characterised", "## The IMU characterised (the autopilot's IMU messages in the "
+                                        "tlog)", 1)
     if ap_log is not None:
         text += "\n".join(autopilot_vision.markdown(vision, os.path.basename(ap_log.path), on_session=True)
                           + (["![the autopilot's side](vision.png)", ""] if vision and vision.get("received")
@@ -535,6 +542,33 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
     return Report(os.path.join(out_dir, "report.md"), tuple(figures), truncated, tuple(lines),
                   verdict.overall(checks),
                   None if summary["vpe"]["count"] or summary["calls"] else "nothing replayed")
+
+
+def _sensor(folder, settings):
+    """The IMU of the session's tlog characterised (imu_stats.characterise: the biases against the
+    autopilot's ATTITUDE in the tlog, noise at rest if it stood still) and judged against the
+    imu: settings it was recorded with: (checks, the statistics or None, the settings)."""
+    import tempfile
+
+    from companion.logs import imu_stats
+
+    imu_settings = verdict.imu_settings_of(settings.filter.imu_noise, "the session's config")
+    parts = sorted(folder.glob("session-[0-9][0-9][0-9][0-9].tlog"))
+    if not parts:
+        return [], None, imu_settings
+    with tempfile.NamedTemporaryFile(suffix=".tlog") as tmp:
+        for part in parts:
+            tmp.write(part.read_bytes())
+        tmp.flush()
+        try:
+            log = readers.read_log(tmp.name)
+        except InputFileError:
+            return [], None, imu_settings
+    rate = 1.0 / float(np.median(np.diff(log.imu.t)))
+    if rate < verdict.RATE_FAIL_HZ:
+        return [], None, imu_settings
+    st = imu_stats.characterise(log)
+    return verdict.sensor_checks(st, imu_settings), st, imu_settings
 
 
 def _autopilot_side(log, timesync, t0_ns):

@@ -22,6 +22,7 @@ DRIFT_2S_PASS_M = 0.5  # horizontal free-inertial drift after 2 s; a landing's t
 DRIFT_2S_FAIL_M = 2.0
 REST_NORM_PASS = 0.05  # | |f| - g | at rest, m/s^2: normal gravity spans 9.78-9.83 with latitude
 REST_NORM_FAIL = 0.2
+MIN_BIAS_WINDOWS = 3  # a bias against the autopilot's attitude from fewer windows fails no verdict
 EARTH_RATE_DPH = 15.04  # a gyro bias below this is not told from the earth's rate at rest
 # the imu: settings and their defaults (companion/config.py)
 IMU_KEYS = {"gyro_noise_dph_rthz": 10.0, "gyro_bias_dph": 10.0, "accel_noise_mps2_rthz": 7e-4,
@@ -144,24 +145,7 @@ def imu_checks(log, timing, run, why_not, st, settings, max_gap):
                             f"{clip} samples ({st['clipping_source']})",
                             "a clipped accelerometer loses the velocity of the peaks it cut"
                             if clip else "none"))
-    bias = st.get("gyro_bias_dph")
-    if bias is not None:
-        c = _against("gyro bias", bias[0], settings["gyro_bias_dph"], "gyro_bias_dph", "deg/h", bias[1])
-        if bias[0] <= EARTH_RATE_DPH and c.result == PASS:
-            c = dataclasses.replace(c, why="inside the filter's assumption (at rest, not told from the "
-                                           "earth's rate, up to 15 deg/h)")
-        checks.append(c)
-    abias = st.get("accel_bias_mps2")
-    if abias is not None:
-        checks.append(_against("accel bias", abias[0], settings["accel_bias_mps2"], "accel_bias_mps2",
-                               "m/s^2", abias[1].replace("|", ""), 3))
-    if st.get("gyro_allan") is not None:
-        nd = float(max(st["gyro_allan"].noise_density)) / imu_stats.DEG_H
-        checks.append(_against("gyro noise density", nd, settings["gyro_noise_dph_rthz"],
-                               "gyro_noise_dph_rthz", "deg/h/rtHz", "Allan, at rest; more in flight", 1))
-        nd = float(max(st["accel_allan"].noise_density))
-        checks.append(_against("accel noise density", nd, settings["accel_noise_mps2_rthz"],
-                               "accel_noise_mps2_rthz", "m/s^2/rtHz", "Allan, at rest; more in flight", 5))
+    checks += sensor_checks(st, settings)
     if run is not None:
         from companion import ins
 
@@ -176,6 +160,34 @@ def imu_checks(log, timing, run, why_not, st, settings, max_gap):
     else:
         checks.append(Check("free-inertial drift", ATTENTION, "not computed", str(why_not)))
     return checks + _reference_checks(log)
+
+
+def sensor_checks(st, settings):
+    """The measured biases and noise densities (st: imu_stats.characterise) against the imu:
+    settings."""
+    checks = []
+    bias = st.get("gyro_bias_dph")
+    if bias is not None:
+        c = _against("gyro bias", bias[0], settings["gyro_bias_dph"], "gyro_bias_dph", "deg/h", bias[1])
+        if bias[0] <= EARTH_RATE_DPH and c.result == PASS:
+            c = dataclasses.replace(c, why="inside the filter's assumption (at rest, not told from the "
+                                           "earth's rate, up to 15 deg/h)")
+        windows = st.get("bias_windows")
+        if c.result == FAIL and windows is not None and windows < MIN_BIAS_WINDOWS:
+            c = dataclasses.replace(c, result=ATTENTION, why=f"from {windows} window(s) only: " + c.why)
+        checks.append(c)
+    abias = st.get("accel_bias_mps2")
+    if abias is not None:
+        checks.append(_against("accel bias", abias[0], settings["accel_bias_mps2"], "accel_bias_mps2",
+                               "m/s^2", abias[1].replace("|", ""), 3))
+    if st.get("gyro_allan") is not None:
+        nd = float(max(st["gyro_allan"].noise_density)) / imu_stats.DEG_H
+        checks.append(_against("gyro noise density", nd, settings["gyro_noise_dph_rthz"],
+                               "gyro_noise_dph_rthz", "deg/h/rtHz", "Allan, at rest; more in flight", 1))
+        nd = float(max(st["accel_allan"].noise_density))
+        checks.append(_against("accel noise density", nd, settings["accel_noise_mps2_rthz"],
+                               "accel_noise_mps2_rthz", "m/s^2/rtHz", "Allan, at rest; more in flight", 5))
+    return checks
 
 
 def _reference_checks(log):

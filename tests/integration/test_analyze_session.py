@@ -30,7 +30,9 @@ from tests.scripted import (BOOT_US, LoopbackAutopilot, approach_events, console
 
 FLIGHT_S = 10.0
 FIGURES = ("timeline.png", "nav.png", "sigma.png", "nis.png", "fixes.png", "imu.png", "output.png")
-MOVED_M = 30.0  # the truth moved north by this much over a window: every VPE there is wrong
+# the truth moved north by this much over a window: every VPE there is wrong (the sent sigma
+# carries the calibration's 1 % of the range, ~10 m a km out: 30 m was d^2 ~ 9 there)
+MOVED_M = 300.0
 
 
 COMPANION = console_script("companion", "companion")
@@ -143,11 +145,12 @@ def test_nis_against_the_chi_square_of_the_fixes_dof(recorded):
     assert s["nis"]["band_95"] == pytest.approx([chi2.ppf(0.025, 6), chi2.ppf(0.975, 6)])
     assert s["nis"]["gate"] == pytest.approx(chi2.ppf(0.999, 6))
     assert f"median **{s['nis']['median']:.2f}**" in text
-    # The scripted camera's centroids have 0.3 px of noise, the config says 0.5 px: where R
-    # dominates S the NIS is (0.3 / 0.5)^2 = 0.36 of a chi2_6, median 0.36 * 5.35 = 1.9, and the
-    # state's own uncertainty only adds to it. The sample median of ~90 fixes spreads by ~0.2:
-    # below 1.0 or above the chi2_6 median would mean the NIS (or its dof) is not what it says.
-    assert 1.0 < s["nis"]["median"] < chi2.median(6)
+    # The scripted camera's centroids have 0.3 px of noise, the config says 0.5 px, and the fix
+    # noise budget adds the calibration's and the mount's terms to R (docs/photogrammetry.md),
+    # which the scripted camera does not have: the NIS is well below a chi2_6 (0.2-0.3 measured;
+    # it was 1.9 with the pixel term alone). Above the chi2_6 median, or at zero, would mean the
+    # NIS (or its dof) is not what it says.
+    assert 0.05 < s["nis"]["median"] < chi2.median(6)
 
 
 def test_imu_rate_gaps_and_clock_offset(recorded):
@@ -238,7 +241,7 @@ def test_wrong_positions_where_the_truth_moved_and_the_dof_of_the_config(recorde
     assert s["nis"]["dof"] == 5 and s["nis"]["gate"] == pytest.approx(chi2.ppf(0.999, 5))
     # five rows give other NIS (and so other events) than the six the session ran with
     assert not s["events_identical"] and "First difference: event" in altered["report"]
-    # every VPE inside the window is 30 m off against a sigma of a few m at most (d^2 > 44.8 by
+    # every VPE inside the window is 300 m off against a sigma of ~10 m at most (d^2 > 44.8 by
     # far), those outside are judged as before; the cut core log does not cut what was sent.
     # Truth is interpolated between its 5 ms samples: within 5 ms of the window's edges a VPE is
     # moved only in part, and may or may not be wrong.

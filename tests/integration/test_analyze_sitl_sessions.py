@@ -3,8 +3,9 @@
 
 A session recorded with camera frames holds ``on_frame_detection`` calls whose argument is the
 detection record (a JSON object): the analysis once took every object argument for a ``{"b64": ...}``
-blob and refused the session (issue 15). Each segment is 7 s of the copter approach at 2x; the
-images one is analysed again with the autopilot's DataFlash log of the same flight beside it.
+blob and refused the session (issue 15). Each segment is 6 s of the copter approach (at 1x: at 2x
+a loaded machine skips frames); the images one is analysed again with the autopilot's DataFlash
+log of the same flight beside it.
 """
 
 import json
@@ -23,7 +24,7 @@ def landed(request, tmp_path_factory):
     tmp = tmp_path_factory.mktemp(f"sitl_{request.param}")
     rec = tmp / "rec"
     fly = subprocess.run([*SITL, "landing", "--camera", request.param, "--record", str(rec),
-                          "--duration-s", "7", "--speed", "2", "--json", str(tmp / "landing.json")],
+                          "--vehicle", "copter", "--duration-s", "6", "--json", str(tmp / "landing.json")],
                          capture_output=True, text=True, timeout=90)
     assert fly.returncode == 0, fly.stdout[-2000:] + fly.stderr[-2000:]
     out = tmp / "report"
@@ -50,7 +51,12 @@ def test_a_sitl_session_is_analysed(landed):
     assert summary["wrong_positions"] == []
     report = (landed["out"] / "report.md").read_text()
     assert "## Fixes and NIS" in report
-    assert report.splitlines()[2].startswith("## Verdict: ") and summary["verdict"] in ("pass", "attention")
+    assert report.splitlines()[2].startswith("## Verdict: ")
+    checks = {c["name"]: c for c in summary["checks"]}
+    assert checks["wrong positions"]["result"] == "pass" and checks["fixes accepted"]["result"] == "pass"
+    # the IMU of the tlog against the autopilot's attitude, judged against the recorded imu:
+    assert "against the autopilot's attitude" in checks["gyro bias"]["value"]
+    assert "## The IMU characterised (the autopilot's IMU messages in the tlog)" in report
 
 
 def _autopilot_dataflash(path, folder):
@@ -96,7 +102,9 @@ def test_the_autopilots_log_side_by_side_on_the_sessions_clock(landed, tmp_path)
     assert v["received"] == sent == s["vpe"]["count"]
     # on the session's clock (s from its start), through TIMESYNC: 3 ms after the first VPE left
     header = json.loads((folder / "core-0000.jsonl").read_text().splitlines()[0])["h"]
-    assert v["t_first"] == pytest.approx(first_rx - header["unix_ns"] * 1e-9 + 0.003, abs=0.005)
+    # (to 20 ms: the TIMESYNC's accuracy and the tlog's stamping on a loaded machine; a wrong
+    # clock is seconds off)
+    assert v["t_first"] == pytest.approx(first_rx - header["unix_ns"] * 1e-9 + 0.003, abs=0.02)
     checks = {c["name"]: c for c in s["checks"]}
     assert checks["vision received by the autopilot"]["result"] == "pass"
     tr = checks["autopilot's innovation test"]
