@@ -433,6 +433,8 @@ def _cmd_replay(args):
     except FileNotFoundError as exc:
         print(f"companion replay: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.out is not None:
+        replay.check_out_path(args.out, folder)  # before the replay, not after it
     bar = tqdm.tqdm(unit=" records", desc="replay", file=sys.stderr, disable=None, leave=False)
     loading = time.perf_counter()
     compile_kernels()  # numba's import and the kernels' cache: start-up, not the replay's speed
@@ -454,8 +456,16 @@ def _cmd_replay(args):
         print(f"companion replay: wrote {args.out}")
     if args.check:
         recorded = replay.nav_messages(replay.recorded_packets(folder))
-        compared, differing, notes = replay.compare(recorded, replay.nav_messages(result.outputs))
+        replayed = replay.nav_messages(result.outputs)
+        cut = replay.tlog_cut(folder)
+        if cut is not None:  # compare what the tlog kept; the rest is not a difference
+            replayed = replayed[:len(recorded)]
+        compared, differing, notes = replay.compare(recorded, replayed)
         print(f"companion replay --check: {compared} navigation outputs compared, {differing} differ")
+        if cut is not None:
+            print(f"companion replay --check: the recorded tlog is cut short ({cut}): its {len(recorded)} "
+                  "navigation outputs compared with the replay's first ones")
+            status = EXIT_TRUNCATED
         for note in notes:
             print(f"  {note}")
         recorded_by = result.header.get("code_sha256")

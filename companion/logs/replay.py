@@ -25,7 +25,7 @@ import pathlib
 import struct
 
 from companion import config, mavlink_io
-from companion.errors import InputFileError
+from companion.errors import InputFileError, OutputFileError
 from companion.logs import recording
 from companion.photogrammetry import pose
 from companion.reasons import Reason
@@ -37,6 +37,8 @@ NAV_OUTPUTS = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", 
                "GPS_INPUT", "LANDING_TARGET")
 # the Session methods a recording may call: a corrupt or hostile log calls nothing else
 CALLS = ("on_bytes", "on_detections", "on_frame_detection", "tick_second", "timesync_request")
+SESSION_ARGS = frozenset({"unix_offset_ns", "signing_timestamp"})  # what the header may pass the Session
+MAX_NESTING = 64  # brackets a core line may open: a record nests a few
 
 
 @dataclasses.dataclass
@@ -68,7 +70,10 @@ def read_core(folder):
         raise InputFileError(folder, "not a recorded session (no core-0000.jsonl)")
     records, truncated = [], None
     for k, path in enumerate(files):
-        data = path.read_bytes()
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise InputFileError(path, f"cannot read: {exc.strerror or exc}") from None
         whole = _whole_lines(data)
         if whole is not None:
             records += whole
@@ -78,10 +83,12 @@ def read_core(folder):
             try:
                 if not line.endswith(b"\n"):
                     raise ValueError("the line is cut")
+                if line.count(b"[") > MAX_NESTING or line.count(b"{") > MAX_NESTING:
+                    raise ValueError("nested deeper than a record")
                 record = json.loads(line)
                 if not isinstance(record, dict):
                     raise ValueError("not a JSON object")
-            except ValueError as exc:
+            except (ValueError, RecursionError) as exc:
                 last = k == len(files) - 1 and offset + len(line) == len(data)
                 if not last:
                     raise InputFileError(path, f"byte {offset}: corrupt record ({exc})") from None
@@ -97,7 +104,36 @@ def read_core(folder):
     if header.get("format") != recording.FORMAT:
         raise InputFileError(files[0], f"byte 0: recording format {header.get('format')!r}, "
                                        f"this companion reads {recording.FORMAT}")
+    _check_header(header, files[0], folder)
     return header, records[1:], truncated
+
+
+def _integer(value, lo, hi):
+    return not isinstance(value, bool) and isinstance(value, int) and lo <= value <= hi
+
+
+def _check_header(header, path, folder):
+    """InputFileError (the file, the field) unless the header's fields are what Recorder writes:
+    reset_counter 0-255, config a relative path inside the session folder, session_args only the
+    Session's recorded keyword arguments (integers), the unix and monotonic times integers."""
+    def bad(field, why):
+        raise InputFileError(path, f"byte 0: header {field} {why}")
+
+    if not _integer(header.get("reset_counter"), 0, 255):
+        bad("reset_counter", f"must be an integer 0-255, got {str(header.get('reset_counter'))[:40]!r}")
+    cfg = header.get("config")
+    if not isinstance(cfg, str) or not cfg or pathlib.PurePath(cfg).is_absolute() or ".." in pathlib.PurePath(cfg).parts:
+        bad("config", f"must be a path inside the session folder, got {str(cfg)[:80]!r}")
+    args = header.get("session_args", {})
+    if not isinstance(args, dict) or not set(args) <= SESSION_ARGS or not all(
+            _integer(v, -(1 << 63), 1 << 63) for v in args.values()):
+        bad("session_args", f"must map {', '.join(sorted(SESSION_ARGS))} to integers, got {str(args)[:80]!r}")
+    for field in ("unix_ns", "monotonic_ns"):
+        if field in header and not _integer(header[field], -(1 << 63), 1 << 63):
+            bad(field, "must be an integer")
+    for field in ("calibration_sha256", "code_sha256"):
+        if header.get(field) is not None and not isinstance(header[field], str):
+            bad(field, "must be a hex digest")
 
 
 def _whole_lines(data):
@@ -108,7 +144,7 @@ def _whole_lines(data):
         return None
     try:
         records = json.loads(b"[" + data[:-1].replace(b"\n", b",") + b"]")
-    except ValueError:
+    except (ValueError, RecursionError):  # RecursionError: 100 000 nested [ (the reader says where)
         return None
     return records if all(isinstance(r, dict) for r in records) else None
 
@@ -163,7 +199,9 @@ def _replay_calls(folder, header, records, truncated, session, progress, on_call
         if call is None:
             raise InputFileError(folder, f"record {i + 1}: unknown call {name!r}")
         try:
-            now_ns = int(record["n"])
+            now_ns = record["n"]
+            if not _integer(now_ns, -(1 << 63), 1 << 63):  # Infinity, 1e400, "5"
+                raise ValueError(f"n {str(now_ns)[:40]} is not an integer time")
             args = [_arg(a) for a in record.get("a", ())]
         except (KeyError, TypeError, ValueError, binascii.Error) as exc:
             raise InputFileError(folder, f"record {i + 1}: a malformed call ({type(exc).__name__}: "
@@ -298,11 +336,34 @@ def read_tlog(path):
     return out
 
 
+def check_out_path(path, session):
+    """OutputFileError unless path can take ``replay --out`` - checked before the replay: its
+    folder exists, and it is not inside the session folder (the recorded evidence: a replay must
+    never overwrite what it replays)."""
+    path, session = pathlib.Path(path), pathlib.Path(session).resolve()
+    parent = path.parent.resolve()
+    if not parent.is_dir():
+        raise OutputFileError(path, f"{path.parent} is not a folder")
+    if parent == session or session in parent.parents:
+        raise OutputFileError(path, f"inside the session folder {session}: the replay would overwrite the "
+                                    "recording it replays; write it elsewhere")
+    if path.is_dir():
+        raise OutputFileError(path, "is a folder")
+
+
 def write_tlog(path, packets):
-    """packets: [(unix_us, bytes)] in time order."""
-    with open(path, "wb") as f:
-        for unix_us, data in packets:
-            f.write(struct.pack(">Q", unix_us) + data)
+    """packets: [(unix_us, bytes)] in time order. Written to a temporary file beside path and
+    moved into place; OutputFileError if it cannot be."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            for unix_us, data in packets:
+                f.write(struct.pack(">Q", unix_us) + data)
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OutputFileError(path, f"cannot write: {exc.strerror or exc}") from None
 
 
 def nav_messages(packets, component=mavlink_io.COMPONENT_ID):
@@ -342,6 +403,32 @@ def compare(recorded, replayed):
     if extra:
         notes.append(f"{len(recorded)} outputs recorded, {len(replayed)} replayed")
     return max(len(recorded), len(replayed)), differing + extra, notes
+
+
+def tlog_cut(folder):
+    """None when the session's tlog parts are whole, else what is wrong with them as text: none
+    there, one empty, or one ending inside a record (a crash, a copy cut short). ``replay
+    --check`` then compares what the tlog holds and says it is cut short (exit 3), rather than
+    calling every replayed output one that differs."""
+    parts = _part_files(folder, "session", ".tlog")
+    if not parts:
+        return "no session-0000.tlog"
+    for path in parts:
+        data = path.read_bytes()
+        if not data:
+            return f"{path.name} is empty"
+        i = 0
+        while i < len(data):
+            if len(data) - i < 11:
+                return f"{path.name} cut at byte {i}"
+            magic, length = data[i + 8], data[i + 9]
+            if magic not in (0xFD, 0xFE):
+                return None  # read_tlog says what is wrong
+            n = (12 + length + (13 if data[i + 10] & 0x01 else 0)) if magic == 0xFD else 8 + length
+            if i + 8 + n > len(data):
+                return f"{path.name} cut at byte {i}"
+            i += 8 + n
+    return None
 
 
 def recorded_packets(folder):

@@ -207,3 +207,91 @@ def test_over_max_total_mb_only_our_older_sessions_are_deleted(tmp_path):
     # and ours is private: the flight's positions are in it
     assert rec.folder.stat().st_mode & 0o777 == 0o700
     assert all(p.stat().st_mode & 0o077 == 0 for p in rec.folder.rglob("*"))
+
+
+def _main(capsys, *args):
+    """companion's main in this process: (exit status, stdout, stderr)."""
+    from companion.__main__ import main
+
+    rc = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _copy_with_header(session, tmp_path, name, edit):
+    import shutil
+
+    copy = tmp_path / name
+    shutil.copytree(recording.session_folder(session["root"]), copy)
+    core = sorted(copy.glob("core-*.jsonl"))[0]
+    first, rest = core.read_bytes().split(b"\n", 1)
+    record = json.loads(first)
+    edit(record["h"])
+    core.write_bytes(json.dumps(record).encode() + b"\n" + rest)
+    return copy
+
+
+@pytest.mark.parametrize("name, edit, field", [
+    ("no_reset_counter", lambda h: h.pop("reset_counter"), "reset_counter"),
+    ("reset_counter_x", lambda h: h.update(reset_counter="x"), "reset_counter"),
+    ("config_5", lambda h: h.update(config=5), "config"),
+    ("no_config", lambda h: h.pop("config"), "config"),
+    ("config_outside", lambda h: h.update(config="/etc/passwd"), "config"),
+    ("session_args_list", lambda h: h.update(session_args=[1]), "session_args"),
+    ("session_args_key", lambda h: h.update(session_args={"solve": 1}), "session_args"),
+])
+def test_a_corrupt_session_header_is_one_line_and_exit_2(session, tmp_path, capsys, name, edit, field):
+    # issue 14 item 10: tracebacks and exit 1
+    copy = _copy_with_header(session, tmp_path, name, edit)
+    rc, out, err = _main(capsys, "replay", copy)
+    assert rc == 2 and f"header {field}" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("n", [b"Infinity", b"1e400", b'"5"', b"[" * 100_000])
+def test_a_corrupt_record_is_one_line_and_exit_2(session, tmp_path, capsys, n):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(recording.session_folder(session["root"]), copy)
+    core = sorted(copy.glob("core-*.jsonl"))[0]
+    lines = core.read_bytes().splitlines(keepends=True)
+    k = next(i for i, line in enumerate(lines) if line.startswith(b'{"c"'))
+    lines[k] = b'{"c": "tick_second", "n": ' + n + b', "a": []}\n'
+    core.write_bytes(b"".join(lines))
+    rc, out, err = _main(capsys, "replay", copy)
+    assert rc == 2 and "Traceback" not in err and ("record" in err or "byte" in err), err
+
+
+@pytest.mark.parametrize("how", ["missing", "empty", "cut"])
+def test_replay_check_of_a_cut_or_missing_tlog_says_cut_short_exit_3(session, tmp_path, capsys, how):
+    # issue 14 item 11: "2552 of 2552 differ", exit 1
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(recording.session_folder(session["root"]), copy)
+    tlogs = sorted(copy.glob("session-*.tlog"))
+    for extra in tlogs[1:]:
+        extra.unlink()
+    if how == "missing":
+        tlogs[0].unlink()
+    elif how == "empty":
+        tlogs[0].write_bytes(b"")
+    else:
+        data = tlogs[0].read_bytes()
+        tlogs[0].write_bytes(data[:len(data) // 2])
+    rc, out, err = _main(capsys, "replay", copy, "--check")
+    assert rc == 3 and "cut short" in out and " 0 differ" in out, out + err
+
+
+def test_replay_out_is_checked_before_the_replay_and_never_into_the_session(session, tmp_path, capsys):
+    # issue 14 item 13: a traceback after the whole replay; the recorded tlog silently overwritten
+    folder = recording.session_folder(session["root"])
+    tlog = folder / "session-0000.tlog"
+    before = tlog.read_bytes()
+    rc, out, err = _main(capsys, "replay", folder, "--out", tlog)
+    assert rc == 2 and "would overwrite the recording" in err and "replay:" not in out, out + err
+    assert tlog.read_bytes() == before
+    rc, out, err = _main(capsys, "replay", folder, "--out", tmp_path / "no" / "such" / "x.tlog")
+    assert rc == 2 and "is not a folder" in err and "calls" not in out, out + err
+    rc, out, err = _main(capsys, "replay", folder, "--out", tmp_path / "x.tlog")
+    assert rc == 0 and (tmp_path / "x.tlog").stat().st_size > 0, out + err
