@@ -160,7 +160,7 @@ def _session_vpes(monkeypatch, autopilot, **kw):
     monkeypatch.setattr(ts, "approach_events", as_autopilot)
     session = Session(ts.settings(**kw))
     sent, _ = ts.fly(session, np.random.default_rng(7), duration_s=6.0, gnss_lost_s=100.0)
-    assert len(sent) > 30
+    assert len(sent) > 10  # 30 Hz fused, 10 Hz in camera mode
     return session, sent
 
 
@@ -206,3 +206,16 @@ def test_the_config_key(tmp_path):
     with pytest.raises(ConfigError) as exc:
         config.load_service(path)
     assert exc.value.key == "output.local_frame"
+
+
+def test_camera_mode_fixes_go_out_in_the_autopilots_frame(monkeypatch):
+    """output.mode camera: each accepted fix alone (Session._send_camera_fix), the same rule."""
+    points = {}
+    for frame, autopilot in (("px4", 12), ("ardupilot", 3), ("tangent", 0)):
+        session, sent = _session_vpes(monkeypatch, autopilot, output_mode="camera")
+        origin = session._output_origin()
+        points[frame] = (np.array([[m.x, m.y, m.z] for m in sent]), earth.ecef_from_lla(np.array(
+            [local_frame.lla_from_ned(frame, m.x, m.y, m.z, origin) for m in sent])))
+    for frame in ("ardupilot", "tangent"):
+        assert np.abs(points[frame][1] - points["px4"][1]).max() < 1e-3, frame
+    assert np.abs(points["px4"][0] - points["tangent"][0]).max() > 1.0
