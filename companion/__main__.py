@@ -329,6 +329,12 @@ def _cmd_pose(args):
                 raw = f.read()
         except OSError as exc:
             raise InputFileError(args.image, f"cannot read: {exc.strerror or exc}") from None
+        from companion.camera_sources import declared_size
+
+        size = declared_size(raw)  # checked before decoding: a 1 MB PNG may decode to 1.2 GB
+        if size is not None and size != (camera.width_px, camera.height_px):
+            raise InputFileError(args.image, f"{size[0]}x{size[1]} px, the calibration's camera gives "
+                                             f"{camera.width_px}x{camera.height_px}: not decoded")
         # imdecode, not imread: imread logs its own warning on stderr for a bad path
         image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
         if image is None:

@@ -106,3 +106,21 @@ def test_an_image_declaring_more_pixels_than_the_camera_is_not_decoded(tmp_path,
     decoded.clear()
     assert cs.decode(12, 8, cs.JPEG, jpeg.tobytes()) is None and not decoded
     assert cs.read_image(tmp_path, (12, 8)) is None  # a folder, not a frame
+
+
+def test_companion_pose_does_not_decode_an_image_larger_than_the_camera(tmp_path, capsys, monkeypatch):
+    # item 14: a 1.1 MB PNG decoding to 20000 x 20000 took companion pose to 2.4 GB
+    import json
+
+    import cv2
+    import numpy as np
+
+    from companion.__main__ import main
+
+    ok, png = cv2.imencode(".png", np.zeros((4000, 5000), np.uint8))
+    (tmp_path / "big.png").write_bytes(png.tobytes())
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: pytest.fail("decoded"))
+    rc = main(["pose", "--image", str(tmp_path / "big.png"), "--calib", str(config.DEFAULT_CALIBRATION),
+               "--landmarks", str(config.DEFAULT_LANDMARKS)])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 2 and "5000x4000 px" in out["error"], out
