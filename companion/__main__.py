@@ -48,6 +48,12 @@ EXIT_NOT_ANALYSED = 4  # analyze: the report is written, but its main job could 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
 
 
+def _version():
+    from companion import __version__
+
+    return __version__
+
+
 def build_parser():
     """The argparse parser of ``companion`` with its subcommands."""
     from companion.ins import DEFAULT_MAX_GAP
@@ -55,6 +61,7 @@ def build_parser():
     parser = argparse.ArgumentParser(
         prog="companion",
         description="GNSS-free landing navigation: strapdown INS + photogrammetric fixes.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     ins = commands.add_parser(
@@ -130,6 +137,8 @@ def build_parser():
     an.add_argument("--autopilot-log", default=None, metavar="LOG",
                     help="with a session: the autopilot's own log (.bin, .ulg) of the same flight, "
                          "read for what it did with our vision, on the session's clock")
+    an.add_argument("--csv", action="store_true",
+                    help="also write every plotted series as CSV in DIR/csv/ (PlotJuggler, spreadsheets)")
     an.set_defaults(handler=_cmd_analyze)
 
     pose = commands.add_parser(
@@ -257,7 +266,7 @@ def _cmd_analyze(args):
 
     report = analyze.analyze(args.path, args.out, start=args.start, duration=args.duration,
                              origin=args.origin, max_gap=args.max_gap, config=args.config,
-                             autopilot_log=args.autopilot_log)
+                             autopilot_log=args.autopilot_log, csv=args.csv)
     for line in report.lines:
         print(f"companion analyze: {line}")
     print(f"companion analyze: wrote {report.path}", file=sys.stderr)

@@ -79,10 +79,10 @@ def default_start(log, origin=None):
 
 
 def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=None,
-                          max_gap=ins.DEFAULT_MAX_GAP, config=None, autopilot_log=None):
+                          max_gap=ins.DEFAULT_MAX_GAP, config=None, autopilot_log=None, csv=False):
     """The autopilot-log report (see the module docstring). config: the service config whose
     ``imu:`` the measured IMU is judged against (default: the shipped companion.yaml). Returns a
-    :class:`Report`."""
+    :class:`Report`. csv: every plotted series also as CSV in out_dir/csv/."""
     if autopilot_log is not None:
         raise InputFileError(path, "--autopilot-log goes with a session; this is an autopilot log")
     log = readers.read_log(path)
@@ -124,6 +124,10 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
                 f.write(content)
         except OSError as exc:
             raise OutputFileError(f"{target}: cannot write: {exc.strerror or exc}") from None
+    if csv:
+        from companion.logs import csv_export
+
+        csv_export.autopilot_log(out_dir, log, st, run, vision)
     lines = [f"{path}: {log.format}, IMU {log.imu.source} at {timing.rate_hz:.1f} Hz"
              + (f", {len(timing.gaps)} gaps" if integrable else " (too slow to integrate)"),
              f"verdict: {verdict.overall(checks)} ("

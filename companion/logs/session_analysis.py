@@ -407,12 +407,12 @@ def _open_session(path):
 
 
 def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, max_gap=None, config=None,
-                    autopilot_log=None):
+                    autopilot_log=None, csv=False):
     """The session report (see the module docstring). The autopilot-log options start, origin
     and config do not apply (InputFileError when given: a session's filter settings are those it
     recorded); duration and max_gap are ignored. autopilot_log: the autopilot's own log of the
-    same flight, read for what it did with our vision and put on the session's clock. Returns a
-    :class:`Report`."""
+    same flight, read for what it did with our vision and put on the session's clock. csv: every
+    plotted series also as CSV in out_dir/csv/. Returns a :class:`Report`."""
     import json
     import pathlib
     import time
@@ -529,6 +529,10 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
             pathlib.Path(target).write_text(content, encoding="utf-8")
         except OSError as exc:
             raise OutputFileError(f"{target}: cannot write: {exc.strerror or exc}") from None
+    if csv:
+        from companion.logs import csv_export
+
+        csv_export.session(out_dir, nav_t, nav, fixes, nis, sent, imu, vision)
     same = "identical to" if summary["events_identical"] else "DIFFERENT from"
     fix_text = ", ".join(f"{k} {v}" for k, v in sorted(summary["fixes"].items())) or "none"
     lines = [f"{folder}: {summary['span_s']:.1f} s, {result.calls} calls replayed in {replay_wall_s:.2f} s; "

@@ -95,7 +95,7 @@ def test_the_autopilots_log_side_by_side_on_the_sessions_clock(landed, tmp_path)
     bin_path, sent, first_rx = _autopilot_dataflash(tmp_path / "ap.bin", folder)
     out = tmp_path / "report"
     r = subprocess.run([*COMPANION, "analyze", str(landed["rec"]), "--out", str(out), "--autopilot-log",
-                        str(bin_path)], capture_output=True, text=True, timeout=90)
+                        str(bin_path), "--csv"], capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
     v = s["autopilot_log"]["vision"]
@@ -112,3 +112,7 @@ def test_the_autopilots_log_side_by_side_on_the_sessions_clock(landed, tmp_path)
     assert s["verdict"] in ("attention", "fail")
     text = (out / "report.md").read_text()
     assert "## The autopilot's side (ap.bin)" in text and (out / "vision.png").exists()
+    # --csv: what was sent and what the autopilot received, row for row
+    assert len((out / "csv" / "sent.csv").read_text().splitlines()) == 1 + sent
+    assert len((out / "csv" / "vision_received.csv").read_text().splitlines()) == 1 + sent
+    assert (out / "csv" / "nav.csv").read_text().startswith("t_s,imu_t_s,lat_deg,lon_deg,h_m,")

@@ -90,7 +90,7 @@ def test_px4_vision_fusion_read_from_its_ulog(tmp_path):
 def test_px4_log_analysed_with_its_vision(tmp_path):
     from companion.logs import analyze
 
-    report = analyze.analyze(px4_flight(tmp_path / "px4.ulg"), tmp_path / "out")
+    report = analyze.analyze(px4_flight(tmp_path / "px4.ulg"), tmp_path / "out", csv=True)
     text = (tmp_path / "out" / "report.md").read_text()
     assert "## The autopilot's side (px4.ulg)" in text and (tmp_path / "out" / "vision.png").exists()
     assert "| 10.500 | warning | [ekf2] vision position rejected |" in text
@@ -102,3 +102,11 @@ def test_px4_log_analysed_with_its_vision(tmp_path):
     assert checks["autopilot's innovation test"] == "attention"  # 10 % rejected
     assert checks["autopilot fused vision"] == "pass" and s["verdict"] == report.verdict
     assert np.isfinite(s["imu"]["rate_hz"])
+    # --csv: every plotted series, a header of names with units
+    csv = tmp_path / "out" / "csv"
+    rows = (csv / "vision_test_ratio.csv").read_text().splitlines()
+    assert rows[0] == "t_s,test_ratio" and len(rows) == 1 + 100
+    assert (csv / "imu.csv").read_text().splitlines()[0] == (
+        "t_s,gyro_x_deg_s,gyro_y_deg_s,gyro_z_deg_s,accel_x_m_s2,accel_y_m_s2,accel_z_m_s2")
+    assert len((csv / "vision_received.csv").read_text().splitlines()) == 1 + 301
+    assert '"warning","[ekf2] vision position rejected"' in (csv / "messages.csv").read_text()
