@@ -87,7 +87,8 @@ def _capture_target(text, base_dir):
         return text  # a GStreamer pipeline: only OpenCV can tell
     if m and m.group(2):
         if m.group(1).lower() not in URL_SCHEMES:
-            raise ValueError(f"unknown URL scheme {m.group(1)!r} in {text!r} (known: {', '.join(URL_SCHEMES)})")
+            raise ValueError(f"unknown URL scheme {m.group(1)!r} in {text!r} "
+                             f"(known: {', '.join(URL_SCHEMES)})")
         return text
     if m and not text.startswith(("/", ".")):
         raise ValueError(f"unknown source kind {m.group(1) + ':'!r} in {text!r}; expected sitl:HOST:PORT, "

@@ -208,7 +208,8 @@ def read_regular_file(path, max_bytes):
         if fd is not None:
             os.close(fd)
     if len(raw) > max_bytes:  # it grew while we read
-        raise ConfigError(path, None, f"too large: more than the {max_bytes} bytes a file of this kind may be")
+        raise ConfigError(path, None, f"too large: more than the {max_bytes} bytes a file of this kind "
+                                      "may be")
     return raw
 
 
@@ -838,8 +839,8 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
         decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"),
         messages=tuple(messages), signing_key=signing_key, go_around=go_around, set_origin=set_origin)
     if settings.output_rate_hz > settings.imu_rate_hz:  # an output instant is an IMU sample
-        raise ConfigError(path, "output.rate_hz", f"must not exceed mavlink.imu_rate_hz "
-                                                  f"({settings.imu_rate_hz:g} Hz), got {settings.output_rate_hz:g}")
+        raise ConfigError(path, "output.rate_hz", "must not exceed mavlink.imu_rate_hz "
+                          f"({settings.imu_rate_hz:g} Hz), got {settings.output_rate_hz:g}")
     detections = _endpoint(cam.get("detections", "udpin:127.0.0.1:14600"), path, "camera.detections")
     if detections.kind != "udpin":
         raise ConfigError(path, "camera.detections", "the detections stream is received on udpin:HOST:PORT")

@@ -251,7 +251,8 @@ def pressure_altitude_m(pressure_hpa):
 # stations, companion computers and the peripherals that send heartbeats of their own
 NOT_A_VEHICLE = frozenset(getattr(mavlink, f"MAV_TYPE_{name}") for name in (
     "GCS", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION", "FLARM", "SERVO",
-    "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH") if hasattr(mavlink, f"MAV_TYPE_{name}"))
+    "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH")
+    if hasattr(mavlink, f"MAV_TYPE_{name}"))
 
 
 def is_autopilot_heartbeat(msg):

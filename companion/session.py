@@ -357,7 +357,8 @@ class Session:
 
     def on_message(self, msg, now_ns):
         kind = msg.get_type()
-        if kind not in self._ANY_SENDER and (msg.get_srcSystem(), msg.get_srcComponent()) != self._autopilot_ids:
+        if (kind not in self._ANY_SENDER
+                and (msg.get_srcSystem(), msg.get_srcComponent()) != self._autopilot_ids):
             return self._not_autopilot(msg)
         route = self._routes.get(kind)
         if route is None:  # the first of its kind: its counter and handler, looked up once

@@ -27,7 +27,9 @@ from sitl import landing
 
 FAULTS = ("camera-stop@{t}:3", "occlude=G@{t}:3", "spurious=R@{t}:2", "imu-stop@{t}:1.5", "garbage@{t}:3",
           "reboot@{t}:1", "foreign@{t}:5")
-FOREIGN_HZ = 10.0  # bursts a second (each of six datagrams) of the foreign system (the fault is this supervisor's, not the autopilot's)
+# bursts a second (six datagrams each) of the foreign system: the fault is this supervisor's, not
+# the emulated autopilot's
+FOREIGN_HZ = 10.0
 SIGKILL_PROBABILITY = 0.2  # of an approach getting the daemon killed mid-way
 FAULT_WINDOW_S = (8.0, 30.0)  # where in the approach a fault starts (simulated s)
 
@@ -76,7 +78,8 @@ class _Foreign:
             return
         self._next = t + 1.0 / FOREIGN_HZ
         m, tms = self.mav, int(t * 1000)
-        for msg in (m.heartbeat_encode(1, 3, 0x81, 10, 4), m.gps_global_origin_encode(560000000, 380000000, 0),
+        for msg in (m.heartbeat_encode(1, 3, 0x81, 10, 4),
+                    m.gps_global_origin_encode(560000000, 380000000, 0),
                     m.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_ON_GROUND),
                     m.gps_raw_int_encode(tms * 1000, 3, 560000000, 380000000, 100000, 100, 100, 1000, 0, 12),
                     m.highres_imu_encode(tms * 1000 + 777_000_000, 0, 0, -9.8, 0.2, 0, 0, 0, 0, 0, 1000, 0, 0,

@@ -96,7 +96,8 @@ def _detections_json_case(folder, rng):
     number = rng.choice(("1.5", "600", '"600"', "true", "false", "null", "1e400", "-1e400", "NaN",
                          "Infinity", "9" * 400, "-" + "9" * 30, "1e5", "100001", "[1]", "{}", "0"))
     pair = rng.choice((f"[{number}, 2.5]", f"[2.5, {number}]", "[1, 2, 3]", "[]", number, "null"))
-    time_usec = rng.choice(("12345", "-1", "9" * 400, "1.5", '"12"', "true", str(1 << 63), str((1 << 63) - 1)))
+    time_usec = rng.choice(("12345", "-1", "9" * 400, "1.5", '"12"', "true", str(1 << 63),
+                            str((1 << 63) - 1)))
     depth = rng.choice((0, 0, 0, 1, 50, 5000, 30000))
     text = f'{{"time_usec": {time_usec}, "uv_px": [{pair}, null, [3.0, 4.0]]}}'
     if depth:
@@ -105,7 +106,8 @@ def _detections_json_case(folder, rng):
         text = mutate(text.encode(), rng).decode("latin-1")
     time_usec, uv_px = parse_detections(text.encode("latin-1"))
     assert isinstance(time_usec, int) and 0 <= time_usec < 1 << 63
-    assert all(p is None or (len(p) == 2 and all(isinstance(x, float) and abs(x) <= 1e5 for x in p)) for p in uv_px)
+    assert all(p is None or (len(p) == 2 and all(isinstance(x, float) and abs(x) <= 1e5 for x in p))
+               for p in uv_px)
     _detections_session().on_detections(time_usec, uv_px, 5_000_000_000)
 
 

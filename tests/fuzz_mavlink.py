@@ -269,12 +269,14 @@ def foreign_frame(rng, packer, t):
     tms = rng.randint(0, 2**32 - 1)
     f = rng.choice((0.0, 1e6, -9.8, rng.uniform(-1e3, 1e3), float("nan")))
     choices = (
-        lambda: packer.heartbeat_encode(rng.randint(0, 40), rng.choice((3, 12, 0, 8)), 0x81, rng.randint(0, 30), 4),
+        lambda: packer.heartbeat_encode(rng.randint(0, 40), rng.choice((3, 12, 0, 8)), 0x81,
+                                        rng.randint(0, 30), 4),
         lambda: packer.heartbeat_encode(6, 8, 0, 0, 4),  # a GCS
         lambda: packer.gps_global_origin_encode(lat, lon, rng.randint(-10**6, 10**7)),
         lambda: packer.extended_sys_state_encode(0, rng.choice((1, 2, 3, 4))),
         lambda: packer.gps_raw_int_encode(tms * 1000, 3, lat, lon, 100_000, 100, 100, 1000, 0, 12),
-        lambda: packer.global_position_int_encode(tms, lat, lon, 100_000, 0, rng.randint(-30000, 30000), 0, 0, 0),
+        lambda: packer.global_position_int_encode(tms, lat, lon, 100_000, 0, rng.randint(-30000, 30000),
+                                                  0, 0, 0),
         lambda: packer.attitude_quaternion_encode(tms, 0.0, 1.0, 0.0, 0.0, 0, 0, 0),
         lambda: packer.highres_imu_encode(int(t * 1e6) + rng.randint(-10**9, 10**12), f, 0, -9.8, f, 0, 0,
                                           0, 0, 0, 1000, 0, 0, 20, 0x3F),

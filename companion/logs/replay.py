@@ -122,7 +122,8 @@ def _check_header(header, path, folder):
     if not _integer(header.get("reset_counter"), 0, 255):
         bad("reset_counter", f"must be an integer 0-255, got {str(header.get('reset_counter'))[:40]!r}")
     cfg = header.get("config")
-    if not isinstance(cfg, str) or not cfg or pathlib.PurePath(cfg).is_absolute() or ".." in pathlib.PurePath(cfg).parts:
+    if (not isinstance(cfg, str) or not cfg or pathlib.PurePath(cfg).is_absolute()
+            or ".." in pathlib.PurePath(cfg).parts):
         bad("config", f"must be a path inside the session folder, got {str(cfg)[:80]!r}")
     args = header.get("session_args", {})
     if not isinstance(args, dict) or not set(args) <= SESSION_ARGS or not all(

@@ -803,7 +803,8 @@ def test_a_second_autopilot_is_reported_not_followed():
     sess = Session(settings())
     flown = fly(sess, evs)
     assert_safe(flown)
-    beats = sum(1 for t, kind, p in events() if kind == "mavlink" and p.get_type() == "HEARTBEAT" and t >= 3.0)
+    beats = sum(1 for t, kind, p in events()
+                if kind == "mavlink" and p.get_type() == "HEARTBEAT" and t >= 3.0)
     assert sess.ap.system_id == 1 and sess.ap.component_id == 1 and sess.ap.vehicle_type == 1
     assert sess.counters["second_autopilot_heartbeat"] == beats
     assert sess.counters["ignored_not_autopilot"] == beats  # the GCS's

@@ -202,7 +202,8 @@ def test_over_max_total_mb_only_our_older_sessions_are_deleted(tmp_path):
     assert not (root / "20210101T000000Z-r000").exists() and not (root / "20210101T000001Z-r001").exists()
     for name, data in keep.items():
         assert (root / name / "core-0000.jsonl").read_bytes() == data
-    assert (outside / "data.bin").stat().st_size == 300_000 and (root / "20200101T000001Z-r000-2").is_symlink()
+    assert (outside / "data.bin").stat().st_size == 300_000
+    assert (root / "20200101T000001Z-r000-2").is_symlink()
     assert rec.failed is None and rec.folder.exists()
     # and ours is private: the flight's positions are in it
     assert rec.folder.stat().st_mode & 0o777 == 0o700

@@ -279,7 +279,8 @@ def _service_with(tmp_path, section, key, value):
     return write(tmp_path, "c.yaml", yaml.safe_dump(data))
 
 
-@pytest.mark.parametrize("section, key", [(s, k) for s, keys in config._SERVICE_SECTIONS.items() for k in keys])
+@pytest.mark.parametrize("section, key",
+                         [(s, k) for s, keys in config._SERVICE_SECTIONS.items() for k in keys])
 @pytest.mark.parametrize("value", [1e300, -1e300])
 def test_every_key_of_the_service_config_refuses_an_absurd_number_by_name(tmp_path, fast_calibration, section,
                                                                          key, value):

@@ -47,7 +47,8 @@ def test_landmark_maps_that_cannot_work_are_refused(tmp_path, old, new, key):
 def test_a_nearly_collinear_map_far_out_is_refused_not_overflowed(tmp_path):
     path = tmp_path / "l.yaml"
     path.write_text(LANDMARKS.replace("[100.0, -30.0, 0.0]", "[-99000.0, 0.0, 0.0]")
-                    .replace("[100.0, 30.0, 0.0]", "[99000.0, 0.0, 0.0]").replace("[200.0, 0.0, 0.0]", "[0.0, 1.0, 0.0]"))
+                    .replace("[100.0, 30.0, 0.0]", "[99000.0, 0.0, 0.0]")
+                    .replace("[200.0, 0.0, 0.0]", "[0.0, 1.0, 0.0]"))
     with pytest.raises(ConfigError, match="collinear"):
         config.load_landmarks(path)
     path.write_text(LANDMARKS)
