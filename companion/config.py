@@ -627,7 +627,7 @@ _SERVICE_SECTIONS = {
     "touchdown": ("lat_deg", "lon_deg", "h_m"),
     "imu": ("gyro_noise_dph_rthz", "gyro_bias_dph", "accel_noise_mps2_rthz", "accel_bias_mps2"),
     "filter": ("fusion_horizon_s", "gate_probability", "measurements", "baro_aiding", "r_scale_max",
-               "reset_after_s", "reset_fixes"),
+               "reset_after_s", "reset_fixes", "transfer_alignment"),
     "output": ("rate_hz", "mode", "messages", "frame", "shadow", "pos_sd_limit_m", "pos_sd_floor_m",
                "min_fixes", "max_rejected_streak", "coast_limit_s", "decision_height_m", "go_around",
                "set_origin", "local_frame"),
@@ -789,9 +789,10 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
     for key, value in (("go_around", go_around), ("set_origin", set_origin)):
         if not isinstance(value, bool):
             raise ConfigError(path, f"output.{key}", f"expected true or false, got {value!r}")
-    baro_aiding = flt.get("baro_aiding", True)
-    if not isinstance(baro_aiding, bool):
-        raise ConfigError(path, "filter.baro_aiding", f"expected true or false, got {baro_aiding!r}")
+    baro_aiding, transfer = flt.get("baro_aiding", True), flt.get("transfer_alignment", True)
+    for key, value in (("baro_aiding", baro_aiding), ("transfer_alignment", transfer)):
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"filter.{key}", f"expected true or false, got {value!r}")
     from companion.mavlink_io import load_signing_key
     from companion.session import OUTPUT_MESSAGES
 
@@ -834,7 +835,7 @@ def load_service(path=DEFAULT_SERVICE, *, parsed_sha256=None):
         max_rejected_streak=_positive(out, "max_rejected_streak", path, 5, "output", integer=True),
         coast_limit_s=(None if out.get("coast_limit_s") is None
                        else _positive(out, "coast_limit_s", path, None, "output")),
-        system_id=system_id, shadow=shadow, baro_aiding=baro_aiding,
+        system_id=system_id, shadow=shadow, baro_aiding=baro_aiding, transfer_alignment=transfer,
         output_mode=_choice(out, "mode", path, "fused", "output", ("fused", "camera")),
         decision_height_m=_non_negative(out, "decision_height_m", path, 30.0, "output"),
         messages=tuple(messages), signing_key=signing_key, go_around=go_around, set_origin=set_origin)

@@ -41,7 +41,7 @@ import math
 
 import numpy as np
 
-from companion import earth, eskf, frames, vision
+from companion import earth, eskf, frames, reference, vision
 from companion.consistency import FixMonitor, MonitorConfig
 from companion.reasons import Reason
 from companion.strapdown import ImuLimits, Strapdown, VerticalMode
@@ -128,6 +128,7 @@ class Estimator:
         self._last_means = None
         self._H = vision.H_matrix(config.fix_form)
         self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
+        self._reference_gate = eskf.chi2_gate(config.gate_probability, reference.H.shape[0])
         self.monitor = FixMonitor(config.monitor, self._H.shape[0])
         self._last_R = None  # the latest fix's R (unscaled), for a reset to the fixes
         # the delayed-fusion horizon: a record of the state after every sample (see _record)
@@ -162,12 +163,22 @@ class Estimator:
 
     def on_pose_fix(self, fix):
         """Offer a PoseFix. Returns a CorrectionResult; only an accepted fix changes the state."""
+        return self._count(self._offer(fix))
+
+    def on_reference_fix(self, fix):
+        """Offer the autopilot's solution, a :class:`companion.reference.ReferenceFix` (transfer
+        alignment): fused as a camera fix is (at its own time through the delayed-fusion horizon,
+        gated by its NIS), but neither counted in ``fix_counts`` nor seen by the monitor.
+        Returns a CorrectionResult."""
+        return self._offer(fix)
+
+    def _offer(self, fix):
         if not fix.is_finite():
-            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.NON_FINITE))
+            return eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.NON_FINITE)
         lateness = self.sins.t - fix.t
         if fix.t <= self._last_fix_t or lateness > self.config.fusion_horizon or (
                 lateness < -self.config.max_fix_age):
-            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
+            return eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE)
         if lateness > self.config.max_fix_age:
             return self._fuse_late(fix)
         result = self._fuse_now(fix)
@@ -179,6 +190,11 @@ class Estimator:
     def _fuse_now(self, fix):
         self._propagate()
         nav = self.sins.state()
+        if isinstance(fix, reference.ReferenceFix):
+            z = reference.residual(nav, fix)
+            R = reference.R_matrix(fix, frames.rpy_from_q(nav.q_nb))
+            dx, P, result = eskf.correct(self.P, z, reference.H, R, self._reference_gate, fix.t)
+            return self._apply(fix, dx, P, result)
         form = self.config.fix_form
         z = vision.residual(nav, fix, form)
         R = vision.R_matrix(fix, form, frames.rpy_from_q(nav.q_nb))
@@ -193,6 +209,11 @@ class Estimator:
                 P = P * growth if result.accepted else self.P * growth
                 if not result.accepted:
                     self._set_P(P)
+        return self._apply(fix, dx, P, result)
+
+    def _apply(self, fix, dx, P, result):
+        """An update's outcome into the state: an accepted one's P and feedback (or a numerical
+        fault). Returns the result."""
         if result.accepted:
             if not (_all(np.isfinite(P), axis=None) and _all(P.diagonal() > 0.0)):
                 self._numerical_fault(fix.t)
@@ -207,7 +228,7 @@ class Estimator:
                 self._last_fix_t = fix.t
         elif result.reason is Reason.NUMERICAL_FAULT:
             self._numerical_fault(fix.t)
-        return self._count(result)
+        return result
 
     def reset_to_fixes(self, t_fix):
         """Re-initialise position, velocity and attitude from the monitor's run of consistent
@@ -252,14 +273,14 @@ class Estimator:
         """Go back to the record of the last sample at the fix, fuse, replay the samples after it."""
         history = self._history
         if history[0][0] > fix.t:
-            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE))
+            return eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE)
         t_last = fix.t + self.config.max_fix_age
         j = len(history) - 1
         while history[j][0] > t_last:  # the records are few after a fix's time: search back
             j -= 1
         if fix.t - history[j][3][0] > self.config.max_fix_age:  # the SINS time there
             # captured inside an IMU gap: there is no state at its time to compare it with
-            return self._count(eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.IMU_GAP))
+            return eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.IMU_GAP)
         h_aid_now = self.sins.h_aid
         later = []
         for _ in range(len(history) - j - 1):

@@ -68,7 +68,7 @@ import operator
 
 import numpy as np
 
-from companion import earth, eskf, frames, local_frame, mavlink_io, vision
+from companion import earth, eskf, frames, local_frame, mavlink_io, reference, vision
 from companion.estimator import Estimator
 from companion.phases import AUTOPILOT_PX4, AutopilotState, Phase, PhaseMachine
 from companion.photogrammetry.pose import Prior, solve
@@ -98,6 +98,9 @@ TIMESYNC_ASKED = 8  # our latest requests a reply may answer (1.6 s of them at 5
 BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anything else is a fault
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
+REFERENCE_INTERVAL_S = 0.5  # the autopilot's solution into the filter at 2 Hz (its GNSS error is slow)
+REFERENCE_AFTER_CAMERA_S = 5.0  # and not within this of an accepted camera fix (the camera leads)
+REFERENCE_REALIGN = 5  # refused in a row: the SINS restarts from the autopilot's solution
 COAST_SAY_S = 1.0  # the output goes on this long after the last accepted fix: said as coasting
 HIGHRES_ABS_PRESSURE = 0x200  # HIGHRES_IMU.fields_updated bit 9: abs_pressure is filled
 # looked up at every IMU sample: an enum member's attribute lookup costs ~70 ns
@@ -172,7 +175,10 @@ class ServiceSettings:
     speed and body rate is added to each fix's covariance); reset_after_s, reset_fixes: the
     filter is reset to the camera after refusing fixes for reset_after_s while the last
     reset_fixes of them agreed among themselves;
-    realign_s; system_id: ours (None: the autopilot's); shadow: compute but send no vision;
+    realign_s: without transfer_alignment, the SINS restarts from the autopilot's trusted solution
+    every realign_s while idle; transfer_alignment: instead, that solution is fused as a
+    measurement (companion.reference) with reference_noise, so the biases are learnt in flight;
+    system_id: ours (None: the autopilot's); shadow: compute but send no vision;
     baro_aiding: SCALED_PRESSURE aids the SINS's vertical channel; output_mode: "fused" or
     "camera"; decision_height_m: below it (above the touchdown point), a stop of the output is
     reported as final for this landing; messages: what goes out at each output instant
@@ -202,6 +208,8 @@ class ServiceSettings:
     reset_after_s: float = 5.0
     reset_fixes: int = 10
     realign_s: float = 1.0
+    transfer_alignment: bool = True
+    reference_noise: reference.ReferenceNoise = reference.ReferenceNoise()
     system_id: int | None = None
     shadow: bool = False
     baro_aiding: bool = True
@@ -226,6 +234,7 @@ class _Autopilot:
     ekf_flags: int | None = None
     position: tuple | None = None  # (time_boot_ms, lat, lon, alt_msl_m, vn, ve, vd)
     q_nb: tuple | None = None
+    q_time_ms: int | None = None  # ATTITUDE_QUATERNION's time_boot_ms
     origin: tuple | None = None  # (lat rad, lon rad, alt_msl_m)
     mission_seq: int | None = None  # MISSION_CURRENT's item
     mission_command: int | None = None  # that item's MAV_CMD (MISSION_ITEM_INT), None until known
@@ -307,6 +316,8 @@ class Session:
         self._fix_bias_var = 0.0  # the latest accepted fix's calibration and mount position variance, m^2
         self._omega_ib_b = (0.0, 0.0, 0.0)  # the latest IMU sample's body rate, rad/s
         self._takeover_said = False  # the biases' sigmas said at the first accepted fix of an alignment
+        self._reference_t = -math.inf  # the autopilot's solution last offered to the filter (its time, s)
+        self._reference_refused = 0  # of those in a row the filter refused
         self.events = []  # JSON-ready records of what happened, for the recording
 
     # -- inputs ------------------------------------------------------------------------------
@@ -940,6 +951,7 @@ class Session:
 
     def _on_attitude_quaternion(self, msg, now_ns):
         self.ap.q_nb = (msg.q1, msg.q2, msg.q3, msg.q4)
+        self.ap.q_time_ms = msg.time_boot_ms
         return []
 
     def _on_gps_global_origin(self, msg, now_ns):
@@ -1013,7 +1025,10 @@ class Session:
         self._last_imu_us = sample.time_usec
         t = sample.time_usec * 1e-6
         est = self.estimator
-        due = self.phases.phase is _IDLE and t - self._last_align_t >= self.settings.realign_s
+        # without transfer alignment the SINS restarts from the autopilot every realign_s while
+        # idle; with it, only when the autopilot's solution is refused REFERENCE_REALIGN times
+        due = (self._reference_refused >= REFERENCE_REALIGN if self.settings.transfer_alignment
+               else self.phases.phase is _IDLE and t - self._last_align_t >= self.settings.realign_s)
         # align only on a stream at its rate: a pre-request trickle (2 Hz) would be all gaps
         if (est is None or due) and self._trusted() and self._imu_at_rate():
             out += self._align(t)
@@ -1026,6 +1041,8 @@ class Session:
                 self._count(f"imu_{reason.value}")
             while self._future and self._future[0][0] * 1e-6 <= t + est.config.max_fix_age:
                 out += self._fuse_detection(*self._future.popleft(), now_ns)
+            if self.settings.transfer_alignment:
+                self._fuse_reference(t)
             integrated = reason is _ACCEPTED or reason is _IMU_GAP  # the SINS is at t
             if integrated and t >= self._next_output_t and self.estimator is not None:
                 out += self._output_instant(now_ns)
@@ -1081,6 +1098,31 @@ class Session:
         self._baro_aiding = aid
 
     # -- helpers -------------------------------------------------------------------------------
+
+    def _fuse_reference(self, t):
+        """Transfer alignment (companion.reference): the autopilot's latest solution into the
+        filter once the SINS has reached its time, every REFERENCE_INTERVAL_S, while it is trusted
+        and the camera has given no accepted fix for REFERENCE_AFTER_CAMERA_S. The attitude rows
+        count only when ATTITUDE_QUATERNION is of the position's instant (within 20 ms: at 9 deg/s
+        a 0.1 s older attitude is 0.9 deg off)."""
+        ap, est = self.ap, self.estimator
+        if ap.position is None or ap.q_nb is None or not self._trusted():
+            return
+        t_ref = ap.position[0] * 1e-3
+        if t_ref - self._reference_t < REFERENCE_INTERVAL_S or t_ref > t + est.config.max_fix_age:
+            return
+        if self._last_fix_t is not None and t - self._last_fix_t < REFERENCE_AFTER_CAMERA_S:
+            return
+        self._reference_t = t_ref
+        _, lat, lon, alt_msl, vn, ve, vd = ap.position
+        cov = self.settings.reference_noise.cov()
+        if ap.q_time_ms is None or abs(ap.q_time_ms - ap.position[0]) > 20:
+            cov[6:, 6:] = np.eye(3)  # 1 rad: the attitude says nothing
+        fix = reference.ReferenceFix(t_ref, lat, lon, alt_msl + (ap.undulation_m or 0.0),
+                                     np.array([vn, ve, vd]), np.array(ap.q_nb), cov)
+        result = est.on_reference_fix(fix)
+        self._count(f"reference_{result.reason.value}")
+        self._reference_refused = 0 if result.accepted else self._reference_refused + 1
 
     def _imu_at_rate(self):
         return self.imu_rate_hz is not None and self.imu_rate_hz >= IMU_RATE_READY * self.settings.imu_rate_hz
@@ -1153,6 +1195,8 @@ class Session:
         self._coasting = False
         self._takeover_said = False
         self._fix_bias_var = 0.0
+        self._reference_t = -math.inf
+        self._reference_refused = 0
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S

@@ -55,6 +55,9 @@ filter:
                            # (variance: 4x in sigma) when they scatter more than it says
   reset_after_s: 5.0       # fixes refused this long while the last reset_fixes of them agree among
   reset_fixes: 10          # themselves: the filter is reset to the camera (reset_counter + 1)
+  transfer_alignment: true  # while the autopilot's GNSS solution is trusted, fuse it (position, velocity,
+                           # attitude at 2 Hz) so that our IMU's biases are learnt before the camera
+                           # takes over; false: restart the SINS from it every second while idle
   baro_aiding: true        # SCALED_PRESSURE aids the SINS's vertical channel (5 s loop): with
                            # measurements 6 once the fixes end, referred to the last fix's height;
                            # with 5 from alignment on, referred to the height there

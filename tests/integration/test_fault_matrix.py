@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion import earth
 from companion import session as session_mod
 from companion.session import Session
 from tests.scripted import (
@@ -349,6 +350,36 @@ def test_fixes_noisier_than_configured_are_scaled_not_gated():
     assert 7.0 < f["r_scale"] <= 16.0, f
     assert len(fixes(flown, "accepted", 8.0, 20.0)) > 0.9 * 120
     assert not flown.said("companion: vision output stopped")
+
+
+def sins_error_at(session, evs, t_probe, seen):
+    """evs, noting in seen the SINS's position error ("err", m) and its largest position sigma
+    ("sd", m) at t_probe."""
+    for t, kind, payload in evs:
+        if kind == "mavlink" and "err" not in seen and t >= t_probe and session.estimator is not None:
+            nav = session.estimator.nav()
+            r = earth.ned_from_lla(np.array([nav.lat, nav.lon, nav.h]), np.array(session.settings.touchdown_lla))
+            seen["err"] = float(np.linalg.norm(r - truth_ned(t)[0]))
+            seen["sd"] = float(np.sqrt(session.estimator.P.diagonal()[:3].max()))
+        yield t, kind, payload
+
+
+@pytest.mark.parametrize("transfer", [True, False])
+def test_transfer_alignment_learns_the_imu_while_the_gnss_is_there(transfer):
+    # Given an accelerometer biased by (0.05, -0.04, 0.03) m/s^2 (the filter told 0.02), the
+    # GNSS lost at 8 s and the first frame at 15 s: fused at 2 Hz from 2 to 8 s, the autopilot's
+    # solution teaches the filter the bias and the tilt, and the SINS coasts 7 s on them
+    s, seen = Session(settings(transfer_alignment=transfer)), {}
+    evs = with_detections(events(16.0, gnss_lost_s=8.0, accel_bias_mps2=(0.05, -0.04, 0.03)),
+                          lambda t, p: p if t >= 15.0 else None)
+    flown = fly(s, sins_error_at(s, evs, 14.9, seen))
+    assert_safe(flown)
+    if transfer:
+        assert s.counters["reference_accepted"] >= 11  # 2 Hz over the 6 s of GNSS after alignment
+        # measured 2.6 m, sigma 1.8 m; without it 5.8 m (sigma 15 m): its own sigma holds it
+        assert seen["err"] < 3.5 and seen["err"] < 3.0 * seen["sd"], seen
+    else:
+        assert "reference_accepted" not in s.counters and seen["err"] > 4.0, seen
 
 
 def glitched_imu(t0, t1, df_b):
