@@ -367,6 +367,7 @@ class DetectorConfig:
     layout_angle_deg: float = 12.0
     layout_min_height_m: float = 0.5
     layout_min_upright: float = -0.5
+    layout_blur_px: float = 1.2
     layout_slack: float = 2.0
     layout_size_ratio: float = 4.0
     layout_ambiguity: float = 6.0
@@ -759,12 +760,15 @@ def layout_score(cands3, camera, landmark_map, config=None, prior=False):
     For each P3P pose of the three centroids (OpenCV's, undistorted) that has the camera above
     the landmarks' plane and not upside down (the image's down direction at least
     ``layout_min_upright`` along the map's down: -0.5, 120 deg from upright; a nadir camera's
-    is horizontal) and every disc imaged as an ellipse in front of it, each disc's image ellipse is
-    predicted (:func:`disc_ellipse_tuples`, scaled by the focal length) and compared with the
-    blob's: the area (``ln`` of the ratio within ``ln layout_area_tol``; the weighted area is
-    blur-invariant), the major axis (within ``ln layout_major_tol``) and, where both are
-    elongated (axis ratio > 2), the major axis's direction (within ``layout_angle_deg`` plus
-    what two pixels at its end allow). A pose that passes every disc scores the sum of the
+    is horizontal) and every disc imaged as an ellipse in front of it, each disc's image
+    ellipse is predicted (:func:`disc_ellipse_tuples`, scaled by the focal length) and compared
+    with the blob's: the area (``ln`` of the ratio within ``ln layout_area_tol``; a thin disc
+    blurred by up to ``layout_blur_px`` (sigma) is allowed the excess area its diluted colour
+    gives the weights, up to 1 / erf(minor / (2 sqrt(2) sigma)): 1.7x at a 2 px minor axis),
+    the major axis (within ``ln layout_major_tol``), the minor axis (at most ``layout_major_tol``
+    times what the blur can make of the disc's, plus 1 px) and, where both are elongated (axis
+    ratio > 2), the major axis's direction (within ``layout_angle_deg`` plus what two pixels at its
+    end allow). A pose that passes every disc scores the sum of the
     squared normalised differences (the tolerances as 3 sigma). prior: the blobs were found
     near a prior's prediction (the prior's own gate follows in the pose): the wider
     ``layout_area_tol_prior`` and ``layout_major_tol_prior``; without one the layout is all that
@@ -790,6 +794,7 @@ def layout_score(cands3, camera, landmark_map, config=None, prior=False):
     area_tol, major_tol = ((config.layout_area_tol_prior, config.layout_major_tol_prior) if prior
                            else (config.layout_area_tol, config.layout_major_tol))
     s_area, s_major = math.log(area_tol) / 3.0, math.log(major_tol) / 3.0
+    blur = max(config.layout_blur_px, 1e-3)
     best = None
     for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
         (a, b, c_), (d, e, f_), (g, h, i) = cv2.Rodrigues(rvec)[0].tolist()  # C_cw
@@ -818,9 +823,18 @@ def layout_score(cands3, camera, landmark_map, config=None, prior=False):
             area_p = 4.0 * math.pi * math.sqrt(det)
             ht, df = 0.5 * (p00 + p11), math.hypot(0.5 * (p00 - p11), p01)
             major_p, minor_p = 4.0 * math.sqrt(ht + df), 4.0 * math.sqrt(max(ht - df, 0.0))
-            e_a = math.log(max(c.area, 1e-9) / area_p) / s_area
+            # the optics' blur dilutes a thin disc's colour: no pixel reaches the paint, the
+            # contrast the weights are scaled by is short of it, and the weighted area grows by
+            # up to 1 / (the covered fraction at the blurred disc's core), erf(minor / (2 sqrt(2) s))
+            ln_a = math.log(max(c.area, 1e-9) / area_p)
+            if ln_a > 0.0:
+                ln_a = max(ln_a + math.log(math.erf(minor_p / (2.0 * math.sqrt(2.0) * blur))), 0.0)
+            e_a = ln_a / s_area
             e_m = math.log(max(float(c.axes[0]), 1e-9) / major_p) / s_major
-            if abs(e_a) > 3.0 or abs(e_m) > 3.0:
+            # a blob much fatter than the disc's image could be blurred to (a round blob for a
+            # thin ellipse: the area and the major axis alone would let it pass)
+            fat = float(c.axes[1]) > major_tol * math.sqrt(minor_p * minor_p + 16.0 * blur * blur) + 1.0
+            if fat or abs(e_a) > 3.0 or abs(e_m) > 3.0:
                 score = math.inf
                 break
             score += e_a * e_a + e_m * e_m
