@@ -248,16 +248,21 @@ def _cmd_ins_log(args):
     from companion import ins
     from companion.logs import readers
 
-    if args.start is None:
-        raise CompanionError("--log needs --start T_S (seconds from the log's start)")
     given = [o for o, v in (("--init", args.init), ("--increments", args.increments)) if v]
     if given:
         raise CompanionError(f"{', '.join(given)}: only with --imu (a log says what it holds)")
     log = readers.read_log(args.log)
-    run = ins.run_log_file(log, args.out, args.start, duration=args.duration,
+    start = args.start
+    if start is None:  # as analyze: where the autopilot's solution first is complete
+        from companion.logs.analyze import default_start
+
+        start = default_start(log, args.origin)
+        print(f"companion ins: no --start: from t = {start:.3f} s, the first IMU sample where the "
+              "autopilot's solution is complete")
+    run = ins.run_log_file(log, args.out, start, duration=args.duration,
                            vertical=args.vertical, max_gap=args.max_gap, origin=args.origin)
     for line in ins.log_run_lines(run):
-        print(f"companion ins: {line}", file=sys.stderr)
+        print(f"companion ins: {line}")
     return _truncation_status("ins", log.path, log.truncated)
 
 

@@ -55,7 +55,8 @@ def test_ins_log_stationary_dataflash_stays_put(still, tmp_path):
     nav_path = tmp_path / "nav.csv"
     res = run("ins", "--log", path, "--start", 1.0, "--out", nav_path)
     assert res.returncode == 0, res.stderr
-    assert "started at t = 1.000 s from POS" in res.stderr and "Traceback" not in res.stderr
+    # the run's summary on stdout (issue 15)
+    assert "started at t = 1.000 s from POS" in res.stdout and "Traceback" not in res.stderr
     nav = read_nav(nav_path)
     assert len(nav) == 3800 and nav[0, 0] == pytest.approx(1.005) and nav[-1, 0] == 20.0
     lat0, lon0 = math.radians(STATION["lat_deg"]), math.radians(STATION["lon_deg"])
@@ -146,7 +147,6 @@ def test_usage_and_input_errors_exit_2(still, tmp_path, capsys):
     write_dataflash(slow, recs + [df_record("IMU", 5_000_000 + k * 1_000_000, 0, 0, 0, 0, 0, 0,
                                             -9.8) for k in range(1, 5)])
     cases = [
-        (["--log", str(path), "--out", nav], "--log needs --start"),
         (["--log", str(path), "--start", "1", "--init", "x.yaml", "--out", nav], "only with --imu"),
         (["--imu", "imu.csv", "--out", nav], "--imu needs --init"),
         (["--imu", "imu.csv", "--init", "i.yaml", "--start", "1", "--out", nav], "only with --log"),
@@ -172,8 +172,8 @@ def test_bench_log_with_origin_starts_at_rest(tmp_path, capsys):
     nav = tmp_path / "nav.csv"
     assert companion_main.main(["ins", "--log", str(BENCH_ULOG), "--start", "1", "--duration", "2",
                                 "--origin", "47.4,8.5,400", "--out", str(nav)]) == 0
-    err = capsys.readouterr().err
-    assert "from --origin, at rest (no velocity in the log there), vehicle_attitude q" in err
+    out = capsys.readouterr().out
+    assert "from --origin, at rest (no velocity in the log there), vehicle_attitude q" in out
     # one 4 ms step from the origin at rest: under 1 mm (1e-8 deg) by hand motion
     first = read_nav(nav)[0]
     assert first[1:3] == pytest.approx((47.4, 8.5), abs=1e-8) and first[3] == pytest.approx(400.0, abs=1e-3)
@@ -190,6 +190,14 @@ def test_sitl_ulog_starts_on_the_autopilots_solution():
     # the drift starts at zero and the run covers the duration at the IMU's rate
     assert np.nanmax(np.abs(result.drift.dr_n[0])) < 1e-9
     assert result.summary.rows_integrated == 1250 and result.summary.rows_skipped == 0
+
+
+def test_ins_log_without_start_starts_where_analyze_does(tmp_path, capsys):
+    nav = tmp_path / "nav.csv"
+    assert companion_main.main(["ins", "--log", str(SITL_ULOG), "--duration", "2", "--out", str(nav)]) == 0
+    out = capsys.readouterr().out
+    assert "no --start: from t = 9.708 s, the first IMU sample where the autopilot's solution" in out
+    assert read_nav(nav)[0][0] == pytest.approx(9.712, abs=1e-3)  # the first step after the start
 
 
 def test_start_needs_the_autopilots_solution_there():
