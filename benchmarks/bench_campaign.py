@@ -33,12 +33,13 @@ def main():
     out = campaign.run(args.runs, args.seed, world=args.world, profile=args.profile, workers=args.workers,
                        json_out=args.json, stream=sys.stdout)
     wall = time.perf_counter() - start
-    simulated = sum(r["t_td_s"] for r in out["per_run"])
-    run_wall = [r["wall_s"] for r in out["per_run"]]
+    flown = [r for r in out["per_run"] if "error" not in r]
+    simulated = sum(r["t_td_s"] for r in flown)
+    run_wall = [r["wall_s"] for r in flown] or [0.0]
     print(f"\nwall {wall:.1f} s for {args.runs} runs on {args.workers} workers: {wall / args.runs:.1f} s a run, "
-          f"one run {min(run_wall):.1f}-{max(run_wall):.1f} s of a core (median {out['run_wall_s_median']:.1f}); "
+          f"one run {min(run_wall):.1f}-{max(run_wall):.1f} s of a core (median {out['run_wall_s_median'] or 0.0:.1f}); "
           f"{simulated:.0f} simulated s, {simulated / wall:.1f}x real time; load average after "
-          f"{os.getloadavg()[0]:.2f}")
+          f"{os.getloadavg()[0]:.2f}; {out['failed_runs']} runs failed")
     targets = (("availability median >= 0.95", (out["availability_median"] or 0.0) >= 0.95),
                ("position RMS median <= 1 m", out["pos_err_rms_m_median"] is not None
                 and out["pos_err_rms_m_median"] <= 1.0),

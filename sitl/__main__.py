@@ -78,7 +78,7 @@ def build_parser():
                     "clock: the emulated autopilot's MAVLink into the product's Session, rendered "
                     "frames through its detector; print a table and the overall figures "
                     "(availability, position RMS, error at the last VPE, wrong positions, resets, "
-                    "stopped runs). Exit 0 when no wrong position was sent.")
+                    "stopped runs). Exit 0 when no wrong position was sent and every run flew.")
     camp.add_argument("--runs", type=whole_count, default=10, help="landings (default: %(default)s)")
     camp.add_argument("--world", choices=("nominal", "random"), default="random")
     camp.add_argument("--seed", type=int, default=1, help="the first run's world seed (default: %(default)s)")
@@ -382,7 +382,7 @@ def _cmd_campaign(args):
     except OSError as exc:
         print(f"companion-sitl campaign: error: {args.json}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
-    return EXIT_OK if out["wrong_positions"] == 0 else 1
+    return EXIT_OK if out["wrong_positions"] == 0 and out["failed_runs"] == 0 else 1
 
 
 def _cmd_soak(args):

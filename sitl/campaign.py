@@ -271,7 +271,13 @@ def _fly_args(args):
     """A worker's run: the Session's log (warnings of every refused fix and stop) is not printed;
     its STATUSTEXT and counters are in the result."""
     logging.getLogger("companion").setLevel(logging.ERROR)
-    return fly(*args)
+    try:
+        return fly(*args)
+    except Exception as exc:  # one run's failure is reported, not the campaign's end
+        import traceback
+
+        return {"world_seed": int(args[1]), "error": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc()[-3000:]}
 
 
 def run(runs, seed, *, world="random", profile=None, workers=2, json_out=None, stream=None,
@@ -308,8 +314,16 @@ def run(runs, seed, *, world="random", profile=None, workers=2, json_out=None, s
     return out
 
 
-def summarise(per_run):
-    """The overall figures of a list of per-run results."""
+def summarise(results):
+    """The overall figures of a list of per-run results (runs that failed, with an ``error``,
+    are counted in ``failed_runs`` and left out of the rest)."""
+    per_run = [r for r in results if "error" not in r]
+    if not per_run:
+        return {"runs": len(results), "failed_runs": len(results), "availability_median": None,
+                "availability_min": None, "pos_err_rms_m_median": None, "pos_err_last_m_median": None,
+                "pos_err_rms_m_max": None, "wrong_positions": 0, "runs_with_wrong_positions": 0,
+                "stopped_runs": 0, "never_started_runs": 0, "resets": 0, "adaptation_max": None,
+                "frame_errors": 0, "detect_ms_p95_max": None, "run_wall_s_median": None}
 
     def values(key):
         return [r[key] for r in per_run if r[key] is not None]
@@ -319,7 +333,7 @@ def summarise(per_run):
         return statistics.median(v) if v else None
 
     avail = [0.0 if r["availability"] is None else r["availability"] for r in per_run]
-    return {"runs": len(per_run),
+    return {"runs": len(results), "failed_runs": len(results) - len(per_run),
             "availability_median": statistics.median(avail), "availability_min": min(avail),
             "pos_err_rms_m_median": med("pos_err_rms_m"), "pos_err_last_m_median": med("pos_err_last_m"),
             "pos_err_rms_m_max": max(values("pos_err_rms_m"), default=None),
@@ -354,6 +368,9 @@ def print_table(out, stream):
              f"{'seed':>6} {'profile':>10} {'VPE':>5} {'avail':>6} {'rms m':>7} {'last m':>7} {'wrong':>6} "
              f"{'resets':>6} {'stop':>5} {'accepted':>8} {'gated':>6} {'other rejected':<40} {'wall s':>6}"]
     for r in out["per_run"]:
+        if "error" in r:
+            lines.append(f"{r['world_seed']:>6} FAILED: {r['error'][:120]}")
+            continue
         fixes = dict(r["fixes"])
         acc, gated = fixes.pop("accepted", 0), fixes.pop("gated", 0)
         other = ", ".join(f"{k} {v}" for k, v in sorted(fixes.items(), key=lambda kv: -kv[1])[:3])
@@ -374,5 +391,6 @@ def print_table(out, stream):
               + (", ".join(f"{k} {v:.2f}" for k, v in out["adaptation_max"].items()) if out["adaptation_max"]
                  else "none (the Session exposes none)"),
               f"  detector exceptions            {out['frame_errors']}",
-              f"  detector p95, worst run        {_f(out['detect_ms_p95_max'], '.1f')} ms"]
+              f"  detector p95, worst run        {_f(out.get('detect_ms_p95_max'), '.1f')} ms",
+              f"  runs that failed               {out['failed_runs']}"]
     print("\n".join(lines), file=stream)

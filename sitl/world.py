@@ -36,7 +36,8 @@ ground                      grass and soil (hue, saturation and value drawn per 
                             300-600 m before the touchdown point to 600-1200 m beyond it
 distractors                 3-6 of: a car (4.5 x 1.8 m), a roof (6-12 x 5-10 m), a painted patch (a
                             disc of 3-8 m), a crop field (20-60 x 15-40 m), each in a colour near one
-                            of the landmarks' (hue +-6); anywhere 200 m before to 450 m beyond the
+                            of the landmarks' (hue +-6: cars and patches any, roofs red or blue,
+                            fields green); anywhere 200 m before to 450 m beyond the
                             touchdown point, 15-150 m off the centre line, at least 15 m clear of
                             every landmark
 IMU                         :data:`REAL_BOARD`: turn-on biases 0.1 deg/s and 0.05 m/s^2 (1 sigma per
@@ -88,6 +89,8 @@ REAL_BOARD = ImuErrorModel(
                  scale_factor_sd=3e-3, misalignment_sd=2e-3, quantum=4.79e-3))
 
 _HUE_CENTRE = {"red": 0.0, "green": 60.0, "blue": 115.0}  # OpenCV hue, inside NAMED_COLORS' boxes
+DISTRACTOR_COLORS = {"car": ("red", "green", "blue"), "patch": ("red", "green", "blue"),
+                     "roof": ("red", "blue"), "field": ("green",)}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -385,7 +388,9 @@ def draw_world(seed, profile=None):
     distractors = []
     for _ in range(int(rng.integers(3, 7))):
         kind = str(rng.choice(("car", "roof", "patch", "field")))
-        like = str(rng.choice(("red", "green", "blue")))
+        # cars and painted patches come in every colour, roofs in tile red or metal blue,
+        # crops in green
+        like = str(rng.choice(DISTRACTOR_COLORS[kind]))
         bgr = _paint(rng, like, hue_sd=6.0)
         for _attempt in range(20):
             along, across = u(-200.0, 450.0), rng.choice((-1.0, 1.0)) * u(15.0, 150.0)

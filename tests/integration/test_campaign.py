@@ -30,6 +30,7 @@ def test_fixed_seed_campaign(tmp_path):
         assert key in result, key
     assert result["runs"] == 2 and len(result["per_run"]) == 2
     assert [r["world_seed"] for r in result["per_run"]] == [SEED, SEED + 1]
+    assert result["failed_runs"] == 0, [r.get("traceback") for r in result["per_run"]]
     for run in result["per_run"]:
         for key in RUN_KEYS:
             assert key in run, key
