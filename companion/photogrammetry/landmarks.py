@@ -277,6 +277,9 @@ class Prediction:
     image (a window that reaches into the image is searched all the same); area_span (3,) or
     None: the factor by which the prior's position sigma can move the area either way (its
     n-sigma: ``area_px / span`` to ``area_px * span``; None: 1). Rows in the map's order.
+    r_cw_w (3,) m and sigma_pos m: the prior's camera position (map frame) and its one-sigma
+    per axis, or None: the pose the detector's picks make must lie near it
+    (:func:`near_prior`).
     """
 
     uv_px: np.ndarray
@@ -284,6 +287,8 @@ class Prediction:
     area_px: np.ndarray
     in_frame: np.ndarray
     area_span: np.ndarray | None = None
+    r_cw_w: np.ndarray | None = None
+    sigma_pos: float | None = None
 
 
 # -- detections -------------------------------------------------------------------------------------
@@ -368,6 +373,7 @@ class DetectorConfig:
     layout_min_height_m: float = 0.5
     layout_min_upright: float = -0.5
     layout_blur_px: float = 1.2
+    layout_prior_sd_px: float = 1.0
     layout_slack: float = 2.0
     layout_size_ratio: float = 4.0
     layout_ambiguity: float = 6.0
@@ -853,6 +859,25 @@ def layout_score(cands3, camera, landmark_map, config=None, prior=False):
     return None if best is None else (best[0], np.array(best[1]), np.array(best[2]))
 
 
+def near_prior(r_cw_w, prediction, camera, landmark_map, config=None):
+    """Whether a camera position r_cw_w (3,) m (the P3P pose of the picked blobs) lies within 3
+    sigma of the prediction's prior position: per axis ``hypot(sigma_pos, D^2 s / (f L))``, the
+    prior's sigma and what ``layout_prior_sd_px`` of centroid error does to a P3P range D over
+    the layout's shortest baseline L (1 px at 1 km is ~10 m with the default camera). True when
+    the prediction carries no prior position. The windows alone let a look-alike a disc's
+    length from its landmark through: at 1 km that moves the pose by hundreds of metres."""
+    config = DetectorConfig() if config is None else config
+    if prediction.r_cw_w is None or prediction.sigma_pos is None:
+        return True
+    P = landmark_map.positions_w
+    base = min(float(np.linalg.norm(P[a] - P[b])) for a, b in ((0, 1), (0, 2), (1, 2)))
+    d = np.asarray(r_cw_w, dtype=float) - np.asarray(prediction.r_cw_w, dtype=float)
+    rng = float(np.linalg.norm(landmark_map.centroid_w - np.asarray(r_cw_w, dtype=float)))
+    sd = math.hypot(float(prediction.sigma_pos),
+                    rng * rng * config.layout_prior_sd_px / (camera.f_px * max(base, 1e-9)))
+    return bool(float(np.max(np.abs(d))) <= 3.0 * sd)
+
+
 def _pair_ok(ca, cb, L_ab, D_a, D_b, config):
     """Whether two blobs can be two landmarks L_ab m apart (diameters D_a, D_b m): their pixel
     distance is at most the baseline in units of the nearer disc's size (its major axis per
@@ -865,7 +890,7 @@ def _pair_ok(ca, cb, L_ab, D_a, D_b, config):
     return math.hypot(ua - ub, va - vb) <= config.layout_slack * L_ab * max(sa, sb) + 4.0
 
 
-def _choose_layout(pools, camera, landmark_map, config, prior=False):
+def _choose_layout(pools, camera, landmark_map, config, prior=False, prediction=None):
     """One candidate per landmark by the layout (:func:`layout_score`). pools: three lists of
     candidates (the ones a colour's rules and, with a prediction, its window kept).
 
@@ -894,6 +919,9 @@ def _choose_layout(pools, camera, landmark_map, config, prior=False):
             if (i, k) in ok02 and (j, k) in ok12:
                 s = layout_score((pools[0][i], pools[1][j], pools[2][k]), camera, landmark_map, config,
                                  prior)
+                if s is not None and prediction is not None and not near_prior(
+                        s[1], prediction, camera, landmark_map, config):
+                    s = None
                 if s is not None:
                     scored.append((s[0], (i, j, k)))
                 if len(scored) >= config.max_layouts:
@@ -1019,14 +1047,16 @@ def detect(image, camera, landmark_map, prediction=None, config=DetectorConfig()
                 continue
             gated[k] = _gated_predicted(cands[k], k, prediction, config)
             picks[k], reasons[k] = _choose_predicted(gated[k], config)
-        if all(picks) and layout_score(picks, camera, landmark_map, config, True) is None:
+        lay = layout_score(picks, camera, landmark_map, config, True) if all(picks) else None
+        if all(picks) and (lay is None or not near_prior(lay[1], prediction, camera, landmark_map,
+                                                          config)):
             # the nearest blob of each window does not make the surveyed triangle (a look-alike
             # nearer the prediction than its landmark, or the landmark not there at all)
             picks, reasons = [None] * 3, [Reason.LANDMARK_AMBIGUOUS] * 3
         if Reason.LANDMARK_AMBIGUOUS in reasons and all(gated):
             # two look-alikes in a window: the layout decides among the gated ones
             picks, reasons = _choose_layout([[c for _, c in g] for g in gated], camera,
-                                            landmark_map, config, True)
+                                            landmark_map, config, True, prediction)
         for k in range(3):
             if picks[k] is not None or reasons[k] is not Reason.LANDMARK_MISSING:
                 continue

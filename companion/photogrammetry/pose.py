@@ -222,7 +222,7 @@ def predict(prior, camera, mount, landmark_map, n_sigma=3.0, min_half_px=6.0):
     W, H = camera.width_px - 0.5, camera.height_px - 0.5  # the image's outer pixel edges
     inside = np.array([bool(good) and -0.5 <= u <= W and -0.5 <= v <= H
                        for (u, v), good in zip(uv.tolist(), ok.tolist(), strict=True)])
-    return Prediction(uv, half, area, inside, span)
+    return Prediction(uv, half, area, inside, span, r_c, float(prior.sigma_pos))
 
 
 # -- P3P -----------------------------------------------------------------------------------------
