@@ -269,9 +269,22 @@ def _cmd_ins_log(args):
 def _cmd_analyze(args):
     from companion.logs import analyze
 
-    report = analyze.analyze(args.path, args.out, start=args.start, duration=args.duration,
-                             origin=args.origin, max_gap=args.max_gap, config=args.config,
-                             autopilot_log=args.autopilot_log, csv=args.csv)
+    import tqdm
+
+    total = analyze.STAGES[analyze.input_kind(args.path)]
+    # on a terminal only (disable=None): the stages of a long analysis, on stderr
+    bar = tqdm.tqdm(total=total, desc="analyze", unit=" stages", file=sys.stderr, disable=None, leave=False)
+
+    def progress(stage):
+        bar.set_description_str(f"analyze: {stage}")
+        bar.update(1)
+
+    try:
+        report = analyze.analyze(args.path, args.out, start=args.start, duration=args.duration,
+                                 origin=args.origin, max_gap=args.max_gap, config=args.config,
+                                 autopilot_log=args.autopilot_log, csv=args.csv, progress=progress)
+    finally:
+        bar.close()
     for line in report.lines:
         print(f"companion analyze: {line}")
     print(f"companion analyze: wrote {report.path}", file=sys.stderr)

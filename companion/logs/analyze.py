@@ -43,7 +43,9 @@ def input_kind(path):
 
 
 def analyze(path, out_dir, **options):
-    """Analyse PATH into out_dir (created) by its kind; options go to the kind's analyzer."""
+    """Analyse PATH into out_dir (created) by its kind; options go to the kind's analyzer (each
+    takes progress: None, or a callable given the name of each stage as it starts, STAGES[kind]
+    of them)."""
     return ANALYZERS[input_kind(path)](os.fspath(path), os.fspath(out_dir), **options)
 
 
@@ -79,12 +81,15 @@ def default_start(log, origin=None):
 
 
 def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=None,
-                          max_gap=ins.DEFAULT_MAX_GAP, config=None, autopilot_log=None, csv=False):
+                          max_gap=ins.DEFAULT_MAX_GAP, config=None, autopilot_log=None, csv=False,
+                          progress=None):
     """The autopilot-log report (see the module docstring). config: the service config whose
     ``imu:`` the measured IMU is judged against (default: the shipped companion.yaml). Returns a
     :class:`Report`. csv: every plotted series also as CSV in out_dir/csv/."""
     if autopilot_log is not None:
         raise InputFileError(path, "--autopilot-log goes with a session; this is an autopilot log")
+    step = progress or (lambda stage: None)
+    step("reading the log")
     log = readers.read_log(path)
     settings = verdict.imu_settings(config)
     try:
@@ -93,10 +98,13 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
         raise OutputFileError(f"{out_dir}: cannot create: {exc.strerror or exc}") from None
     timing = imu_timing(log.imu)
     integrable = timing.rate_hz >= verdict.RATE_FAIL_HZ and timing.median_s <= max_gap
+    step("characterising the IMU")
     st = imu_statistics(log) if integrable else {}
+    step("drawing the IMU")
     figures = [_save(imu_figures.imu_figure(log, timing, st), out_dir, "imu.png")]
     if st.get("gyro_allan") is not None:
         figures.append(_save(imu_figures.allan_figure(log, st, settings), out_dir, "allan.png"))
+    step("the free-inertial run")
     run, why_not = None, None
     t_start = default_start(log, origin) if start is None else start
     try:
@@ -107,6 +115,7 @@ def analyze_autopilot_log(path, out_dir, *, start=None, duration=60.0, origin=No
         figures.append(_save(_drift_figure(run), out_dir, "drift.png"))
     if log.modes or log.gps is not None:
         figures.append(_save(_modes_figure(log), out_dir, "modes.png"))
+    step("the autopilot's vision, the report")
     vision = autopilot_vision.summary(log)
     if vision is not None and vision.get("received"):
         figures.append(_save(autopilot_vision.figure(vision, os.path.basename(path),
@@ -362,3 +371,4 @@ def characterisation(st, settings):
 
 
 ANALYZERS = {"autopilot log": analyze_autopilot_log, "session": analyze_session}
+STAGES = {"autopilot log": 5, "session": 4}  # how many times each analyzer calls progress

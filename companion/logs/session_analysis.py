@@ -407,12 +407,13 @@ def _open_session(path):
 
 
 def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, max_gap=None, config=None,
-                    autopilot_log=None, csv=False):
+                    autopilot_log=None, csv=False, progress=None):
     """The session report (see the module docstring). The autopilot-log options start, origin
     and config do not apply (InputFileError when given: a session's filter settings are those it
     recorded); duration and max_gap are ignored. autopilot_log: the autopilot's own log of the
     same flight, read for what it did with our vision and put on the session's clock. csv: every
-    plotted series also as CSV in out_dir/csv/. Returns a :class:`Report`."""
+    plotted series also as CSV in out_dir/csv/. progress: None, or called with each stage's name.
+    Returns a :class:`Report`."""
     import json
     import pathlib
     import time
@@ -430,6 +431,8 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         return (np.asarray(n, dtype=float) - t0_ns) * 1e-9
 
     # the files that may be bad, before the replay's time is spent
+    step = progress or (lambda stage: None)
+    step("reading the tlog")
     messages, tlog_cut, tlog_parts = _read_tlog(folder, int(header["unix_ns"]))
     truncated = truncated or tlog_cut
     truth_path = _find_truth(folder)
@@ -438,6 +441,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
     sampler = _Sampler()
     started = time.perf_counter()
     with _collect_log() as session_log:
+        step("replaying the session")
         result = replay.replay(folder, on_call=sampler)
     replay_wall_s = time.perf_counter() - started
     status = sampler.session.status() if sampler.session is not None else {}
@@ -459,6 +463,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         raise OutputFileError(f"{out_dir}: cannot create: {exc.strerror or exc}") from None
     name, nav_t = folder.name, sec(nav[:, 0])
     end_s = float(sec(result.last_ns)) if result.last_ns is not None else 0.0
+    step("drawing the figures")
     figures = [_save(timeline_figure(name, events, end_s), out_dir, "timeline.png")]
     if len(nav):
         r_td = earth.ned_from_lla(nav[:, 2:5], np.array(settings.touchdown_lla))
@@ -500,6 +505,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         "vs_truth": None if vs_truth is None else {k: v for k, v in vs_truth.items() if k not in ("e", "d2")},
         "wrong_position_d2": limit, "wrong_positions": wrong, "session_log": session_log,
         "status": status}
+    step("the IMU and the verdict")
     sensor, sensor_st, imu_settings = _sensor(folder, settings)
     checks = verdict.session_checks(summary) + sensor + verdict.vision_checks(vision)
     summary = {**verdict.as_json(checks), **summary}
