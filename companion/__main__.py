@@ -137,6 +137,9 @@ def build_parser():
     an.add_argument("--autopilot-log", default=None, metavar="LOG",
                     help="with a session: the autopilot's own log (.bin, .ulg) of the same flight, "
                          "read for what it did with our vision, on the session's clock")
+    an.add_argument("--json", default=None, metavar="FILE",
+                    help="also write DIR/summary.json's object (verdict, checks, the numbers) to FILE; "
+                         "'-': to stdout, the summary lines then going to stderr")
     an.add_argument("--csv", action="store_true",
                     help="also write every plotted series as CSV in DIR/csv/ (PlotJuggler, spreadsheets)")
     an.set_defaults(handler=_cmd_analyze)
@@ -285,8 +288,24 @@ def _cmd_analyze(args):
                                  autopilot_log=args.autopilot_log, csv=args.csv, progress=progress)
     finally:
         bar.close()
+    to_stdout = args.json == "-"
     for line in report.lines:
-        print(f"companion analyze: {line}")
+        print(f"companion analyze: {line}", file=sys.stderr if to_stdout else sys.stdout)
+    if args.json is not None:
+        import os
+
+        from companion.errors import OutputFileError
+
+        with open(os.path.join(args.out, "summary.json"), encoding="utf-8") as f:
+            summary = f.read()
+        if to_stdout:
+            print(summary)
+        else:
+            try:
+                with open(args.json, "w", encoding="utf-8") as f:
+                    f.write(summary)
+            except OSError as exc:
+                raise OutputFileError(f"{args.json}: cannot write: {exc.strerror or exc}") from None
     print(f"companion analyze: wrote {report.path}", file=sys.stderr)
     status = _truncation_status("analyze", args.path, report.truncated)
     if report.failed is not None and status == EXIT_OK:

@@ -86,6 +86,20 @@ def test_ardupilot_tlog(tmp_path, capsys):
     assert "| at t, s | gap, s |" not in text  # no gaps table for a telemetry stream
 
 
+def test_json_to_stdout_or_a_file(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert companion_main.main(["analyze", str(ANSFL_IMU), "--out", str(out), "--duration", "2",
+                                "--json", "-"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)  # stdout is the JSON alone; the summary lines on stderr
+    assert summary == json.loads((out / "summary.json").read_text())
+    assert "companion analyze: verdict: fail" in captured.err
+    assert companion_main.main(["analyze", str(ANSFL_IMU), "--out", str(out), "--duration", "2",
+                                "--json", str(tmp_path / "s.json")]) == 0
+    assert json.loads((tmp_path / "s.json").read_text())["verdict"] == "fail"
+    assert "companion analyze: verdict: fail" in capsys.readouterr().out
+
+
 def test_airdata_csv_is_named_for_what_it_is(tmp_path, capsys):
     csv = tmp_path / "flight.csv"
     csv.write_text("time(millisecond),datetime(utc),latitude,longitude\n0,2022-07-07 08:10:25,32.8,34.9\n")
