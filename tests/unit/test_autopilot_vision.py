@@ -110,3 +110,28 @@ def test_px4_log_analysed_with_its_vision(tmp_path):
         "t_s,gyro_x_deg_s,gyro_y_deg_s,gyro_z_deg_s,accel_x_m_s2,accel_y_m_s2,accel_z_m_s2")
     assert len((csv / "vision_received.csv").read_text().splitlines()) == 1 + 301
     assert '"warning","[ekf2] vision position rejected"' in (csv / "messages.csv").read_text()
+
+
+def test_the_guards_of_the_side_by_side(tmp_path):
+    import dataclasses
+
+    from companion.errors import InputFileError
+    from companion.logs import analyze, session_analysis
+
+    log = readers.read_log(px4_flight(tmp_path / "px4.ulg"))
+    # the log's boot clock through TIMESYNC: autopilot 5 s ahead of companion, t0_ns 1 s
+    rows = [(2_000_000_000, True, 5_000_000_000, 1000), (3_000_000_000, True, 5_000_000_000, 1000)]
+    v = session_analysis._autopilot_side(log, rows, 1_000_000_000)
+    # vision from the log's 5 s = boot 6 s = companion 1 s = 0 s from the session's start
+    assert v["t_first"] == pytest.approx(0.0, abs=1e-9)
+    # a log without a boot clock (a tlog), or a session whose TIMESYNC never converged: refused
+    no_clock = dataclasses.replace(log, info={**log.info, "t0_boot_us": None})
+    with pytest.raises(InputFileError, match="not the autopilot's boot clock"):
+        session_analysis._autopilot_side(no_clock, rows, 0)
+    with pytest.raises(InputFileError, match="TIMESYNC never converged"):
+        session_analysis._autopilot_side(log, [(0, False, 0, None)], 0)
+    # --autopilot-log goes with a session, --config with a log
+    with pytest.raises(InputFileError, match="goes with a session"):
+        analyze.analyze(tmp_path / "px4.ulg", tmp_path / "out", autopilot_log=tmp_path / "px4.ulg")
+    with pytest.raises(InputFileError, match="are for autopilot logs"):
+        analyze.analyze(tmp_path, tmp_path / "out", config="companion.yaml")

@@ -116,3 +116,26 @@ def test_imu_settings_from_a_config(tmp_path):
     path.write_text("imu: {gyro_bias_dph: 300}\n")
     s = verdict.imu_settings(path)
     assert s["gyro_bias_dph"] == 300.0 and s["gyro_noise_dph_rthz"] == 10.0 and s["file"] == str(path)
+
+
+def test_a_bias_from_few_windows_fails_no_verdict():
+    st = {"gyro_bias_dph": (500.0, "against the autopilot's attitude"), "bias_windows": 1}
+    settings = {**verdict.IMU_KEYS}
+    (c,) = verdict.sensor_checks(st, settings)
+    assert c.result == "attention" and c.why.startswith("from 1 window(s) only")
+    (c,) = verdict.sensor_checks({**st, "bias_windows": 3}, settings)
+    assert c.result == "fail"
+
+
+def test_imu_checks_of_a_telemetry_stream_and_of_gaps():
+    from companion.logs.analyze import ImuTiming
+
+    class Log:
+        info, format, gps, messages = {}, "tlog", None, ((10.0, "critical", "GPS Glitch"),)
+
+    slow = ImuTiming(1.25, 0.8, (), 0)
+    checks = verdict.imu_checks(Log(), slow, None, "too slow", {}, verdict.IMU_KEYS, 0.5)
+    assert [c.name for c in checks] == ["IMU rate", "GNSS"] and checks[0].result == "fail"
+    gappy = ImuTiming(200.0, 0.005, ((3.0, 0.6),), 0)
+    checks = {c.name: c for c in verdict.imu_checks(Log(), gappy, None, "no run", {}, verdict.IMU_KEYS, 0.5)}
+    assert checks["IMU gaps"].result == "fail" and checks["free-inertial drift"].result == "attention"
