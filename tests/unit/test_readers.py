@@ -49,9 +49,10 @@ DF_FORMATS = {
     "XKF4": (31, "QBffff", "TimeUS,C,SV,SP,SH,SM"),
     "XKF3": (32, "QBfff", "TimeUS,C,IPN,IPE,IPD"),
     "EV": (33, "QB", "TimeUS,Id"),
+    "PARM": (34, "QNf", "TimeUS,Name,Value"),
 }
 _DF_STRUCT = {"Q": "Q", "B": "B", "f": "f", "c": "h", "C": "H", "L": "i", "M": "b", "I": "I", "H": "H",
-              "Z": "64s"}
+              "Z": "64s", "N": "16s"}
 _DF_SCALE = {"c": 100.0, "C": 100.0, "L": 1e7}
 
 
@@ -62,7 +63,7 @@ def df_record(name, *values):
     for ch, v in zip(fmt, values, strict=True):
         if ch in _DF_SCALE:
             v = int(round(v * _DF_SCALE[ch]))
-        elif ch == "Z":
+        elif ch in "ZN":
             v = v.encode()
         packed.append(v)
     return b"\xa3\x95" + bytes([type_id]) + struct.pack("<" + "".join(_DF_STRUCT[c] for c in fmt),
@@ -606,3 +607,13 @@ def test_dataflash_vision_records_and_the_source_set_events(tmp_path):
     assert v["innovation"] == pytest.approx(np.full(len(v["innovation"]), 0.5))
     assert v["events"] == [(pytest.approx(1.5), "source set secondary")]
     assert v["fused_fraction"] == 1.0
+
+
+def test_dataflash_of_ardupilot_sitl_is_said_so(tmp_path):
+    """The simulator's SIM_ parameters mark an ArduPilot SITL log."""
+    recs, _, _ = stationary_records(duration_s=1.0)
+    log = readers.read_log(write_dataflash(tmp_path / "real.bin", recs + [df_record("PARM", 5_000_000,
+                                                                                   "ATC_RAT_RLL_P", 0.1)]))
+    assert log.info["sitl"] is False
+    sim = recs + [df_record("PARM", 5_000_000, "SIM_SPEEDUP", 1.0)]
+    assert readers.read_log(write_dataflash(tmp_path / "sitl.bin", sim)).info["sitl"] is True
