@@ -28,7 +28,10 @@ It records every message it receives and, at the end, compares the vision positi
 count, rate on the simulated clock, errors of the IMU point in the touchdown frame, wrong
 positions (Mahalanobis distance under the sent covariance above chi2_3(1 - 1e-9) = 44.8), vision
 attitude more than 10 deg from its own (what ArduPilot's pre-arm check refuses), MAVLink 1 frames,
-and every STATUSTEXT and companion TIMESYNC request with its simulated arrival time.
+and every STATUSTEXT and companion TIMESYNC request with its simulated arrival time. A VPE whose
+state is after touchdown (the output runs on until the 1 Hz landed state says ON_GROUND) is
+scored against the motion the IMU it was sent describes: the last sample repeated, i.e. on at
+the touchdown velocity (``vpe_after_touchdown`` counts them).
 
 **The state time of a VPE** (what truth it is compared with): its ``usec`` is on the companion's
 clock (the one it answers TIMESYNC with). Our own TIMESYNC requests give pairs (simulated time,
@@ -369,7 +372,8 @@ class Emulator:
         out = {"vpe_count": len(vpe), "vse_count": len(vse), "vpe_rate_hz": None, "pos_err_rms_m": None,
                "pos_err_touchdown_m": None, "att_err_rms_deg": None, "first_vpe_range_m": None,
                "wrong_positions": 0, "attitude_beyond_10deg": 0, "mavlink1_frames": 0,
-               "vpe_usec_off": 0, "vpe_max_gap_s": None, "local_frame": self.local_frame,
+               "vpe_usec_off": 0, "vpe_max_gap_s": None, "vpe_after_touchdown": 0,
+               "local_frame": self.local_frame,
                "tangent_plane_offset_max_m": None, "tangent_plane_offset_last_m": None,
                "statustext": [{"t_s": round(t, 4), "severity": m.severity, "text": m.text}
                               for t, m in self.received if m.get_type() == "STATUSTEXT"],
@@ -394,12 +398,27 @@ class Emulator:
         out["vpe_usec_off"] = int(off.sum())
         t_end = min(self.t_td, self.start_s + float(self.t[-1])) if not self.reaches_touchdown else self.t_td
         lla, _, _, C = motion.truth(np.clip(self.start_s + t_state, self.start_s, t_end))
+        # what the VPEs are scored against: the truth, except after touchdown, where the IMU sent
+        # repeats its last sample (it neither decelerates nor stops) while the truth stands still:
+        # a companion that goes on at the touchdown velocity follows what it was given, so the
+        # VPEs there are scored against that motion (truth.csv keeps the vehicle where it stopped).
+        # Their count says how long the output ran on after touchdown (until landed_state
+        # ON_GROUND, at 1 Hz)
+        lla_scored = lla.copy()
+        after = np.nonzero(self.start_s + t_state > self.t_td)[0] if self.reaches_touchdown else []
+        out["vpe_after_touchdown"] = int(len(after))
+        if len(after):
+            lla_td, v_td, _, _ = motion.truth(np.array([self.t_td]))
+            for i in after:
+                dt = self.start_s + t_state[i] - self.t_td
+                lla_scored[i] = earth.lla_from_ned(v_td[0] * dt, lla_td[0])
         errors, att_errors, tangent_offsets = [], [], []
         series = out["vpe_series"]
         for k, (arrival, m) in enumerate(vpe):
             # the point the autopilot takes the VPE for: its numbers through its own local frame
             lla_sent = self.lla_local(np.array([m.x, m.y, m.z]), self.origin_at(arrival))
-            e = earth.ned_from_lla(lla_sent, self.touchdown) - earth.ned_from_lla(lla[k], self.touchdown)
+            e = (earth.ned_from_lla(lla_sent, self.touchdown)
+                 - earth.ned_from_lla(lla_scored[k], self.touchdown))
             c = m.covariance
             P = np.array([[c[0], c[1], c[2]], [c[1], c[6], c[7]], [c[2], c[7], c[11]]])
             try:

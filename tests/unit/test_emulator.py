@@ -117,3 +117,35 @@ def _emulator_as(autopilot):
     emulator.sock, emulator.peer = _Link(), None
     emulator.clock = None
     return emulator
+
+
+class _Northbound:
+    """20 m/s north from the touchdown point's latitude, level (truth at any t; the emulator
+    holds it at touchdown itself)."""
+
+    def __init__(self, lla0):
+        self.lla0 = np.asarray(lla0, dtype=float)
+
+    def truth(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        lla = earth.lla_from_ned(np.column_stack([20.0 * t, 0 * t, 0 * t]), self.lla0)
+        return lla, np.tile([20.0, 0.0, 0.0], (t.size, 1)), None, np.tile(np.eye(3), (t.size, 1, 1))
+
+
+def test_vpes_after_touchdown_are_scored_against_the_imu_it_sent():
+    """After touchdown the emulator repeats its last IMU sample (no deceleration) while its
+    truth stands still: a VPE 0.5 s later that went on at the touchdown velocity is right about
+    what it was given - scored against that motion, counted, and not a wrong position."""
+    emulator = _emulator_as("ardupilot")
+    emulator.t_td = float(emulator.t[-1])  # touchdown at the segment's end
+    motion = _Northbound(emulator.lla[0])
+    t_state = emulator.t_td + 0.5
+    lla_on = earth.lla_from_ned(np.array([20.0 * t_state, 0.0, 0.0]), emulator.lla[0])
+    emulator.state_times = lambda vpe: (np.array([t_state]), np.array([False]))
+    emulator.received = [(t_state, _vpe(emulator, emulator.ned_local(lla_on, emulator.origin)))]
+    report = emulator.report(motion)
+    assert report["vpe_after_touchdown"] == 1 and report["wrong_positions"] == 0
+    assert report["pos_err_rms_m"] < 1e-3
+    # truth.csv keeps the vehicle where it stopped
+    r_stopped = emulator.ned_local(motion.truth(emulator.t_td)[0][0], emulator.origin)
+    assert np.allclose(report["vpe_truth"][0][1:], r_stopped, atol=1e-3)
