@@ -1,5 +1,6 @@
 """Rendered frame -> detection -> pose, and every rejection reason from a frame made for it."""
 
+import dataclasses
 import math
 
 import cv2
@@ -332,3 +333,16 @@ def test_layout_score_knows_the_triangle(x_m):
         else:
             bad[0].uv = bad[0].uv + np.array([-1.0, 0.2]) * 5.0 * bad[0].axes[0]
         assert layout_score(bad, CAM, MAP) is None, change
+
+
+def test_picks_far_from_the_prior_are_not_taken():
+    """near_prior: a P3P pose within the prior's sigma and the centroid's range error passes; a
+    look-alike's pose 200 m along track at 1 km (what a disc's length of centroid shift does
+    there) does not, even with the windows around it."""
+    from companion.photogrammetry.landmarks import near_prior
+
+    r_b, C_wb = body(1000.0)
+    pred = pose.predict(pose.Prior(r_b, C_wb, 5.0, math.radians(0.5)), CAM, MOUNT, MAP)
+    assert near_prior(pred.r_cw_w + [20.0, 5.0, -3.0], pred, CAM, MAP)
+    assert not near_prior(pred.r_cw_w + [200.0, 0.0, 0.0], pred, CAM, MAP)
+    assert near_prior(pred.r_cw_w + [200.0, 0.0, 0.0], dataclasses.replace(pred, r_cw_w=None), CAM, MAP)
