@@ -12,7 +12,7 @@ ellipsoidal tangent plane (:func:`companion.earth.ned_point`); each has its own 
       north = k (cos(lat0) sin(lat) - sin(lat0) cos(lat) cos(dlon)) R
       east  = k cos(lat) sin(dlon) R
 
-  (Snyder, *Map Projections: A Working Manual*, USGS PP 1395, eqs. 25-2, 22-4, 22-5).
+  (Snyder, *Map Projections: A Working Manual*, USGS PP 1395, ch. 25, the spherical form).
 * ArduPilot (``Location::get_distance_NE``, ``get_vector_xy_from_origin_NE_cm``,
   ``libraries/AP_Common/Location.cpp``): latitude and longitude differences scaled by
   ``LATLON_TO_M`` (= ``LOCATION_SCALING_FACTOR``: 6 378 100 m x pi/180 per degree), the longitude
