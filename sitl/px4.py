@@ -22,7 +22,8 @@ resets. For that the truth must be the true geometry: ``truth.csv`` (written by 
 landing --record`` in the emulated autopilot's local frame, ArduPilot's unless it emulated a
 PX4) is read back through that frame and handed to the tool as the WGS-84 tangent plane at the
 EKF origin. The tool's "local" and "VPE itself" figures compare PX4-frame numbers with that
-tangent truth, so they carry the two frames' difference (``frame_note``).
+tangent truth, so they carry the two frames' difference; :func:`vpe_figures` reads the VPEs
+through the frame they were written in instead.
 
 :func:`record` flies a SITL landing whose companion writes PX4's local frame
 (``output.local_frame: px4``; the emulated autopilot stays an ArduPilot in every other way), so
