@@ -490,6 +490,7 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         "events_first_difference": _first_difference(replayed, [e for _, e in recorded_events]),
         "handler_errors": result.handler_errors,
         "truncated": None if truncated is None else dataclasses.asdict(truncated),
+        "aligned_at_s": next((t for t, e in events if e.get("event") == "aligned"), None),
         "phases": [(t, e.get("old"), e.get("new"), e.get("why")) for t, e in events
                    if e.get("event") == "phase"],
         "fixes": dict(collections.Counter(str(e.get("reason")) for _, e in fixes)),

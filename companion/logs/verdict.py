@@ -240,10 +240,15 @@ def session_checks(s):
     checks = []
     imu = s["imu"]
     if "rate_hz" in imu:
-        longest = imu["gaps"][0][1] if imu["gaps"] else 0.0
+        # the gaps that mattered: from the SINS's first alignment on (a stream's start does not)
+        since = s.get("aligned_at_s")
+        gaps = [g for g in imu["gaps"] if since is not None and g[0] >= since]
+        longest = max((g[1] for g in gaps), default=0.0)
+        early = len(imu["gaps"]) - len(gaps)
         checks.append(Check("IMU rate and gaps", PASS if imu["rate_hz"] >= 150 and longest <= GAP_ATTENTION_S
-                            else ATTENTION, f"{imu['rate_hz']:.1f} Hz, {len(imu['gaps'])} gaps, longest "
-                            f"{longest * 1e3:.0f} ms", "the SINS coasts over a gap"))
+                            else ATTENTION, f"{imu['rate_hz']:.1f} Hz, {len(gaps)} gaps after the alignment, "
+                            f"longest {longest * 1e3:.0f} ms" + (f" ({early} before it)" if early else ""),
+                            "the SINS coasts over a gap"))
     else:
         checks.append(Check("IMU rate and gaps", FAIL, f"{imu['samples']} {imu['message']}",
                             "no IMU stream in the tlog"))
