@@ -823,6 +823,11 @@ async def check(service, seconds):
     if daemon.camera_error is not None:  # a configured camera that gives nothing: not ready
         reasons.append("camera_source_error")
         ready = False
+    counters = daemon.session.counters
+    if counters.get("second_autopilot_heartbeat"):  # the sender rule follows the first: which is it?
+        warnings.append("second_autopilot")
+    if counters.get("ignored_not_autopilot"):
+        warnings.append("messages_from_other_systems")
     return ready, reasons, warnings, status
 
 

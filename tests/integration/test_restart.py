@@ -336,3 +336,40 @@ def test_a_foreign_system_on_the_udp_link_neither_moves_nor_takes_the_output(tmp
     counters = logged_counters((tmp_path / "daemon.log").read_text())
     assert counters["second_autopilot_heartbeat"] >= 0.9 * len(sent)
     assert counters["ignored_not_autopilot"] >= 0.9 * 2 * len(sent)
+
+
+def test_companion_check_warns_of_a_second_autopilot_and_other_systems(tmp_path):
+    # the sender rule follows the first autopilot HEARTBEAT: before a flight, `companion check`
+    # says when another one (or any other system) is on the link
+    import asyncio
+    import socket
+    import threading
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion import daemon
+
+    port = free_port()
+    cfg = loopback_config(tmp_path, f"udpin:127.0.0.1:{port}", free_port())
+    ap = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+    done = threading.Event()
+
+    def send():
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        wait_bound(port)
+        while not done.wait(0.1):
+            sock.sendto(ap.heartbeat_encode(1, 3, 0x81, 10, 4).pack(ap), ("127.0.0.1", port))
+            sock.sendto(other.heartbeat_encode(2, 3, 0x81, 10, 4).pack(other), ("127.0.0.1", port))
+            sock.sendto(other.gps_global_origin_encode(0, 0, 0).pack(other), ("127.0.0.1", port))
+        sock.close()
+
+    thread = threading.Thread(target=send)
+    thread.start()
+    try:
+        ready, reasons, warnings, status = asyncio.run(daemon.check(config.load_service(cfg), 1.5))
+    finally:
+        done.set()
+        thread.join()
+    assert status["autopilot"]["system_id"] == 1
+    assert "second_autopilot" in warnings and "messages_from_other_systems" in warnings
