@@ -60,6 +60,16 @@ def test_a_sitl_session_is_analysed(landed):
     assert "## The IMU characterised (the autopilot's IMU messages in the tlog)" in report
 
 
+def test_the_readme_flow_replays_the_frames_session(landed):
+    """record -> replay -> analyze: the replay of the frames session gives the recorded outputs."""
+    if landed["camera"] != "images":
+        pytest.skip("the frames session is the one that was refused")
+    r = subprocess.run([*COMPANION, "replay", str(landed["rec"]), "--check"], capture_output=True,
+                       text=True, timeout=90)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert " 0 differ" in r.stdout
+
+
 def _autopilot_dataflash(path, folder):
     """The DataFlash log an ArduPilot would have written of this flight: a VISP record for each
     VPE we sent, stamped on its boot clock 3 ms after the VPE reached the tlog (the boot clock
