@@ -1,6 +1,7 @@
 """What the autopilot did with our vision, from its own log (:attr:`AutopilotLog.extra`).
 
-ArduPilot DataFlash: the vision messages it received (``VISP`` VISION_POSITION_ESTIMATE, ``VISV``
+ArduPilot DataFlash: the vision messages it received (``VISP`` VISION_POSITION_ESTIMATE with its
+reset counter ``Rst`` (``RstCnt`` in older versions) and, where logged, ``Ign`` (ignored), ``VISV``
 VISION_SPEED_ESTIMATE, ``VISO`` VISION_POSITION_DELTA / ODOMETRY), EKF3 core 0's innovations
 (``XKF3`` IPN/IPE/IPD m, the position innovations of the source in use) and test ratios (``XKF4``
 SP position, SV velocity, SH height; above 1 the sample is rejected), and its events (``EV``: the
@@ -65,8 +66,9 @@ def _dataflash(x):
         return out
     t = x[kind]["t"]
     out.update(received=len(t), source=kind, rate_hz=_span_rate(t), t=t)
-    if "Rst" in x[kind]:
-        out["resets"]["VISP reset counter changes"] = int(np.sum(np.diff(x[kind]["Rst"]) != 0))
+    rst = next((k for k in ("Rst", "RstCnt") if k in x[kind]), None)  # the name differs by version
+    if rst is not None:
+        out["resets"][f"{kind} reset counter changes"] = int(np.sum(np.diff(x[kind][rst]) != 0))
     if "XKF4" in x and "SP" in x["XKF4"]:
         out["test_ratio"] = _ratio(x["XKF4"]["t"], x["XKF4"]["SP"], t[0], t[-1], "XKF4 SP (position)")
     if "XKF3" in x and "IPN" in x["XKF3"]:
