@@ -5,8 +5,8 @@ reset counter ``Rst`` (``RstCnt`` in older versions) and, where logged, ``Ign`` 
 VISION_SPEED_ESTIMATE, ``VISO`` VISION_POSITION_DELTA / ODOMETRY), EKF3 core 0's innovations
 (``XKF3`` IPN/IPE/IPD m, the position innovations of the source in use) and test ratios (``XKF4``
 SP position, SV velocity, SH height; above 1 the sample is rejected), and its events (``EV``: the
-source set switched to primary, secondary or tertiary, ids 85-87, what ``EK3_SRC*`` and an RC switch
-or a script do).
+source set switched to primary, secondary or tertiary, ids 85-87, and ``XKFS`` SS where logged:
+what ``EK3_SRC*`` and an RC switch or a script do).
 PX4 ULog: ``vehicle_visual_odometry`` (what the mavlink receiver made of our VPE or ODOMETRY),
 ``estimator_innovation_test_ratios`` ev_hpos / ev_vpos / ev_hvel (above 1: rejected),
 ``estimator_innovations`` ev_hpos (m), ``estimator_status_flags`` cs_ev_pos / cs_ev_yaw / cs_ev_hgt /
@@ -59,6 +59,11 @@ def _dataflash(x):
     events = [(float(t), DF_SOURCE_EVENTS[int(i)]) for t, i in
               zip(x.get("EV", {}).get("t", []), x.get("EV", {}).get("Id", []), strict=False)
               if int(i) in DF_SOURCE_EVENTS]
+    xkfs = x.get("XKFS", {})
+    if "SS" in xkfs and len(xkfs["SS"]) > 1:  # EKF3 core 0's source set, 0-based, where logged
+        change = np.flatnonzero(np.diff(xkfs["SS"]) != 0) + 1
+        events += [(float(xkfs["t"][i]), f"XKFS source set {int(xkfs['SS'][i]) + 1}") for i in change]
+        events.sort()
     if kind is None and not events:
         return None
     out = {"received": 0, "source": None, "events": events, "resets": {}}

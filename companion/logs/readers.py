@@ -182,7 +182,7 @@ class AutopilotLog:
 SEVERITIES = ("emergency", "alert", "critical", "error", "warning", "notice", "info", "debug")
 # DataFlash records kept in AutopilotLog.extra (vision received, EKF3 innovations and test
 # ratios, events such as the source-set changes, vibration); the ULog topics likewise
-DF_EXTRA = ("VISP", "VISV", "VISO", "XKF3", "XKF4", "EV", "VIBE")
+DF_EXTRA = ("VISP", "VISV", "VISO", "XKF3", "XKF4", "XKFS", "EV", "VIBE")
 _FIRMWARE = re.compile(r"(Ardu\w+|APM:\w+) V")  # ArduPilot's first text: "ArduCopter V4.5.1 (...)"
 ULOG_EXTRA = ("vehicle_visual_odometry", "estimator_innovation_test_ratios", "estimator_innovations",
               "estimator_status_flags", "estimator_status", "vehicle_imu_status", "ekf2_innovations")

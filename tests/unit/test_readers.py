@@ -49,6 +49,7 @@ DF_FORMATS = {
     "XKF4": (31, "QBffff", "TimeUS,C,SV,SP,SH,SM"),
     "XKF3": (32, "QBfff", "TimeUS,C,IPN,IPE,IPD"),
     "EV": (33, "QB", "TimeUS,Id"),
+    "XKFS": (35, "QBB", "TimeUS,C,SS"),
     "PARM": (34, "QNf", "TimeUS,Name,Value"),
 }
 _DF_STRUCT = {"Q": "Q", "B": "B", "f": "f", "c": "h", "C": "H", "L": "i", "M": "b", "I": "I", "H": "H",
@@ -596,6 +597,7 @@ def test_dataflash_vision_records_and_the_source_set_events(tmp_path):
         recs.append(df_record("XKF4", t_us + 5_000, 0, 0.1, 2.0 if k % 5 == 0 else 0.3, 0.2, 0.1))
         recs.append(df_record("XKF3", t_us + 5_000, 0, 0.3, 0.4, 0.1))
     recs.append(df_record("EV", 6_500_000, 86))  # source set secondary
+    recs += [df_record("XKFS", 6_000_000, 0, 0), df_record("XKFS", 6_500_000, 0, 1)]
     log = readers.read_log(write_dataflash(tmp_path / "vision.bin", recs))
     assert log.info["firmware"] == "ArduCopter V4.5.0 (test)" and log.info["hardware"] == "CubeOrange"
     assert log.info["sitl"] is False and log.info["t0_boot_us"] == 5_000_000
@@ -605,7 +607,8 @@ def test_dataflash_vision_records_and_the_source_set_events(tmp_path):
     assert v["t"][0] == pytest.approx(1.0)  # s from the log's start (its first TimeUS, 5 s)
     assert v["test_ratio"]["above_1"] == pytest.approx(6 / 29, abs=0.04)
     assert v["innovation"] == pytest.approx(np.full(len(v["innovation"]), 0.5))
-    assert v["events"] == [(pytest.approx(1.5), "source set secondary")]
+    assert v["events"] == [(pytest.approx(1.5), "XKFS source set 2"),
+                           (pytest.approx(1.5), "source set secondary")]
     assert v["fused_fraction"] == 1.0
 
 
