@@ -22,8 +22,8 @@ a row do not pass (59.7 for 30 rows), while one noisy fix among agreeing ones do
 
 The scales multiply every fix's R, one per row group (position, attitude: R becomes D R D with
 D the square roots of the groups' scales, its correlations kept): the group's scatter's robust
-mean over ``MARGIN`` (the median's own spread: fixes as noisy as their R leave it at 1), clipped
-to [1, r_scale_max], once the window holds ``window`` steps (a fix after more than ``max_step_s``
+mean (the window's median over chi-square's) once that is ``ENGAGE`` (2) or more — the median's
+own spread leaves fixes as noisy as their R at 1 — else 1, and at most r_scale_max, once the window holds ``window`` steps (a fix after more than ``max_step_s``
 starts a new chain). It never goes below 1 (the configured noise is a floor) and a few spurious
 fixes cannot move a median. A run of ``consistent_run`` fixes whose steps each pass the scatter
 test at ``gate_probability`` (with the scaled R) is what a reset asks for: fixes that agree with
@@ -40,9 +40,12 @@ import numpy as np
 
 from companion import eskf
 
-# the scale is the scatter's robust mean over this: the median of 20 steps spreads ~15 % (1 sigma)
-# about the truth, so a consistent world (scale 1) stays at 1 but for a few per cent of windows
-MARGIN = 1.3
+# a group's scale is its scatter's robust mean once that is ENGAGE or more, else 1: the median of
+# 30 steps of 3 rows spreads ~24 % (1 sigma) about the truth, so fixes as noisy as stated never
+# move it, where a scale that followed every excursion (1.2-1.3 a few windows in ten) had made P
+# pessimistic and the NIS of a consistent filter fail its chi-square test
+ENGAGE = 2.0
+GROWTH = 2.0  # P grows with the scale once it has doubled since P last grew
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -51,7 +54,7 @@ class MonitorConfig:
     max_step_s: the longest interval between two fixes that still forms a step, s;
     gate_probability: the chi-square probability a consistent step stays within."""
 
-    window: int = 20
+    window: int = 30
     sequence: int = 5
     r_scale_max: float = 16.0
     max_step_s: float = 0.5
@@ -82,6 +85,7 @@ class FixMonitor:
         self.dof = dof
         self.scales = (1.0, 1.0)
         self.growth = 1.0
+        self._grown_for = 1.0  # the scale P was last grown for
         self._rows = (slice(0, dof - 3), slice(dof - 3, dof))  # position, attitude
         self._D = np.ones(dof)
         self._nis = collections.deque(maxlen=config.window)
@@ -145,12 +149,16 @@ class FixMonitor:
         for window, value in zip(self._group_scatter, group, strict=True):
             window.append(value)
         if len(self._scatter) == self.config.window:
-            before = self.r_scale
-            self.scales = tuple(min(max(float(np.median(w)) / (m * MARGIN), 1.0), self.config.r_scale_max)
-                                for w, m in zip(self._group_scatter, self._medians, strict=True))
+            raw = [float(np.median(w)) / m for w, m in zip(self._group_scatter, self._medians, strict=True)]
+            self.scales = tuple(min(x, self.config.r_scale_max) if x >= ENGAGE else 1.0 for x in raw)
             for r, scale in zip(self._rows, self.scales, strict=True):
                 self._D[r] = math.sqrt(scale)
-            self.growth = max(self.growth, self.r_scale / before)
+            # P grows only with a real misfit (the scale at least GROWTH times the one P was last grown
+            # for): a window's chance excursions (1.2 where the fixes are as stated) would ratchet it
+            self._grown_for = min(self._grown_for, self.r_scale)
+            if self.r_scale >= GROWTH * self._grown_for:
+                self.growth = self.r_scale / self._grown_for
+                self._grown_for = self.r_scale
         if accepted or s > self._step_gate:
             self.consistent_run = 0
             self.run.clear()

@@ -99,7 +99,9 @@ BARO_RANGE_HPA = (300.0, 1100.0)  # ~9 km above to ~700 m below sea level: anyth
 BARO_STALE_S = 1.0  # IMU time without a pressure sample after which the vertical loop opens
 BARO_FIX_HOLD_S = 1.0  # xyz_att: the baro takes over this long after the last accepted fix
 REFERENCE_INTERVAL_S = 0.5  # the autopilot's solution into the filter at 2 Hz (its GNSS error is slow)
-REFERENCE_AFTER_CAMERA_S = 5.0  # and not within this of an accepted camera fix (the camera leads)
+REFERENCE_AFTER_CAMERA_S = 5.0  # and not within this of a camera fix offered to the filter (the camera leads)
+REFERENCE_LAG_S = 0.2  # fused this long after its time: behind the camera's latency
+REFERENCE_QUEUE = 16  # of the autopilot's solutions kept for that (1.6 s at 10 Hz)
 REFERENCE_REALIGN = 5  # refused in a row: the SINS restarts from the autopilot's solution
 COAST_SAY_S = 1.0  # the output goes on this long after the last accepted fix: said as coasting
 HIGHRES_ABS_PRESSURE = 0x200  # HIGHRES_IMU.fields_updated bit 9: abs_pressure is filled
@@ -317,6 +319,10 @@ class Session:
         self._omega_ib_b = (0.0, 0.0, 0.0)  # the latest IMU sample's body rate, rad/s
         self._takeover_said = False  # the biases' sigmas said at the first accepted fix of an alignment
         self._reference_t = -math.inf  # the autopilot's solution last offered to the filter (its time, s)
+        self._camera_offered_t = -math.inf  # the capture time of the last camera fix offered to it
+        # the autopilot's latest solutions ((GLOBAL_POSITION_INT fields), q_nb, its time ms), waiting
+        # REFERENCE_LAG_S before they are fused
+        self._recent_solutions = collections.deque(maxlen=REFERENCE_QUEUE)
         self._reference_refused = 0  # of those in a row the filter refused
         self.events = []  # JSON-ready records of what happened, for the recording
 
@@ -465,6 +471,7 @@ class Session:
         if ps.reason is not Reason.ACCEPTED:
             return self._fix_outcome(t, ps.reason, None)
         fix = ps.to_pose_fix(self.settings.touchdown_lla)
+        self._camera_offered_t = t
         if s.capture_time_sd > 0.0:
             sol = est.sins.solution
             fix = dataclasses.replace(fix, cov=fix.cov + vision.capture_time_cov(
@@ -947,11 +954,17 @@ class Session:
     def _on_global_position_int(self, msg, now_ns):
         self.ap.position = (msg.time_boot_ms, math.radians(msg.lat * 1e-7), math.radians(msg.lon * 1e-7),
                             msg.alt * 1e-3, msg.vx * 1e-2, msg.vy * 1e-2, msg.vz * 1e-2)
+        # for the transfer alignment, with the attitude of its instant (the quaternion comes first
+        # or just after: matched at the next one, or now)
+        self._recent_solutions.append((self.ap.position, self.ap.q_nb, self.ap.q_time_ms))
         return []
 
     def _on_attitude_quaternion(self, msg, now_ns):
         self.ap.q_nb = (msg.q1, msg.q2, msg.q3, msg.q4)
         self.ap.q_time_ms = msg.time_boot_ms
+        recent = self._recent_solutions
+        if recent and recent[-1][0][0] == msg.time_boot_ms:  # the position of this instant came first
+            recent[-1] = (recent[-1][0], self.ap.q_nb, msg.time_boot_ms)
         return []
 
     def _on_gps_global_origin(self, msg, now_ns):
@@ -1101,25 +1114,27 @@ class Session:
 
     def _fuse_reference(self, t):
         """Transfer alignment (companion.reference): the autopilot's latest solution into the
-        filter once the SINS has reached its time, every REFERENCE_INTERVAL_S, while it is trusted
-        and the camera has given no accepted fix for REFERENCE_AFTER_CAMERA_S. The attitude rows
+        filter REFERENCE_LAG_S after its time (a camera frame captured before it and arriving
+        after it would be older than a fused fix: stale), every REFERENCE_INTERVAL_S, while it is
+        trusted and no camera fix has been offered to the filter for REFERENCE_AFTER_CAMERA_S. The attitude rows
         count only when ATTITUDE_QUATERNION is of the position's instant (within 20 ms: at 9 deg/s
         a 0.1 s older attitude is 0.9 deg off)."""
-        ap, est = self.ap, self.estimator
-        if ap.position is None or ap.q_nb is None or not self._trusted():
+        ap, est, recent = self.ap, self.estimator, self._recent_solutions
+        if not recent or not self._trusted() or t - self._camera_offered_t < REFERENCE_AFTER_CAMERA_S:
             return
-        t_ref = ap.position[0] * 1e-3
-        if t_ref - self._reference_t < REFERENCE_INTERVAL_S or t_ref > t + est.config.max_fix_age:
+        due = None
+        while recent and recent[0][0][0] * 1e-3 <= t - REFERENCE_LAG_S:
+            due = recent.popleft()
+        if due is None or due[0][0] * 1e-3 - self._reference_t < REFERENCE_INTERVAL_S:
             return
-        if self._last_fix_t is not None and t - self._last_fix_t < REFERENCE_AFTER_CAMERA_S:
-            return
-        self._reference_t = t_ref
-        _, lat, lon, alt_msl, vn, ve, vd = ap.position
+        (time_ms, lat, lon, alt_msl, vn, ve, vd), q_nb, q_time_ms = due
+        self._reference_t = time_ms * 1e-3
         cov = self.settings.reference_noise.cov()
-        if ap.q_time_ms is None or abs(ap.q_time_ms - ap.position[0]) > 20:
+        if q_nb is None or abs(q_time_ms - time_ms) > 20:
             cov[6:, 6:] = np.eye(3)  # 1 rad: the attitude says nothing
-        fix = reference.ReferenceFix(t_ref, lat, lon, alt_msl + (ap.undulation_m or 0.0),
-                                     np.array([vn, ve, vd]), np.array(ap.q_nb), cov)
+            q_nb = q_nb or (1.0, 0.0, 0.0, 0.0)
+        fix = reference.ReferenceFix(time_ms * 1e-3, lat, lon, alt_msl + (ap.undulation_m or 0.0),
+                                     np.array([vn, ve, vd]), np.array(q_nb), cov)
         result = est.on_reference_fix(fix)
         self._count(f"reference_{result.reason.value}")
         self._reference_refused = 0 if result.accepted else self._reference_refused + 1
@@ -1197,6 +1212,7 @@ class Session:
         self._fix_bias_var = 0.0
         self._reference_t = -math.inf
         self._reference_refused = 0
+        self._camera_offered_t = -math.inf
         # the pressure altitude referred to the ellipsoidal height we start from; a sample older
         # than BARO_STALE_S is not used, and the first one after alignment sets it instead
         baro_fresh = self._baro is not None and t - self._baro[0] <= BARO_STALE_S
@@ -1231,6 +1247,7 @@ class Session:
         self._seen.clear()
         self._rerequest = True
         self._future.clear()
+        self._recent_solutions.clear()  # the old boot's times
         self._baro = self._baro_offset_m = None
         self._baro_aiding = False
         self._last_align_t = -math.inf

@@ -346,7 +346,8 @@ def test_fixes_noisier_than_configured_are_scaled_not_gated():
     flown = fly(Session(settings(detection_sigma_px=0.08)), events(20.0))
     assert_safe(flown)
     f = flown.session.status()["filter"]
-    # the scale estimates 14 / MARGIN (1.3) ~ 11; the window's median spreads ~15 %
+    # the scale estimates the 14x of the centroids less what the mount's sigma already covers;
+    # measured 11.4 (the window's median spreads ~24 %)
     assert 7.0 < f["r_scale"] <= 16.0, f
     assert len(fixes(flown, "accepted", 8.0, 20.0)) > 0.9 * 120
     assert not flown.said("companion: vision output stopped")

@@ -7,18 +7,15 @@ Timeline of every segment (simulated seconds): the daemon aligns from the autopi
 ~3-4 s, converges on the first fixes and sends vision; GNSS is lost at 5 s (later where the test
 needs it back); the fault comes at FAULT_S, when vision has flowed for a few seconds."""
 
-import dataclasses
 import json
 import subprocess
 import sys
 
 import numpy as np
 
-from companion.session import ServiceSettings
 from sitl import landing
 
 FAULT_S = 8.0
-COAST_LIMIT_S = next(f.default for f in dataclasses.fields(ServiceSettings) if f.name == "coast_limit_s")
 
 
 def fly(tmp_path, *args, duration_s=16.0, seed=4):
@@ -79,9 +76,11 @@ def statustext(r, word, t0, t1):
     return [s for s in r["statustext"] if word in s["text"] and t0 <= s["t_s"] <= t1]
 
 
-def test_camera_stops_the_daemon_coasts_then_stops_and_says_so(tmp_path):
-    """Given vision flowing, when the camera stops at FAULT_S, then the daemon coasts on the SINS
-    with a growing covariance for coast_limit_s of IMU time, stops sending, and says so."""
+def test_camera_stops_the_daemon_coasts_on_and_says_so(tmp_path):
+    """Given vision flowing, when the camera stops at FAULT_S, then the daemon goes on sending its
+    coasting solution (the SINS on the biases the filter learnt) with a growing covariance, as long
+    as that stays within output.pos_sd_limit_m (the shipped config sets no time limit: the
+    landmarks leave the view near touchdown), and says that it coasts."""
     proc, r = fly(tmp_path, "--fault", f"camera-stop@{FAULT_S:g}")
     s = series(r)
     ran_cleanly(proc, r)
@@ -90,19 +89,18 @@ def test_camera_stops_the_daemon_coasts_then_stops_and_says_so(tmp_path):
     last_fix = FAULT_S - 0.1  # the last frame's capture (10 Hz)
     after = s["t_s"] > FAULT_S
     coasting = s["t_s"][after]
-    # it coasted (vision for most of the limit) and stopped at the limit (+ 0.3 s: the last
-    # accepted fix may be one frame older, plus one output period and the link)
-    assert coasting.size > 0 and coasting.max() > last_fix + COAST_LIMIT_S - 0.5, coasting[-3:]
-    assert coasting.max() <= last_fix + COAST_LIMIT_S + 0.3, coasting[-3:]
+    # it coasted to the segment's end (16 s) at the output rate (10 % for the link and the stop)
+    assert coasting.size > 0.9 * 30 * (16.0 - 0.5 - FAULT_S) and coasting.max() > 16.0 - 0.5, coasting[-3:]
     # the covariance grew while coasting: the largest position sigma sent at the end of the coast
-    # is above the one at the camera's stop (5 s of a consumer MEMS: the accelerometer bias
-    # sigma alone adds 0.5 * 5e-3 * 9.8 * 25 = 0.6 m in quadrature to a ~0.3 m sigma)
+    # is above the one at the camera's stop by at least what 8 s of a consumer MEMS adds in
+    # quadrature (the accelerometer bias sigma alone: 0.5 * 5e-3 * 9.8 * 64 = 1.6 m) to a sigma
+    # that 900 m out is mostly the calibration's floor (1 % of the range: measured 9.7 -> 13.5 m)
     sd_stop = s["sd_m"][~after][-1]
     sd_end = s["sd_m"][after][-1]
-    assert sd_end > 1.5 * sd_stop, (sd_stop, sd_end)
-    # and it said so, naming the reason, within a second of stopping
-    said = statustext(r, "coast_limit", coasting.max() - 0.1, coasting.max() + 1.0)
-    expect(said, "a STATUSTEXT naming 'coast_limit' within 1 s of stopping the output")
+    assert sd_end**2 - sd_stop**2 > 1.6**2, (sd_stop, sd_end)
+    # and it said so once the last fix was COAST_SAY_S (1 s) old (+ an output period and the link)
+    said = statustext(r, "coasting", last_fix + 0.9, last_fix + 2.0)
+    expect(said, "a STATUSTEXT saying the output coasts within 2 s of the last fix")
 
 
 def test_spurious_landmark_is_refused(tmp_path):

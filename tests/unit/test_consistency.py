@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from companion import frames, vision
-from companion.consistency import MARGIN, FixMonitor, MonitorConfig
+from companion.consistency import FixMonitor, MonitorConfig
 from companion.photogrammetry import pose
 from companion.photogrammetry.camera import Camera, Mount, camera_pose_from_body
 from companion.photogrammetry.landmarks import NAMED_COLORS, Landmark, LandmarkMap
@@ -28,15 +28,15 @@ def feed(monitor, rng, noise_scale_pos, n=200, dt=0.1):
 def test_fixes_as_noisy_as_stated_leave_the_scale_at_one(rng):
     m = FixMonitor(MonitorConfig(), 6)
     feed(m, rng, 1.0)
-    assert m.scales == (1.0, 1.0)  # the margin covers the median's spread (1.3 against ~15 %)
+    assert m.scales == (1.0, 1.0)  # the median's spread (~24 %) is far from ENGAGE (2)
 
 
 def test_the_scale_follows_the_fixes_noise_per_row_group_within_its_bound(rng):
     m = FixMonitor(MonitorConfig(), 6)
     feed(m, rng, 9.0)
-    # the position rows are 9x noisier than said: the scale is 9 / MARGIN (the window's median of
-    # 20 steps spreads ~15 %, 2 sigma allowed); the attitude rows stay at 1
-    assert abs(m.scales[0] - 9.0 / MARGIN) < 0.3 * 9.0 / MARGIN, m.scales
+    # the position rows are 9x noisier than said: the scale is 9 (the window's median of 30 steps
+    # of 3 rows spreads ~24 %: 2 sigma allowed); the attitude rows stay at 1
+    assert abs(m.scales[0] - 9.0) < 0.5 * 9.0, m.scales
     assert m.scales[1] == 1.0
     capped = FixMonitor(MonitorConfig(r_scale_max=4.0), 6)
     feed(capped, rng, 100.0)
