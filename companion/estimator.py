@@ -179,7 +179,14 @@ class Estimator:
         if fix.t <= self._last_fix_t or lateness > self.config.fusion_horizon or (
                 lateness < -self.config.max_fix_age):
             return eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.STALE)
-        if lateness > self.config.max_fix_age:
+        history = self._history
+        # fused at the sample nearest its time: now only within half the last interval (a fix
+        # fused up to max_fix_age after its capture, two samples at 200 Hz, lagged 9 ms on
+        # average: 0.2 m along track at 22 m/s)
+        near = self.config.max_fix_age
+        if len(history) >= 2:
+            near = min(near, 0.5 * (history[-1][0] - history[-2][0]))
+        if lateness > near:
             return self._fuse_late(fix)
         result = self._fuse_now(fix)
         if self._history:
@@ -278,6 +285,8 @@ class Estimator:
         j = len(history) - 1
         while history[j][0] > t_last:  # the records are few after a fix's time: search back
             j -= 1
+        if j > 0 and fix.t - history[j - 1][0] < history[j][0] - fix.t:
+            j -= 1  # the sample before it is nearer
         if fix.t - history[j][3][0] > self.config.max_fix_age:  # the SINS time there
             # captured inside an IMU gap: there is no state at its time to compare it with
             return eskf.CorrectionResult(fix.t, False, math.nan, 0, Reason.IMU_GAP)

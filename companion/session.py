@@ -89,9 +89,11 @@ CLOCK_JUMP_US = 1_000_000  # the IMU clock ahead of ours by more: a jump, reset 
 CLOCK_BACKSTEP_US = 50_000  # the IMU clock going back by more (10 samples): a clock fault, not a reorder
 # the outcomes that say the camera and the filter disagree: a streak of them stops the output. A
 # frame without a fix (landmarks out of view near touchdown, too small far out, a late frame) says
-# nothing of the filter: the coast limit covers it.
-DISAGREEING = frozenset({Reason.GATED, Reason.NO_CONSISTENT_SOLUTION, Reason.AMBIGUOUS_SOLUTION,
-                         Reason.LANDMARK_AMBIGUOUS, Reason.NUMERICAL_FAULT})
+# nothing of the filter, nor does one the camera cannot decide (two candidate triples or P3P
+# branches both fit the prior: landmark_ambiguous, ambiguous_solution, near touchdown as the discs
+# leave the view): the output coasts through them. (They stopped it 2-6 s before touchdown in 3
+# of 4 randomised landings while the coasting solution was 1-3 m off.)
+DISAGREEING = frozenset({Reason.GATED, Reason.NO_CONSISTENT_SOLUTION, Reason.NUMERICAL_FAULT})
 CAMERA_ALIGN_DT_S = (0.5, 2.0)  # two unique fixes this far apart start the SINS from the camera
 FUTURE_FIXES = 20  # frames held while the IMU stream catches up (2 s at 10 Hz)
 TIMESYNC_ASKED = 8  # our latest requests a reply may answer (1.6 s of them at 5 Hz, 8 s at 1 Hz)
@@ -315,7 +317,7 @@ class Session:
         self._output_on = False  # whether the last output instant sent (for the STATUSTEXT)
         self._output_late = False  # the last output instant was a backlog's (said once)
         self._coasting = False  # the output is on with no accepted fix for COAST_SAY_S (said once)
-        self._fix_bias_var = 0.0  # the latest accepted fix's calibration and mount position variance, m^2
+        self._fix_bias = None  # the latest accepted fix's calibration and mount covariance (6, 6), PsFix.cov_bias
         self._omega_ib_b = (0.0, 0.0, 0.0)  # the latest IMU sample's body rate, rad/s
         self._takeover_said = False  # the biases' sigmas said at the first accepted fix of an alignment
         self._reference_t = -math.inf  # the autopilot's solution last offered to the filter (its time, s)
@@ -480,7 +482,7 @@ class Session:
         out = []
         if result.accepted:
             self._last_fix_t = t
-            self._fix_bias_var = 0.0 if ps.cov_bias is None else largest_eigenvalue_sym3(ps.cov_bias[:3, :3].tolist())
+            self._fix_bias = ps.cov_bias
             self._coasting = False
             self._rereference_baro()
             out += self._say_takeover()
@@ -611,11 +613,17 @@ class Session:
         r_n = self._output_point(*solution[:3], origin)
         rpy = frames.rpy_from_q(solution[6:])
         # attitude: rotation-vector covariance -> roll/pitch/yaw through the inverse Euler Jacobian;
-        # what the filter cannot know as a floor: the errors the same fix after fix (the latest
-        # fix's calibration and mount part, which averaging fixes does not remove: a focal length
-        # 1 % off is 4 m at 400 m) and pos_sd_floor_m (landmark survey, the rest)
-        floor_var = self.settings.pos_sd_floor_m**2 + self._fix_bias_var
-        cov21, cov9 = self._pose_covariance(est.P, rpy[1], rpy[2], floor_var)
+        # what the filter cannot know is added: the errors the same fix after fix (the latest fix's
+        # calibration and mount part, which averaging fixes does not remove: a focal length 1 % off
+        # is 4 m along the line of sight at 400 m; its position block in the map's NED axes, n's to
+        # 1e-4 rad here; its attitude block, in roll/pitch/yaw, as rotation-vector variance: the
+        # mount's sigma is the same on each axis) and pos_sd_floor_m (the landmarks' survey, the rest)
+        P = est.P
+        if self._fix_bias is not None:
+            P = P.copy()
+            P[:3, :3] += self._fix_bias[:3, :3]
+            P[6:9, 6:9] += self._fix_bias[3:, 3:]
+        cov21, cov9 = self._pose_covariance(P, rpy[1], rpy[2], self.settings.pos_sd_floor_m**2)
         self._count("tx_vision_position_estimate")
         self._sent_vision = True
         if self.settings.shadow:
@@ -1209,7 +1217,7 @@ class Session:
         self._go_around_sent = False
         self._coasting = False
         self._takeover_said = False
-        self._fix_bias_var = 0.0
+        self._fix_bias = None
         self._reference_t = -math.inf
         self._reference_refused = 0
         self._camera_offered_t = -math.inf
