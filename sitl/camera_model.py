@@ -473,6 +473,10 @@ class Renderer:
             return None  # (partly) behind the camera: not needed on approach
         uv, _ = cv2.projectPoints(r_c.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
         uv = uv.reshape(-1, 2)
+        if not np.isfinite(uv).all():
+            # the distortion polynomial overflows far outside the field (a big patch beside and
+            # below the camera): the whole frame, each pixel decided from its own ray
+            return 0, 0, self.width_px, self.height_px
         u0, v0 = np.floor(uv.min(0)).astype(int) - 1
         u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
         u0, v0 = max(int(u0), 0), max(int(v0), 0)
