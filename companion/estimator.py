@@ -130,6 +130,9 @@ class Estimator:
         self._gate = eskf.chi2_gate(config.gate_probability, self._H.shape[0])
         self._reference_gate = eskf.chi2_gate(config.gate_probability, reference.H.shape[0])
         self.monitor = FixMonitor(config.monitor, self._H.shape[0])
+        # the aided loop's height sigma: the configured one, or more where the height the barometer
+        # is referred to is itself uncertain (the caller says so: Session._rereference_baro)
+        self.aided_h_sd = config.aided_h_sd
         self._last_R = None  # the latest fix's R (unscaled), for a reset to the fixes
         # the delayed-fusion horizon: a record of the state after every sample (see _record)
         self._horizon = config.fusion_horizon
@@ -401,7 +404,7 @@ class Estimator:
     def _vertical_from_aid(self):
         """The vertical errors of the aided loop, uncorrelated (see the module docstring)."""
         P = self.P
-        for i, sd in ((2, self.config.aided_h_sd), (5, self.config.aided_vd_sd)):
+        for i, sd in ((2, self.aided_h_sd), (5, self.config.aided_vd_sd)):
             P[i, :] = 0.0
             P[:, i] = 0.0
             P[i, i] = sd * sd

@@ -476,8 +476,19 @@ class Session:
         self._camera_offered_t = t
         if s.capture_time_sd > 0.0:
             sol = est.sins.solution
-            fix = dataclasses.replace(fix, cov=fix.cov + vision.capture_time_cov(
-                sol[3:6], self._omega_ib_b, frames.rpy_from_q(sol[6:]), s.capture_time_sd))
+            cov = fix.cov + vision.capture_time_cov(sol[3:6], self._omega_ib_b, frames.rpy_from_q(sol[6:]),
+                                                    s.capture_time_sd)
+            if ps.jacobian is not None:
+                # the same time uncertainty landmark by landmark (a rolling shutter images each at
+                # its own row's time, a few ms apart): each centroid moves by the image's speed
+                # times it, f (|omega| + |v| / range) px/s: 2 px at 15 deg/s on a 1700 px focal
+                # length, where a frame's own noise is ~0.5 px (randomised world 101: 6 m cross-track
+                # errors sent with a 1.7 m sigma without it); J is the map frame's, n's to 1e-4 rad
+                speed = math.sqrt(sol[3] ** 2 + sol[4] ** 2 + sol[5] ** 2)
+                omega = math.sqrt(sum(w * w for w in self._omega_ib_b))
+                s_px = s.camera.K[0, 0] * (omega + speed / max(ps.range_m, 1.0)) * s.capture_time_sd
+                cov = cov + (s_px * s_px) * (ps.jacobian @ ps.jacobian.T)
+            fix = dataclasses.replace(fix, cov=cov)
         result = est.on_pose_fix(fix)
         out = []
         if result.accepted:
@@ -1100,8 +1111,15 @@ class Session:
         if (not self.settings.baro_aiding or self._baro is None
                 or self.settings.filter.fix_form is not FixForm.XYZ_ATT):
             return
-        self._baro_offset_m = self.estimator.sins.h - self._baro[1]
-        self._update_baro_aid(self.estimator.sins.t)
+        est = self.estimator
+        self._baro_offset_m = est.sins.h - self._baro[1]
+        # the loop's height is then as good as the height it was referred to: the filter's after
+        # this fix, and the fix's calibration part, which P does not have (a fix 500 m out is
+        # metres off in height; a fixed 2 m sigma sent 6 m errors with d2 58-69 once the fixes
+        # ended: randomised world 101)
+        bias_var = 0.0 if self._fix_bias is None else float(self._fix_bias[2, 2])
+        est.aided_h_sd = math.sqrt(est.config.aided_h_sd**2 + float(est.P[2, 2]) + bias_var)
+        self._update_baro_aid(est.sins.t)
 
     def _update_baro_aid(self, t):
         """Set (or clear) the SINS's aiding height for IMU time t: the referred pressure

@@ -118,7 +118,9 @@ class PsFix:
     detection: the DetectionResult (None if centroids were given directly); n_solutions: how
     many P3P solutions survived the physical checks; uv_px: name -> (2,) raw centroids used;
     cov_bias (6, 6): the part of cov from the calibration and the mount (included in cov), errors
-    that are the same fix after fix and that no averaging of fixes removes (None: none).
+    that are the same fix after fix and that no averaging of fixes removes (None: none);
+    jacobian (6, 6): d state / d uv of the fix (None: none), for a caller that knows of more pixel
+    noise than the detector did (the image's motion over a rolling shutter's readout).
     """
 
     t: float
@@ -131,6 +133,7 @@ class PsFix:
     n_solutions: int = 0
     uv_px: dict = dataclasses.field(default_factory=dict)
     cov_bias: np.ndarray | None = None
+    jacobian: np.ndarray | None = None
     # to_pose_fix's results by touchdown point (a replay's prefetch makes them ahead)
     _pose_fixes: dict = dataclasses.field(default_factory=dict, init=False, repr=False)
 
@@ -566,17 +569,18 @@ class Candidates:
         r_b, C_wb = body_pose_from_camera(r_c, C_wc, mount)
         rng = _range(r_c.tolist(), centroid_w)
         if self._covariance is CovarianceMode.TABLE1:
-            cov, cov_bias = table1_cov(rng), None
+            cov, cov_bias, J = table1_cov(rng), None, None
         else:
             J_body = _body_state_jacobian(C_wb, mount)
-            cov, cov_bias = _pixel_cov(J_body @ dpose, self.uv_px, self.sigma_px, camera)
+            J = J_body @ dpose
+            cov, cov_bias = _pixel_cov(J, self.uv_px, self.sigma_px, camera)
             if mount.sd > 0.0:
                 J_att = J_body[:, 3:]
                 cov_bias = cov_bias + (mount.sd * mount.sd) * (J_att @ J_att.T)
             cov = cov + cov_bias
         cov = 0.5 * (cov + cov.T)
         used = dict(zip(landmark_map.names, self.uv_px, strict=True))
-        return PsFix(self.t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, len(self.poses), used, cov_bias)
+        return PsFix(self.t, Reason.ACCEPTED, r_b, C_wb, cov, rng, None, len(self.poses), used, cov_bias, J)
 
 
 def _pixel_cov(J, uv_px, sigma_px, camera):

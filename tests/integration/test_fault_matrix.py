@@ -343,7 +343,8 @@ def test_fixes_noisier_than_configured_are_scaled_not_gated():
     # Given detections of 0.3 px noise sent to a service told 0.08 px (a sigma tuned to someone
     # else's camera: R 14x too small in variance): the monitor scales R by the fixes' own
     # scatter, the fixes stay accepted and the output honest
-    flown = fly(Session(settings(detection_sigma_px=0.08)), events(20.0))
+    # (no capture-time sigma: its per-landmark part, ~0.4 px here, would cover the 0.3 px alone)
+    flown = fly(Session(settings(detection_sigma_px=0.08, capture_time_sd=0.0)), events(20.0))
     assert_safe(flown)
     f = flown.session.status()["filter"]
     # the scale estimates the 14x of the centroids less what the mount's sigma already covers;
