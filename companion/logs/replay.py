@@ -150,6 +150,20 @@ def _whole_lines(data):
     return records if all(isinstance(r, dict) for r in records) else None
 
 
+CALL_ERRORS = (KeyError, TypeError, ValueError, binascii.Error)  # what call_time_args raises
+
+
+def call_time_args(record):
+    """(now_ns, args) of a core call record as the replay makes the call; one of CALL_ERRORS when
+    the record's time is not an integer (Infinity, 1e400, "5": JSON reads them so) or an
+    argument is not JSON data or {"b64": bytes}. (``companion analyze`` checks the records with
+    it before it replays.)"""
+    now_ns = record["n"]
+    if not _integer(now_ns, -(1 << 63), 1 << 63):  # Infinity, 1e400, "5"
+        raise ValueError(f"n {str(now_ns)[:40]} is not an integer time")
+    return now_ns, [_arg(a) for a in record.get("a", ())]
+
+
 def _arg(value):
     if isinstance(value, dict) and len(value) == 1 and "b64" in value:
         return binascii.a2b_base64(value["b64"])  # base64.b64decode without its wrapper
@@ -200,11 +214,8 @@ def _replay_calls(folder, header, records, truncated, session, progress, on_call
         if call is None:
             raise InputFileError(folder, f"record {i + 1}: unknown call {name!r}")
         try:
-            now_ns = record["n"]
-            if not _integer(now_ns, -(1 << 63), 1 << 63):  # Infinity, 1e400, "5"
-                raise ValueError(f"n {str(now_ns)[:40]} is not an integer time")
-            args = [_arg(a) for a in record.get("a", ())]
-        except (KeyError, TypeError, ValueError, binascii.Error) as exc:
+            now_ns, args = call_time_args(record)
+        except CALL_ERRORS as exc:
             raise InputFileError(folder, f"record {i + 1}: a malformed call ({type(exc).__name__}: "
                                          f"{exc})") from None
         count += 1

@@ -77,10 +77,8 @@ class _Sampler:
 
 def _check_records(folder, records):
     """Refuse a core record that is whole JSON but not a call replay can make (InputFileError),
-    before replay meets it; returns [(now_ns, event)] of the recorded events."""
-    import base64
-    import binascii
-
+    before replay meets it, by the replay's own checks (replay.CALLS, replay.call_time_args);
+    returns [(now_ns, event)] of the recorded events."""
     events, n = [], None
     for i, record in enumerate(records):
         if "e" in record:
@@ -88,24 +86,18 @@ def _check_records(folder, records):
                 raise InputFileError(folder, f"core record {i + 1}: an event that is not an object")
             events.append((n, record["e"]))
             continue
-        args = record.get("a", [])
         problem = None
         if record.get("c") not in replay.CALLS:
-            problem = f"unknown call {record.get('c')!r}"
-        elif not isinstance(record.get("n"), int) or not isinstance(args, list):
-            problem = "no integer time 'n' or no argument list 'a'"
+            problem = f"unknown call {str(record.get('c'))[:40]!r}"
+        elif not isinstance(record.get("a", []), list):
+            problem = "no argument list 'a'"
         else:
-            for a in args:
-                # a blob is what replay._arg takes for one: a dict of the one key "b64"; any
-                # other dict is JSON data (on_frame_detection's detection record)
-                if isinstance(a, dict) and "b64" in a and len(a) == 1:
-                    try:
-                        base64.b64decode(a["b64"], validate=True)
-                    except (KeyError, TypeError, binascii.Error):
-                        problem = "an argument that is neither JSON data nor {\"b64\": bytes}"
+            try:
+                n, _ = replay.call_time_args(record)
+            except replay.CALL_ERRORS as exc:
+                problem = f"a malformed call ({type(exc).__name__}: {str(exc)[:80]})"
         if problem is not None:
             raise InputFileError(folder, f"core record {i + 1} after the header: {problem}")
-        n = record["n"]
     return events
 
 
@@ -130,11 +122,33 @@ def _read_tlog(folder, unix0_ns):
     return out, cut, len(parts)
 
 
+def _tlog_missing(folder, result, messages):
+    """A readers.Truncation when the core made navigation outputs but the tlog, missing or empty,
+    holds no message: the tlog was lost or cut (a crash, a copy cut short), not a session that
+    sent nothing; else None. (A tlog cut inside a record is _read_tlog's.)"""
+    if messages:
+        return None
+    sent = len(replay.nav_messages(result.outputs))
+    if not sent:
+        return None
+    why = replay.tlog_cut(folder) or "the tlog holds no message"
+    size = sum(p.stat().st_size for p in folder.glob("session-[0-9][0-9][0-9][0-9].tlog"))
+    return readers.Truncation(0, size, f"{why}, though the core log's replay sent {sent} navigation "
+                                       "outputs: the tlog is missing or cut; what was sent is not known")
+
+
 def _read_truth(path):
     """truth.csv -> (usec (n,) int, r (n, 3) m): our VPE clock, the true IMU point in the output
     frame. InputFileError (with the line) for anything else."""
-    with open(path, encoding="utf-8") as f:
-        lines = f.read().splitlines()
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as exc:
+        raise InputFileError(path, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        lines = data.decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:  # a binary file: it was a traceback
+        raise InputFileError(path, f"byte {exc.start}: not UTF-8 text (a CSV of usec,x_m,y_m,z_m)") from None
     if not lines:
         raise InputFileError(path, "empty file")
     names = [c.strip() for c in lines[0].split(",")]
@@ -394,7 +408,7 @@ def _open_session(path):
                                    "not a recorded session (no core-0000.jsonl) nor a folder of "
                                    "them") from None
     header, records, cut = replay.read_core(folder)
-    for key in ("unix_ns", "monotonic_ns", "reset_counter", "config"):
+    for key in ("unix_ns", "monotonic_ns"):  # replay.read_core checked the rest of the header
         if key not in header:
             raise InputFileError(folder / "core-0000.jsonl", f"byte 0: the header has no {key!r}")
     events = _check_records(folder, records)
@@ -444,6 +458,8 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
         step("replaying the session")
         result = replay.replay(folder, on_call=sampler)
     replay_wall_s = time.perf_counter() - started
+    tlog_missing = _tlog_missing(folder, result, messages)
+    truncated = truncated or tlog_missing
     status = sampler.session.status() if sampler.session is not None else {}
 
     replayed = [json.loads(json.dumps(e)) for _, e in sampler.events]
@@ -547,7 +563,8 @@ def analyze_session(path, out_dir, *, start=None, duration=None, origin=None, ma
              f"fixes: {fix_text}; NIS median {_fmt(nis.get('median'))} (dof {nis['dof']}, chi2 median "
              f"{nis['chi2_median']:.2f})",
              f"sent: {len(sent['t'])} VISION_POSITION_ESTIMATE; wrong positions: "
-             + ("n/a (no truth.csv)" if vs_truth is None else f"{len(wrong)} of {vs_truth['compared']}")]
+             + ("n/a (no truth.csv)" if vs_truth is None else f"{len(wrong)} of {vs_truth['compared']}")
+             + ("" if tlog_missing is None else "; the tlog is missing or cut (see the warning)")]
     lines.append(f"verdict: {verdict.overall(checks)} ("
                  + ", ".join(f"{c.name} {c.result}" for c in checks if c.result != verdict.PASS) + ")")
     return Report(os.path.join(out_dir, "report.md"), tuple(figures), truncated, tuple(lines),
