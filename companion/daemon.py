@@ -89,11 +89,13 @@ class _MavlinkLink(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr):
         session = self.daemon.session
+        udpin = self.daemon.endpoint.kind == "udpin"
+        if udpin and session.ap.system_id is None:
+            self.peer = addr  # before the autopilot is known: whoever sent, and before the reply to it
         session.autopilot_heard = False
         self.daemon.receive(data)
-        if self.daemon.endpoint.kind == "udpin" and (session.autopilot_heard or session.ap.system_id is None):
-            if self.peer is not None and addr != self.peer and session.ap.system_id is not None:
-                self.daemon.count("link_peer_changes")  # the autopilot's address moved (a router restart)
+        if udpin and session.autopilot_heard and addr != self.peer:
+            self.daemon.count("link_peer_changes")  # the autopilot's address moved (a router restart)
             self.peer = addr
 
     def error_received(self, exc):

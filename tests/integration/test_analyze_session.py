@@ -25,8 +25,7 @@ from companion import config
 from companion.logs import recording
 from sitl.landing import free_port
 from tests.scripted import (BOOT_US, LoopbackAutopilot, approach_events, console_script, is_wrong,
-                            loopback_config,
-                            truth_ned)
+                            loopback_config, truth_ned, wait_bound)
 
 FLIGHT_S = 10.0
 FIGURES = ("timeline.png", "nav.png", "sigma.png", "nis.png", "fixes.png", "imu.png", "output.png")
@@ -88,7 +87,8 @@ def recorded(tmp_path_factory):
     proc = subprocess.Popen([*COMPANION, "run", "--config", str(cfg)], stderr=subprocess.PIPE, text=True)
     link = LoopbackAutopilot(mav_port, det_port)
     settings = config.load_service(cfg).settings
-    time.sleep(1.0)
+    wait_bound(mav_port)  # the daemon is up (its Session built, its kernels loaded): a fixed 1 s was
+    # not always enough on a loaded 2-core machine, and the approach's first seconds went unheard
     events = approach_events(np.random.default_rng(7), settings.camera, settings.mount,
                              settings.landmark_map, duration_s=FLIGHT_S)
     link.fly(events)

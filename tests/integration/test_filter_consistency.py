@@ -53,8 +53,11 @@ def test_nis_of_accepted_updates_follows_the_truncated_chi_square(runs):
     # 3.3 sd is a 0.1 % two-sided test
     assert abs(nis.mean() - mean) < 3.3 * math.sqrt(var / nis.size), (nis.mean(), mean)
     assert stats.kstest(nis, lambda x: np.minimum(stats.chi2.cdf(x, dof) / p, 1.0)).pvalue > 0.001
-    # about 0.1 % gated: a binomial count of 1000 * 30 fixes, 4 sd above its mean at most
-    assert gated <= (1 - p) * n + 4.0 * math.sqrt((1 - p) * n)
+    # about 0.2 % refused: the single gate's 0.1 % and as much again of the sequential test (five
+    # fixes' NIS together within chi2 0.999 of their 30 rows: companion.consistency), a binomial
+    # count of 1000 * 30 fixes, 4 sd above its mean at most (measured 57)
+    rate = 2.0 * (1 - p)
+    assert gated <= rate * n + 4.0 * math.sqrt(rate * n)
 
 
 def test_filter_converges_to_the_paper_level(runs):
