@@ -37,7 +37,7 @@ import json
 import math
 import sys
 
-from companion.cli import finite_number, positive_number
+from companion.cli import finite_number, positive_number, write_json
 from companion.errors import CompanionError, TransportError
 
 EXIT_OK = 0
@@ -175,9 +175,10 @@ def build_parser():
                     "fuse the camera's landmark detections, and send VISION_POSITION_ESTIMATE and "
                     "VISION_SPEED_ESTIMATE while fusing. Logs to stderr (journald under systemd).")
     run.add_argument("--config", default=None, metavar="companion.yaml",
-                     help="service configuration (default: the shipped example, which documents "
-                          "every key)")
-    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+                     help="service configuration (required: copy the shipped example, which documents "
+                          "every key, and set your touchdown point and link)")
+    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                     help="what is logged to stderr (default: %(default)s)")
     run.set_defaults(handler=_cmd_run)
 
     check = commands.add_parser("check-config", help="validate a service configuration and exit",
@@ -210,8 +211,10 @@ def build_parser():
                      help="service configuration (default: the shipped example)")
     pre.add_argument("--seconds", type=positive_number, default=5.0, metavar="S",
                      help="how long to listen (default: %(default)s)")
-    pre.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    pre.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    pre.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                     help="the report as JSON to FILE (- or no FILE: stdout)")
+    pre.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                     help="what is logged to stderr (default: %(default)s)")
     pre.set_defaults(handler=_cmd_check)
 
     rp = commands.add_parser(
@@ -412,6 +415,13 @@ def _cmd_run(args):
 
     from companion import daemon
 
+    from companion import config
+
+    if args.config is None:  # the shipped example's touchdown point (55 N 37 E) is nobody's field
+        print(f"companion run: error: --config is required: the shipped example ({config.DEFAULT_SERVICE}) "
+              "flies its own touchdown point (55 N, 37 E) and link; copy it, set touchdown: and mavlink:, "
+              "and pass it (`companion check-config FILE` validates it)", file=sys.stderr)
+        return EXIT_USAGE
     service = _load_service(args.config)  # a ConfigError stops start-up here, before the loop
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -462,8 +472,8 @@ def _cmd_check(args):
     except OSError as exc:
         raise TransportError(f"cannot open {service.connection} or the detections input: {exc}") from None
     report = {"ready": ready, "reasons": reasons, "warnings": warnings, **status}
-    if args.json:
-        print(json.dumps(report, default=str))
+    if args.json is not None:
+        write_json(args.json, report)
     else:
         for line in _check_lines(report):
             print(line)

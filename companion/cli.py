@@ -1,7 +1,10 @@
 """argparse value types shared by the two command lines, ``companion`` and ``companion-sitl``."""
 
 import argparse
+import json
 import math
+import pathlib
+import sys
 
 
 def finite_number(text):
@@ -21,6 +24,16 @@ def positive_number(text):
     if not value > 0.0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
+
+
+def write_json(target, obj):
+    """``--json FILE`` the same in every command: obj as indented JSON to the file, or to stdout
+    for ``-``."""
+    text = json.dumps(obj, indent=1, default=str) + "\n"
+    if target == "-":
+        sys.stdout.write(text)
+    else:
+        pathlib.Path(target).write_text(text)
 
 
 def whole_count(text):

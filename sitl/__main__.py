@@ -37,8 +37,11 @@ def build_parser():
     """The argparse parser of ``companion-sitl`` with its subcommands."""
     from sitl import ideal_imu
 
+    from companion import __version__
+
     parser = argparse.ArgumentParser(prog="companion-sitl",
                                      description="Simulator for the companion navigation core.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     land = commands.add_parser(
         "landing", help="the SITL loopback landing with companion run in the loop",
@@ -46,7 +49,8 @@ def build_parser():
                     "separate processes on loopback UDP, fly the approach, and print what the "
                     "autopilot received against truth. Exit 0 when vision came, no wrong position "
                     "was sent and the daemon stopped cleanly.")
-    land.add_argument("--vehicle", choices=("plane", "copter"), default="plane")
+    land.add_argument("--vehicle", choices=("plane", "copter"), default="plane",
+                      help="ArduPlane or ArduCopter (default: %(default)s)")
     land.add_argument("--profile", choices=("paper", "fixed-wing"), default=None,
                       help="approach profile (default: fixed-wing for plane, paper for copter)")
     land.add_argument("--scenario", default="consumer-mems",
@@ -63,8 +67,8 @@ def build_parser():
                       help="HIGHRES_IMU, or RAW_IMU quantised as ArduPilot fills it")
     land.add_argument("--speed", type=positive_number, default=1.0, help="simulated-clock speed (default: 1)")
     land.add_argument("--gnss-lost-s", type=float, default=5.0, help="GNSS lost at this time, s")
-    land.add_argument("--seed", type=int, default=1)
-    land.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
+    land.add_argument("--seed", type=int, default=1, help="the flight's random seed (default: %(default)s)")
+    land.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON to FILE (- for stdout)")
     land.add_argument("--frame-rate-hz", type=positive_number, default=10.0, help="camera frames, Hz")
     land.set_defaults(handler=_cmd_landing)
     land.add_argument("--world", choices=("nominal", "random"), default="nominal",
@@ -80,11 +84,12 @@ def build_parser():
                     "(availability, position RMS, error at the last VPE, wrong positions, resets, "
                     "stopped runs). Exit 0 when no wrong position was sent and every run flew.")
     camp.add_argument("--runs", type=whole_count, default=10, help="landings (default: %(default)s)")
-    camp.add_argument("--world", choices=("nominal", "random"), default="random")
+    camp.add_argument("--world", choices=("nominal", "random"), default="random",
+                      help="the randomised world of sitl/world.py, or today's (default: %(default)s)")
     camp.add_argument("--seed", type=int, default=1, help="the first run's world seed (default: %(default)s)")
     camp.add_argument("--profile", choices=("paper", "fixed-wing"), default=None,
                       help="approach profile of every run (default: drawn by each world)")
-    camp.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
+    camp.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON to FILE (- for stdout)")
     camp.add_argument("--workers", type=whole_count, default=2, help="processes (default: %(default)s)")
     camp.set_defaults(handler=_cmd_campaign)
     soak = commands.add_parser(
@@ -99,29 +104,33 @@ def build_parser():
                       help="wall time; the approach under way at the end is finished")
     soak.add_argument("--segment-s", type=positive_number, default=None, metavar="S",
                       help="fly this long of each approach instead of all of it (short soaks, tests)")
-    soak.add_argument("--seed", type=int, default=1)
-    soak.add_argument("--json", default=None, metavar="OUT.json", help="write the totals as JSON")
+    soak.add_argument("--seed", type=int, default=1, help="the faults' random seed (default: %(default)s)")
+    soak.add_argument("--json", default=None, metavar="FILE", help="write the totals as JSON to FILE (- for stdout)")
     soak.set_defaults(handler=_cmd_soak)
     for name, what in (("autopilot", "the emulated autopilot"), ("camera", "the emulated camera")):
         sub = commands.add_parser(name, help=f"{what} on its own (landing starts it)")
-        sub.add_argument("--profile", choices=("paper", "fixed-wing"), default="fixed-wing")
-        sub.add_argument("--scenario", default="consumer-mems")
-        sub.add_argument("--seed", type=int, default=1)
-        sub.add_argument("--speed", type=positive_number, default=1.0)
+        sub.add_argument("--profile", choices=("paper", "fixed-wing"), default="fixed-wing",
+                         help="approach profile (default: %(default)s)")
+        sub.add_argument("--scenario", default="consumer-mems", help="IMU scenario (default: %(default)s)")
+        sub.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
+        sub.add_argument("--speed", type=positive_number, default=1.0, help="simulated-clock speed (default: 1)")
         sub.add_argument("--start-at", type=float, default=None, metavar="UNIX_TIME",
                          help="wall-clock start of the simulated clock (default: now + 0.5 s)")
         sub.add_argument("--start-file", default=None, metavar="PATH",
                          help="once ready, create PATH.<command>.ready and start at the Unix time "
                               "written into PATH (how landing starts its processes together)")
         _segment_and_faults(sub)
-        sub.add_argument("--world", choices=("nominal", "random"), default="nominal")
-        sub.add_argument("--report", default=None, metavar="OUT.json")
+        sub.add_argument("--world", choices=("nominal", "random"), default="nominal",
+                         help="the world (default: %(default)s)")
+        sub.add_argument("--report", default=None, metavar="OUT.json", help="write what it did as JSON")
         if name == "autopilot":
             sub.add_argument("--companion", required=True, metavar="HOST:PORT",
                              help="where companion run listens (its udpin)")
-            sub.add_argument("--vehicle", choices=("plane", "copter"), default="plane")
-            sub.add_argument("--imu", choices=("highres", "raw"), default="highres")
-            sub.add_argument("--gnss-lost-s", type=float, default=5.0)
+            sub.add_argument("--vehicle", choices=("plane", "copter"), default="plane",
+                             help="ArduPlane or ArduCopter (default: %(default)s)")
+            sub.add_argument("--imu", choices=("highres", "raw"), default="highres",
+                             help="the IMU message (default: %(default)s)")
+            sub.add_argument("--gnss-lost-s", type=float, default=5.0, help="GNSS lost at this time, s")
             sub.set_defaults(handler=_cmd_autopilot)
         else:
             out = sub.add_mutually_exclusive_group(required=True)
@@ -129,10 +138,11 @@ def build_parser():
                              help="send the detections (JSON over UDP) to where companion run receives them")
             out.add_argument("--images", metavar="HOST:PORT",
                              help="listen on HOST:PORT (TCP) and serve rendered frames to whoever connects")
-            sub.add_argument("--latency-s", type=float, default=0.05)
-            sub.add_argument("--frame-rate-hz", type=positive_number, default=10.0)
-            sub.add_argument("--encoding", choices=("jpeg", "raw"), default="jpeg")
-            sub.add_argument("--jpeg-quality", type=int, default=90)
+            sub.add_argument("--latency-s", type=float, default=0.05, help="capture to send, s (default: %(default)s)")
+            sub.add_argument("--frame-rate-hz", type=positive_number, default=10.0, help="camera frames, Hz")
+            sub.add_argument("--encoding", choices=("jpeg", "raw"), default="jpeg",
+                             help="how frames go over TCP (default: %(default)s)")
+            sub.add_argument("--jpeg-quality", type=int, default=90, help="1-100 (default: %(default)s)")
             sub.set_defaults(handler=_cmd_camera)
     r = commands.add_parser(
         "reproduce", help="reproduce the paper's scenarios: report.json, figures, compare.md",
@@ -177,7 +187,7 @@ def build_parser():
         description="Ideal IMU of a body at rest on the rotating Earth (lat 55 deg, lon 37 deg): "
                     "stationary (h 150 m, rpy (-5, 10, 110) deg, exact INIT.yaml) or schuler "
                     "(h 0, level, heading 0, INIT.yaml with a +0.1 m/s north-velocity error).")
-    p.add_argument("--case", required=True, choices=tuple(ideal_imu.CASES))
+    p.add_argument("--case", required=True, choices=tuple(ideal_imu.CASES), help="which known answer")
     p.add_argument("--out-dir", required=True, metavar="DIR",
                    help="folder for imu.csv and init.yaml (created if missing)")
     p.add_argument("--duration", type=positive_number, default=None, metavar="S",

@@ -42,10 +42,8 @@ profile: the same world, IMU and frames, on the wall clock).
 """
 
 import concurrent.futures
-import json
 import logging
 import math
-import pathlib
 import statistics
 import tempfile
 import time
@@ -53,6 +51,7 @@ import time
 import numpy as np
 
 from companion import config
+from companion.cli import write_json
 from companion.camera_sources import detect_frame
 from companion.session import Session
 from sitl import autopilot
@@ -296,7 +295,7 @@ def run(runs, seed, *, world="random", profile=None, workers=2, json_out=None, s
                    wall_s=round(time.perf_counter() - wall0, 2), complete=len(done) == runs)
         out["per_run"] = done
         if json_out is not None:  # after every run: an interrupted campaign keeps what it flew
-            pathlib.Path(json_out).write_text(json.dumps(out, indent=1) + "\n")
+            write_json(json_out, out)
         return out
 
     if workers <= 1 or runs == 1:

@@ -31,6 +31,7 @@ import time
 import numpy as np
 
 from companion import config
+from companion.cli import write_json
 from sitl import scenario as scenarios
 from sitl.clock import release_start
 from sitl.trajectory import PROFILES, landing_approach
@@ -266,7 +267,7 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
             print(f"companion-sitl landing: the daemon exited at start ({rc}):\n"
                   + "".join(daemon.lines[-15:]), file=sys.stderr)
             if json_out:
-                pathlib.Path(json_out).write_text(json.dumps(result, indent=1) + "\n")
+                write_json(json_out, result)
             return 1, result
         router_proc, ap_port = None, ports.mav
         if router == "mavproxy":
@@ -324,7 +325,7 @@ def run(*, vehicle="plane", profile=None, scenario="consumer-mems", speed=1.0, s
         tail = "".join(daemon.lines[-15:])
         print(f"companion-sitl landing: FAILED; the daemon's last log lines:\n{tail}", file=sys.stderr)
     if json_out:
-        pathlib.Path(json_out).write_text(json.dumps(result, indent=1) + "\n")
+        write_json(json_out, result)
     return (0 if ok else 1), result
 
 

@@ -43,6 +43,7 @@ import tempfile
 import numpy as np
 
 from companion import earth, local_frame
+from companion.cli import write_json
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 MODES = ("gps", "switch", "ev")
@@ -419,7 +420,7 @@ def command(args):
         return 1
     print_result(result)
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+        write_json(args.json, result)
     return 0
 
 

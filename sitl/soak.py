@@ -11,7 +11,6 @@ truth; must be 0), daemon restarts, the daemon's RSS after the first approach (w
 end, its peak (VmHWM of each daemon process), and its CPU per approach.
 """
 
-import json
 import os
 import pathlib
 import random
@@ -23,6 +22,7 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.cli import write_json
 from sitl import landing
 
 FAULTS = ("camera-stop@{t}:3", "occlude=G@{t}:3", "spurious=R@{t}:2", "imu-stop@{t}:1.5", "garbage@{t}:3",
@@ -249,8 +249,7 @@ def run(minutes, *, json_out=None, seed=1, duration_s=None, stream=sys.stdout, e
     if json_out:
         keys = ("approaches", "faults", "wrong_positions", "restarts", "rss_start_mb", "rss_end_mb",
                 "peak_rss_mb", "cpu_pct", "foreign_sent", "foreign_vpe")
-        pathlib.Path(json_out).write_text(json.dumps({k: totals[k] for k in keys} | {"detail": totals},
-                                                     indent=1) + "\n")
+        write_json(json_out, {k: totals[k] for k in keys} | {"detail": totals})
     ok = (totals["wrong_positions"] == 0 and totals["failed_approaches"] == 0 and totals["crashes"] == 0
           and totals["foreign_vpe"] == 0 and daemon_rc == 0)
     return (0 if ok else 1), totals
