@@ -286,8 +286,6 @@ def _cmd_autopilot(args):
 
 
 def _cmd_camera(args):
-    import json
-
     import numpy as np
 
     from companion import config
@@ -326,12 +324,24 @@ def _cmd_camera(args):
                 quality=args.jpeg_quality, faults=args.fault, rng=rng)
         finally:
             server.close()
+    return _camera_report(args, report, clock, t_frames.size, server)
+
+
+def _camera_report(args, report, clock, frames, server):
+    """The camera process's report: what it sent (frames), how late its clock ran, and for rendered
+    images (server: the FrameServer, else None) what the stream dropped and the render times;
+    written to --report. Returns the exit status."""
+    import json
+
+    import numpy as np
+
+    if server is not None:
         report.update(server.counts)
         report["dropped"] = server.counts["dropped_no_reader"] + server.counts["dropped_busy"]
         ms = report.pop("render_ms")
         report["render_ms_median"] = float(np.median(ms)) if ms else None
         report["render_ms_p95"] = float(np.percentile(ms, 95)) if ms else None
-    report["frames"] = int(t_frames.size)
+    report["frames"] = int(frames)
     report.update(late_s=clock.late_s, late_at_s=clock.late_at_s, late_count=clock.late_count)
     if args.report:
         with open(args.report, "w", encoding="utf-8") as f:
@@ -342,10 +352,6 @@ def _cmd_camera(args):
 def _camera_world(args, host_port, server, boot):
     """The camera of a randomised world (--world random): the world's true camera, mount,
     ground, distractors, rolling shutter, effects and timing errors."""
-    import json
-
-    import numpy as np
-
     from sitl import camera_stream, landing
 
     world = landing.world_of(args.world, args.seed, args.profile)
@@ -367,17 +373,7 @@ def _camera_world(args, host_port, server, boot):
                                                     else camera_stream.RAW, faults=args.fault)
         finally:
             server.close()
-        report.update(server.counts)
-        report["dropped"] = server.counts["dropped_no_reader"] + server.counts["dropped_busy"]
-        ms = report.pop("render_ms")
-        report["render_ms_median"] = float(np.median(ms)) if ms else None
-        report["render_ms_p95"] = float(np.percentile(ms, 95)) if ms else None
-    report["frames"] = int(t_cap.size)
-    report.update(late_s=clock.late_s, late_at_s=clock.late_at_s, late_count=clock.late_count)
-    if args.report:
-        with open(args.report, "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=1)
-    return EXIT_OK
+    return _camera_report(args, report, clock, t_cap.size, server)
 
 
 def _cmd_campaign(args):

@@ -270,9 +270,23 @@ def run_images(clock, t_frames, poses, renderer, landmark_map, server, boot, *, 
 
     effects = effects or Effects(noise_sd=1.5, blur_sd_px=0.6)
     rng = rng if rng is not None else np.random.default_rng(0)
+
+    def frame_bytes(i):
+        t, (r_cw_w, C_wc) = t_frames[i], poses[i]
+        image = renderer.render(r_cw_w, C_wc, image_patches(landmark_map, t, faults), effects, rng)
+        return encode_frame(boot.us(t), image, encoding, quality)
+
+    return offer_rendered(clock, server, t_frames, frame_bytes, latency_s, faults)
+
+
+def offer_rendered(clock, server, t_frames, frame_bytes, latency_s, faults):
+    """Offer frame i's bytes (frame_bytes(i): rendered and encoded now) at its capture time
+    t_frames[i] + latency_s on the simulated clock; a frame that could not be ready on time is
+    skipped, as a camera does. Returns {"rendered", "skipped_slow", "stopped", "late_offers",
+    "render_ms": [...]}."""
     out = {"rendered": 0, "skipped_slow": 0, "stopped": 0, "late_offers": 0, "render_ms": []}
     render_s = None  # running estimate of one render + encode, wall s
-    for t, (r_cw_w, C_wc) in zip(t_frames, poses, strict=True):
+    for i, t in enumerate(t_frames):
         if active(faults, "camera-stop", t):
             out["stopped"] += 1
             continue
@@ -281,8 +295,7 @@ def run_images(clock, t_frames, poses, renderer, landmark_map, server, boot, *, 
             out["skipped_slow"] += 1  # it could not be ready on time: the camera skips it
             continue
         w0 = time.perf_counter()
-        image = renderer.render(r_cw_w, C_wc, image_patches(landmark_map, t, faults), effects, rng)
-        data = encode_frame(boot.us(t), image, encoding, quality)
+        data = frame_bytes(i)
         spent = time.perf_counter() - w0
         render_s = spent if render_s is None else 0.7 * render_s + 0.3 * spent
         out["render_ms"].append(round(spent * 1e3, 2))
@@ -351,26 +364,11 @@ def run_world_images(clock, world, motion, t_cap, t_stamp, start_s, server, boot
     renderer = world.renderer()
     effects = dataclasses.replace(world.effects, jpeg_quality=None)  # the link encodes it once
     rng = world.rng("noise")
-    out = {"rendered": 0, "skipped_slow": 0, "stopped": 0, "late_offers": 0, "render_ms": []}
-    render_s = None
-    for t, ts in zip(t_cap, t_stamp, strict=True):
-        if active(faults, "camera-stop", t):
-            out["stopped"] += 1
-            continue
-        due = t + latency_s
-        if render_s is not None and clock.now() + render_s * clock.speed > due:
-            out["skipped_slow"] += 1
-            continue
-        w0 = time.perf_counter()
+
+    def frame_bytes(i):
+        t = t_cap[i]
         image = world.render(renderer, motion, start_s + float(t), rng, world_patches(world, t, faults), effects)
-        data = encode_frame(boot.us(float(ts)), image, encoding, world.effects.jpeg_quality or 90,
+        return encode_frame(boot.us(float(t_stamp[i])), image, encoding, world.effects.jpeg_quality or 90,
                             world.effects.jpeg_chroma)
-        spent = time.perf_counter() - w0
-        render_s = spent if render_s is None else 0.7 * render_s + 0.3 * spent
-        out["render_ms"].append(round(spent * 1e3, 2))
-        out["rendered"] += 1
-        if clock.now() > due:
-            out["late_offers"] += 1
-        clock.wait_until(due)
-        server.offer(data)
-    return out
+
+    return offer_rendered(clock, server, t_cap, frame_bytes, latency_s, faults)

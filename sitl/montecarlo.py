@@ -84,12 +84,7 @@ def fly(experiment, seed):
     e = experiment
     t, omega, f, lla, v, C, ranges = _truth(e.profile, tuple(e.touchdown_lla), e.imu_rate_hz,
                                             e.range_m, e.heading_deg)
-    biases = e.imu.draw_biases(rng)
-    omega_m, f_m = e.imu.sample_rates(omega, f, 1.0 / e.imu_rate_hz, biases, rng)
-    estimator = Estimator(NavState(t[0], *lla[0], v[0], frames.q_from_C(C[0])), e.config)
-    dx0 = rng.normal(0.0, np.sqrt(np.diag(e.config.P0())[:9]))
-    estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
-    fix_every = int(round(e.imu_rate_hz / e.ps_rate_hz))
+    biases, omega_m, f_m, estimator, fix_every = start_run(e, t, omega, f, lla, v, C, rng)
     image_ps = ps_model.default_image_ps() if e.ps_mode == "image" else None
     true_bias = np.concatenate(biases)
     times, omega_m, f_m = t.tolist(), omega_m.tolist(), f_m.tolist()
@@ -105,14 +100,37 @@ def fly(experiment, seed):
                       else eskf.CorrectionResult(times[k], False, math.nan, 0, reason))
         else:
             result = estimator.on_pose_fix(ps_model.statistical_fix(times[k], lla[k], C[k], ranges[k], rng))
-        s = estimator.sins
-        truth = NavState(times[k], *lla[k], v[k], frames.q_from_C(C[k]))
-        err = np.concatenate([eskf.nav_error(estimator.nav(), truth),
-                              true_bias - np.concatenate([s.gyro_bias_b, s.accel_bias_b])])
-        P = estimator.P
-        nees = [float(err[b] @ np.linalg.solve(P[b, b], err[b])) for b in NEES_BLOCKS]
-        rows.append((times[k], ranges[k], err, np.sqrt(np.diag(P)), nees))
+        rows.append(fix_row(estimator, times[k], lla[k], v[k], C[k], ranges[k], true_bias))
         outcomes.append(result)
+    return run_record(rows, outcomes)
+
+
+def start_run(e, t, omega, f, lla, v, C, rng):
+    """A run's start on the truth (t, omega, f, lla, v, C as motion.imu_rates/truth give them):
+    (the IMU's drawn biases, its measured rates and specific force, the estimator started from
+    the truth off by a draw of P0, the IMU samples between fixes)."""
+    biases = e.imu.draw_biases(rng)
+    omega_m, f_m = e.imu.sample_rates(omega, f, 1.0 / e.imu_rate_hz, biases, rng)
+    estimator = Estimator(NavState(t[0], *lla[0], v[0], frames.q_from_C(C[0])), e.config)
+    dx0 = rng.normal(0.0, np.sqrt(np.diag(e.config.P0())[:9]))
+    estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
+    return biases, omega_m, f_m, estimator, int(round(e.imu_rate_hz / e.ps_rate_hz))
+
+
+def fix_row(estimator, t, lla, v_eb_n, C_nb, range_m, true_bias):
+    """One fix instant of a run: (t, range m, error (15,) estimate minus truth with the biases'
+    residuals, the filter's sigma (15,), NEES of NEES_BLOCKS) against the truth there."""
+    s = estimator.sins
+    truth = NavState(t, *lla, v_eb_n, frames.q_from_C(C_nb))
+    err = np.concatenate([eskf.nav_error(estimator.nav(), truth),
+                          true_bias - np.concatenate([s.gyro_bias_b, s.accel_bias_b])])
+    P = estimator.P
+    nees = [float(err[b] @ np.linalg.solve(P[b, b], err[b])) for b in NEES_BLOCKS]
+    return t, range_m, err, np.sqrt(np.diag(P)), nees
+
+
+def run_record(rows, outcomes):
+    """The RunRecord of a run's fix_row rows and their CorrectionResults."""
     return RunRecord(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
                      np.array([r[2] for r in rows]), np.array([r[3] for r in rows]),
                      np.array([r[4] for r in rows]), np.array([o.nis for o in outcomes]),

@@ -145,13 +145,11 @@ def fly_world(experiment, seed_sequence):
     product's detector and P3P with the nominal calibration and mount and the surveyed layout;
     the IMU errors are the experiment's scenario's. A RunRecord like
     :func:`sitl.montecarlo.fly`'s (the same error, sigma and NEES conventions)."""
-    from companion import earth, frames
-    from companion.estimator import Estimator
+    from companion import earth
     from companion.photogrammetry.landmarks import detect
     from companion.photogrammetry.pose import Prior, predict, solve
     from companion.reasons import Reason
-    from companion.strapdown import NavState
-    from sitl.montecarlo import NEES_BLOCKS, RunRecord
+    from sitl.montecarlo import fix_row, run_record, start_run
     from sitl.world import draw_world
 
     e = experiment
@@ -163,12 +161,7 @@ def fly_world(experiment, seed_sequence):
     lla, v, _, C = motion.truth(t)
     td = np.array(e.touchdown_lla)
     ranges = np.linalg.norm(earth.ecef_from_lla(lla) - earth.ecef_from_lla(td), axis=1)
-    biases = e.imu.draw_biases(rng)
-    omega_m, f_m = e.imu.sample_rates(omega, f, 1.0 / e.imu_rate_hz, biases, rng)
-    estimator = Estimator(NavState(t[0], *lla[0], v[0], frames.q_from_C(C[0])), e.config)
-    dx0 = rng.normal(0.0, np.sqrt(np.diag(e.config.P0())[:9]))
-    estimator.sins.correct_inplace(-dx0[0:3], -dx0[3:6], -dx0[6:9], np.zeros(3), np.zeros(3))
-    fix_every = int(round(e.imu_rate_hz / e.ps_rate_hz))
+    biases, omega_m, f_m, estimator, fix_every = start_run(e, t, omega, f, lla, v, C, rng)
     camera, mount, lmap = world.camera_nominal(), world.mount_nominal(), world.landmark_map()
     renderer, patches, noise = world.renderer(), world.patches(), world.rng("noise")
     jitter = world.rng("jitter")
@@ -199,19 +192,9 @@ def fly_world(experiment, seed_sequence):
             result = estimator.on_pose_fix(ps.to_pose_fix(td))
         else:
             result = eskf.CorrectionResult(t_stamp, False, math.nan, 0, reason)
-        s = estimator.sins
-        truth = NavState(times[k], *lla[k], v[k], frames.q_from_C(C[k]))
-        err = np.concatenate([eskf.nav_error(estimator.nav(), truth),
-                              true_bias - np.concatenate([s.gyro_bias_b, s.accel_bias_b])])
-        P = estimator.P
-        nees = [float(err[b] @ np.linalg.solve(P[b, b], err[b])) for b in NEES_BLOCKS]
-        rows.append((times[k], ranges[k], err, np.sqrt(np.diag(P)), nees))
+        rows.append(fix_row(estimator, times[k], lla[k], v[k], C[k], ranges[k], true_bias))
         outcomes.append(result)
-    return RunRecord(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                     np.array([r[2] for r in rows]), np.array([r[3] for r in rows]),
-                     np.array([r[4] for r in rows]), np.array([o.nis for o in outcomes]),
-                     np.array([o.accepted for o in outcomes]),
-                     tuple(o.reason.value for o in outcomes))
+    return run_record(rows, outcomes)
 
 
 def run_world_monte_carlo(experiment, runs, seed, *, workers=2):
